@@ -136,18 +136,19 @@ def sinkhorn(cost, epsilon=0.01, n_iters=100, a=None, b=None, mask=None, tol=Non
             raise ValueError("mask leaves a row or column without any allowed pair")
         logits = np.where(mask, logits, -np.inf)
     log_a, log_b = np.log(a), np.log(b)
-    g = np.zeros(C.shape[:-2] + (m,))
-    f = _lse_potential(log_a, g, logits, epsilon, axis=-1)
+    f = np.zeros(C.shape[:-2] + (n,))
+    g = _lse_potential(log_b, f, logits, epsilon, axis=-2)  # first column half step, exact
     K = np.exp(logits + (f[..., :, None] + g[..., None, :]) / epsilon)
     u, v = np.ones_like(f), np.ones_like(g)
     for it in range(int(n_iters)):
-        col = (u[..., None, :] @ K)[..., 0, :]
-        if not (col > 1e-250).all():  # underflow: absorb, exact log-domain g step
-            f, g = f + epsilon * np.log(u), g + epsilon * np.log(v)
-            g = _lse_potential(log_b, f, logits, epsilon, axis=-2)
-            K = np.exp(logits + (f[..., :, None] + g[..., None, :]) / epsilon)
-            u, col = np.ones_like(f), K.sum(-2)
-        v = b / col
+        if it > 0:
+            col = (u[..., None, :] @ K)[..., 0, :]
+            if not (col > 1e-250).all():  # underflow: absorb, exact log-domain g step
+                f, g = f + epsilon * np.log(u), g + epsilon * np.log(v)
+                g = _lse_potential(log_b, f, logits, epsilon, axis=-2)
+                K = np.exp(logits + (f[..., :, None] + g[..., None, :]) / epsilon)
+                u, col = np.ones_like(f), K.sum(-2)
+            v = b / col
         row = (K @ v[..., None])[..., 0]
         if not (row > 1e-250).all():  # underflow: absorb, exact log-domain f step
             f, g = f + epsilon * np.log(u), g + epsilon * np.log(v)
