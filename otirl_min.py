@@ -349,3 +349,581 @@ def gaussian_smooth(r, std: float = 0.5, radius: int | None = None) -> np.ndarra
         raise ValueError(f"std must be > 0, got {std}")
     radius = len(r) // 2 if radius is None else int(radius)
     return gaussian_filter1d(r, sigma=std, radius=radius) if radius > 0 else r.copy()
+
+
+# ===== 6. Offline datasets =====
+# The paper's offline experiments (§5.1) start from D4RL datasets: 9 MuJoCo-v2, 8 Adroit-v1 and 6
+# AntMaze-v2 ones. We read D4RL's HDF5 files with h5py only (no d4rl, gym or mujoco-py) and rebuild
+# `d4rl.qlearning_dataset` as OTR used it. Optional packages (h5py, gymnasium, minari) are imported
+# where they are used, so the labelers above import with NumPy and SciPy only.
+import dataclasses  # noqa: E402  (sections 6-7 keep their imports next to their code)
+import functools  # noqa: E402
+import json  # noqa: E402
+import os  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+D4RL_URL = "http://rail.eecs.berkeley.edu/datasets/offline_rl/"
+
+
+@dataclasses.dataclass(frozen=True)
+class DatasetInfo:
+    """What one dataset id resolves to: the file, its evaluation env and its reference returns."""
+
+    name: str
+    domain: str  # "mujoco" | "adroit" | "antmaze"
+    env_name: str  # gymnasium id used for evaluation
+    ref_min: float  # returns of normalized score 0 and 100 (D4RL's, or Minari's metadata)
+    ref_max: float
+    obs_dim: int
+    act_dim: int
+    max_episode_steps: int
+    filename: str | None  # file name in dataset_dir(); None for Minari datasets
+    url: str | None  # official D4RL download URL; None for local and Minari datasets
+    minari_id: str | None = None  # set for datasets read from the local Minari store
+
+
+# env: (domain, gymnasium evaluation id, obs dim, act dim, horizon, D4RL REF_MIN, REF_MAX).
+# PAPER/D4RL: d4rl/infos.py (v1/v2 MuJoCo copy the -random-v0 refs, Adroit v1 copies -human-v0);
+# horizons from d4rl's register() calls.
+ENVS = {
+    "hopper": ("mujoco", "Hopper-v5", 11, 3, 1000, -20.272305, 3234.3),
+    "halfcheetah": ("mujoco", "HalfCheetah-v5", 17, 6, 1000, -280.178953, 12135.0),
+    "walker2d": ("mujoco", "Walker2d-v5", 17, 6, 1000, 1.629008, 4592.3),
+    "pen": ("adroit", "AdroitHandPen-v1", 45, 24, 100, 96.262799, 3076.8331017826877),
+    "door": (
+        "adroit",
+        "AdroitHandDoor-v1",
+        39,
+        28,
+        200,
+        -56.512833,
+        2880.5693087298737,
+    ),
+    "hammer": (
+        "adroit",
+        "AdroitHandHammer-v1",
+        46,
+        26,
+        200,
+        -274.856578,
+        12794.134825156867,
+    ),
+    "relocate": (
+        "adroit",
+        "AdroitHandRelocate-v1",
+        39,
+        30,
+        200,
+        -6.425911,
+        4233.877797728884,
+    ),
+    # DEVIATION: gymnasium-robotics' AntMaze samples goal/reset cells and centres the map at (0, 0)
+    # with y up, while D4RL evaluated one fixed goal with the start cell at the origin. Minari's
+    # regenerated AntMaze data live in the gymnasium-robotics frame; D4RL's files do not.
+    "antmaze-umaze": ("antmaze", "AntMaze_UMaze-v4", 29, 8, 700, 0.0, 1.0),
+    "antmaze-medium-play": ("antmaze", "AntMaze_Medium-v4", 29, 8, 1000, 0.0, 1.0),
+    "antmaze-medium-diverse": (
+        "antmaze",
+        "AntMaze_Medium_Diverse_GR-v4",
+        29,
+        8,
+        1000,
+        0.0,
+        1.0,
+    ),
+    "antmaze-large-play": ("antmaze", "AntMaze_Large-v4", 29, 8, 1000, 0.0, 1.0),
+    "antmaze-large-diverse": (
+        "antmaze",
+        "AntMaze_Large_Diverse_GR-v4",
+        29,
+        8,
+        1000,
+        0.0,
+        1.0,
+    ),
+}
+ENVS["antmaze-umaze-diverse"] = ENVS["antmaze-umaze"]
+
+# D4RL id -> (env, path under D4RL_URL); the file keeps D4RL's own name (the last part of the URL).
+_MAZE = "Ant_maze_{}_noisy_multistart_{}_multigoal_{}_sparse"
+_ANTMAZE = {  # PAPER/D4RL: umaze False/False, *-play True/False, *-diverse True/True
+    "antmaze-umaze": ("u-maze", False, False),
+    "antmaze-umaze-diverse": ("u-maze", True, True),
+    "antmaze-medium-play": ("big-maze", True, False),
+    "antmaze-medium-diverse": ("big-maze", True, True),
+    "antmaze-large-play": ("hardest-maze", True, False),
+    "antmaze-large-diverse": ("hardest-maze", True, True),
+}
+_MUJOCO_SETS = ("random", "medium", "medium-replay", "medium-expert", "expert")
+_ADROIT = ("pen", "door", "hammer", "relocate")
+D4RL_FILES = {
+    **{
+        f"{e}-{s}-v2": (e, f"gym_mujoco_v2/{e}_{s.replace('-', '_')}-v2.hdf5")
+        for e in ("hopper", "halfcheetah", "walker2d")
+        for s in _MUJOCO_SETS
+    },
+    **{
+        f"{e}-{s}-v1": (e, f"hand_dapg_v1/{e}-{s}-v1.hdf5")
+        for e in _ADROIT
+        for s in ("human", "cloned", "expert")
+    },
+    # v0 Adroit / AntMaze: the versions OTR's own sweeps used.
+    **{f"{e}-human-v0": (e, f"hand_dapg/{e}-v0_demos_clipped.hdf5") for e in _ADROIT},
+    **{f"{e}-cloned-v0": (e, f"hand_dapg/{e}-demos-v0-bc-combined.hdf5") for e in _ADROIT},
+    **{f"{k}-v2": (k, f"ant_maze_v2/{_MAZE.format(*m)}_fixed.hdf5") for k, m in _ANTMAZE.items()},
+    **{f"{k}-v0": (k, f"ant_maze_new/{_MAZE.format(*m)}.hdf5") for k, m in _ANTMAZE.items()},
+}
+# The paper's table names datasets without a version: "hopper-medium" is hopper-medium-v2, etc.
+_ALIASES = {k.rsplit("-", 1)[0]: k for k in D4RL_FILES if k.endswith(("-v2", "-v1"))}
+# make_dataset.py writes these D4RL-format files itself (no download possible).
+LOCAL_IDS = [f"{e}-{s}-local" for e in ("hopper", "halfcheetah", "walker2d") for s in _MUJOCO_SETS]
+# Minari id -> env. MuJoCo sets were regenerated on the v5 envs (not D4RL's data, no
+# medium-replay/-expert); Adroit and AntMaze are D4RL ports (AntMaze regenerated).
+MINARI_IDS = {
+    **{
+        f"mujoco/{e}/{s}-v0": e
+        for e in ("hopper", "halfcheetah", "walker2d")
+        for s in ("simple", "medium", "expert")
+    },
+    **{f"D4RL/{e}/{s}-v2": e for e in _ADROIT for s in ("human", "cloned", "expert")},
+    **{f"D4RL/antmaze/{k[8:]}-v1": k for k in _ANTMAZE},
+}
+
+
+def dataset_dir() -> Path:
+    """Where D4RL files live: $D4RL_DATASET_DIR, else ~/.d4rl/datasets (d4rl's own default)."""
+    return Path(os.environ.get("D4RL_DATASET_DIR", "~/.d4rl/datasets")).expanduser()
+
+
+def _info(name: str, env: str, filename=None, url=None, minari_id=None) -> DatasetInfo:
+    domain, env_name, obs_dim, act_dim, horizon, ref_min, ref_max = ENVS[env]
+    return DatasetInfo(
+        name,
+        domain,
+        env_name,
+        ref_min,
+        ref_max,
+        obs_dim,
+        act_dim,
+        horizon,
+        filename,
+        url,
+        minari_id,
+    )
+
+
+def _minari_refs(info: DatasetInfo) -> DatasetInfo:
+    """Use the ref_min_score / ref_max_score of a local Minari dataset's metadata when present."""
+    try:
+        from minari.storage import get_dataset_path
+
+        meta_file = Path(get_dataset_path(info.minari_id)) / "data" / "metadata.json"
+        meta = json.loads(meta_file.read_text())
+    except (ImportError, OSError, ValueError):
+        return info
+    if meta.get("ref_min_score") is None or meta.get("ref_max_score") is None:
+        # DEVIATION: without Minari reference scores the normalized score falls back to D4RL's
+        # references of the same env, which do not strictly apply to regenerated MuJoCo data.
+        return info
+    return dataclasses.replace(
+        info, ref_min=float(meta["ref_min_score"]), ref_max=float(meta["ref_max_score"])
+    )
+
+
+def dataset_info(env: str) -> DatasetInfo:
+    """Resolve a dataset id (D4RL, version-less alias, "-local" or Minari) to its DatasetInfo."""
+    name = _ALIASES.get(env, env)
+    if name in D4RL_FILES:
+        key, rel = D4RL_FILES[name]
+        return _info(name, key, filename=rel.rsplit("/", 1)[1], url=D4RL_URL + rel)
+    if name in LOCAL_IDS:
+        return _info(name, name.split("-", 1)[0], filename=f"{name}.hdf5")
+    if name in MINARI_IDS:
+        return _minari_refs(_info(name, MINARI_IDS[name], minari_id=name))
+    known = sorted(D4RL_FILES) + sorted(_ALIASES) + LOCAL_IDS + sorted(MINARI_IDS)
+    raise ValueError(f"unknown dataset id {env!r}; known ids: {', '.join(known)}")
+
+
+def normalized_score(info: DatasetInfo, mean_return: float) -> float:
+    """PAPER/D4RL: 100 (R - REF_MIN) / (REF_MAX - REF_MIN)."""
+    return 100.0 * (mean_return - info.ref_min) / (info.ref_max - info.ref_min)
+
+
+def _download(url: str, dest: Path, timeout: float = 5.0) -> str | None:
+    """Try once to fetch `url` to `dest`; return None on success, else the reason it failed."""
+    import urllib.request
+
+    tmp = dest.with_name(dest.name + ".part")
+    try:
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        with (
+            urllib.request.urlopen(url, timeout=timeout) as src,
+            open(tmp, "wb") as out,
+        ):
+            while chunk := src.read(1 << 20):
+                out.write(chunk)
+        tmp.replace(dest)
+        return None
+    except Exception as e:  # noqa: BLE001  (any network/disk failure means "not available")
+        tmp.unlink(missing_ok=True)
+        return f"{type(e).__name__}: {e}"
+
+
+def _find_file(info: DatasetInfo) -> Path:
+    folder = dataset_dir()
+    file = folder / info.filename
+    if file.exists():
+        return file
+    reason = _download(info.url, file) if info.url else "no download URL (a locally built dataset)"
+    if reason is None:
+        return file
+    env, dset = info.name.split("-", 1)[0], info.name.split("-", 1)[1].rsplit("-", 1)[0]
+    local = f"{env}-{dset}-local" if f"{env}-{dset}-local" in LOCAL_IDS else None
+    build = f"python make_dataset.py --env {local or 'hopper-medium-replay-local'}" + (
+        "" if local else " (make_dataset.py builds MuJoCo datasets only)"
+    )
+    raise FileNotFoundError(
+        f"dataset file {info.filename!r} for {info.name!r} not found in {folder} "
+        f"(looked in $D4RL_DATASET_DIR, else ~/.d4rl/datasets). Download from {info.url} failed: "
+        f"{reason}. Put the file there, pass --dataset PATH to any D4RL-format HDF5 file, or build "
+        f"a local D4RL-format dataset with: {build}"
+    )
+
+
+_REQUIRED = ("observations", "actions", "rewards", "terminals")
+
+
+def _read_hdf5(file: Path, info: DatasetInfo) -> dict[str, np.ndarray]:
+    """The D4RL arrays of `file` that the q-learning conversion needs, checked against `info`."""
+    import h5py
+
+    need = _REQUIRED + (("infos/goal",) if info.domain == "antmaze" else ())
+    try:
+        with h5py.File(file, "r") as f:
+            keys = []
+            f.visit(lambda k: keys.append(k) if isinstance(f[k], h5py.Dataset) else None)
+            missing = [k for k in need if k not in keys]
+            if missing:
+                raise ValueError(
+                    f"{file}: missing D4RL keys {missing} (needs {list(need)}, has {sorted(keys)})"
+                )
+            raw = {k: f[k][()] for k in (*need, "timeouts") if k in keys}
+    except OSError as e:
+        raise ValueError(
+            f"{file} is not a readable HDF5 file ({e}): truncated or corrupt, e.g. an interrupted "
+            "download. Delete it and download or build it again."
+        ) from e
+    obs, act = raw["observations"], raw["actions"]
+    n = len(obs)
+    if obs.ndim != 2 or n < 2:
+        raise ValueError(f"{file}: observations must be (N >= 2, obs_dim), got {obs.shape}")
+    if obs.shape[1] != info.obs_dim:
+        raise ValueError(
+            f"{file}: observations have {obs.shape[1]} dims but {info.name} (env {info.env_name}) "
+            f"has {info.obs_dim}: wrong file for this --env?"
+        )
+    if act.shape != (n, info.act_dim):
+        raise ValueError(
+            f"{file}: actions must be ({n}, {info.act_dim}) for {info.name}, got {act.shape}"
+        )
+    for k in ("rewards", "terminals", "timeouts"):
+        if k in raw:
+            raw[k] = raw[k].reshape(-1) if raw[k].size == n else raw[k]
+            if raw[k].shape != (n,):
+                raise ValueError(f"{file}: {k} must have shape ({n},), got {raw[k].shape}")
+    if "infos/goal" in raw and raw["infos/goal"].shape != (n, 2):
+        raise ValueError(f"{file}: infos/goal must be ({n}, 2), got {raw['infos/goal'].shape}")
+    for k in ("observations", "actions", "rewards"):
+        bad = int((~np.isfinite(raw[k])).sum())
+        if bad:
+            raise ValueError(f"{file}: {k} has {bad} NaN/inf entries")
+    return raw
+
+
+def _horizon_finals(terminals: np.ndarray, horizon: int) -> np.ndarray:
+    """Files without `timeouts`: d4rl's step counter, a timeout at step `horizon` of an episode."""
+    n = len(terminals)
+    final, term_idx, s = np.zeros(n - 1, dtype=bool), np.flatnonzero(terminals[:-1]), 0
+    while s < n - 1:  # one iteration per episode
+        k = np.searchsorted(term_idx, s)
+        if k < len(term_idx) and term_idx[k] < s + horizon - 1:
+            s = term_idx[k] + 1  # a real terminal ends the episode first (and is kept)
+            continue
+        if s + horizon - 1 < n - 1:
+            final[s + horizon - 1] = True
+        s += horizon
+    return final
+
+
+def qlearning_dataset(raw: dict, domain: str, horizon: int = 1000) -> dict[str, np.ndarray]:
+    """D4RL `qlearning_dataset(terminate_on_end=False)` as OTR used it, vectorised, plus
+    "next_actions" (ReBRAC) and "traj_bounds" (IQL/OTR's trajectory split).
+
+    PAPER/OTR (otr/dataset_utils.py): for each row i < N-1 (the last sample is always dropped),
+    skip it if it is a final step (`timeouts[i]`; AntMaze: infos/goal[i] != infos/goal[i+1], the
+    timeout fix), else keep (s_i, a_i, r_i, s_{i+1}, a_{i+1}, terminals[i]), where s_{i+1} =
+    observations[i+1] as d4rl builds it (the file's next_observations is ignored). A trajectory
+    ends after kept row k when |s_{k+1} - next_s_k| > 1e-6 or terminals[k] (and at the end).
+    """
+    obs, act = raw["observations"], raw["actions"]
+    rew, term = raw["rewards"], raw["terminals"].astype(bool)
+    if domain == "antmaze" and "infos/goal" in raw:
+        goal = raw["infos/goal"]
+        final = (goal[:-1] != goal[1:]).any(axis=1)
+    elif "timeouts" in raw:
+        final = raw["timeouts"][:-1].astype(bool)
+    else:
+        final = _horizon_finals(term, horizon)
+    i = np.flatnonzero(~final)  # kept rows, all < N - 1
+    if len(i) == 0:
+        raise ValueError("no transitions left after dropping timeouts and the last sample")
+    out = {
+        "observations": obs[i].astype(np.float32),
+        "actions": act[i].astype(np.float32),
+        "next_observations": obs[i + 1].astype(np.float32),
+        "next_actions": act[i + 1].astype(np.float32),
+        "rewards": rew[i].astype(np.float32),
+        "terminals": term[i].astype(np.float32),
+    }
+    gap = np.linalg.norm(out["observations"][1:] - out["next_observations"][:-1], axis=1)
+    done = np.append((gap > 1e-6) | (out["terminals"][:-1] == 1.0), True)
+    out["traj_bounds"] = np.concatenate([[0], np.flatnonzero(done) + 1]).astype(np.int64)
+    return out
+
+
+def _load_minari(info: DatasetInfo) -> dict[str, np.ndarray]:
+    """A Minari dataset from the local store, flattened to D4RL rows, then qlearning_dataset.
+
+    Minari records episodes explicitly, so an episode's last step is a timeout unless it
+    terminated (d4rl semantics then drop it); the AntMaze goal-change heuristic is not needed.
+    PAPER: AntMaze observations = achieved_goal (xy) ⊕ observation (27), D4RL's 29-dim layout.
+    """
+    try:
+        import minari
+    except ImportError as e:
+        raise ImportError(f"{info.name} needs minari: pip install 'minari==0.5.4'") from e
+    try:
+        ds = minari.load_dataset(info.minari_id)
+    except FileNotFoundError as e:
+        raise FileNotFoundError(
+            f"Minari dataset {info.minari_id!r} is not in the local Minari store "
+            f"($MINARI_DATASETS_PATH, default ~/.minari/datasets): {e}. Download it where there is "
+            f"internet (`pip install 'minari[hf]'; minari download {info.minari_id}`), or build a "
+            "local D4RL-format dataset: python make_dataset.py --env hopper-medium-replay-local"
+        ) from e
+    cols = {k: [] for k in ("observations", "actions", "rewards", "terminals", "timeouts")}
+    for ep in ds.iterate_episodes():
+        o = ep.observations
+        if isinstance(o, dict):
+            o = np.concatenate([o["achieved_goal"], o["observation"]], axis=1)
+        t = len(ep.actions)
+        ends = np.zeros(t, dtype=bool)
+        ends[-1] = True
+        cols["observations"].append(o[:t])
+        cols["actions"].append(ep.actions)
+        cols["rewards"].append(ep.rewards)
+        cols["terminals"].append(np.asarray(ep.terminations, dtype=bool))
+        cols["timeouts"].append(ends & ~np.asarray(ep.terminations, dtype=bool))
+    raw = {k: np.concatenate(v) for k, v in cols.items()}
+    if raw["observations"].shape[1] != info.obs_dim:
+        raise ValueError(
+            f"{info.minari_id}: observations have {raw['observations'].shape[1]} dims but "
+            f"{info.env_name} has {info.obs_dim}"
+        )
+    return qlearning_dataset(raw, "minari", info.max_episode_steps)
+
+
+def load_dataset(env: str, path: str | None = None) -> dict[str, np.ndarray]:
+    """q-learning dataset of `env` (see qlearning_dataset); `path`: any D4RL-format HDF5 file."""
+    info = dataset_info(env)
+    if path is None and info.minari_id is not None:
+        return _load_minari(info)
+    if path is not None and not Path(path).exists():
+        raise FileNotFoundError(f"--dataset {path}: no such file")
+    if path is None and info.filename is None:
+        raise ValueError(f"{env} has no D4RL file; pass --dataset PATH")
+    file = Path(path) if path is not None else _find_file(info)
+    return qlearning_dataset(_read_hdf5(file, info), info.domain, info.max_episode_steps)
+
+
+def make_env(info: DatasetInfo, seed: int | None = None):
+    """The gymnasium evaluation env of a dataset; AntMaze obs flattened to achieved_goal ⊕ obs."""
+    import gymnasium as gym
+
+    kwargs = {}
+    if info.domain in ("adroit", "antmaze"):
+        try:
+            import gymnasium_robotics
+        except ImportError as e:
+            raise ImportError(
+                f"{info.env_name} needs gymnasium-robotics: pip install 'gymnasium-robotics==1.4.2'"
+            ) from e
+        gym.register_envs(gymnasium_robotics)
+    if info.domain == "antmaze":
+        # PAPER/D4RL: an AntMaze return is 1 on success, 0 else (REF 0..1): stop at the goal.
+        kwargs["continuing_task"] = False
+    env = gym.make(info.env_name, max_episode_steps=info.max_episode_steps, **kwargs)
+    if info.domain == "antmaze":
+        space = env.observation_space
+        low = np.concatenate([space["achieved_goal"].low, space["observation"].low])
+        high = np.concatenate([space["achieved_goal"].high, space["observation"].high])
+        env = gym.wrappers.TransformObservation(
+            env,
+            lambda o: np.concatenate([o["achieved_goal"], o["observation"]]),
+            gym.spaces.Box(low, high, dtype=np.float64),
+        )
+    if env.observation_space.shape != (info.obs_dim,):
+        raise ValueError(
+            f"{info.env_name} observations have shape {env.observation_space.shape}, but dataset "
+            f"{info.name} has {info.obs_dim} dims"
+        )
+    if seed is not None:
+        env.reset(seed=seed)
+        env.action_space.seed(seed)
+    return env
+
+
+# ===== 7. Relabeling pipeline =====
+# PAPER §5.1 / App. A.1, OTR's train_offline.py: drop the true rewards, take the top-K trajectories
+# of the same dataset as experts, relabel every trajectory with the best expert's squashed rewards,
+# then rescale by 1000 / (max - min relabeled trajectory return) and add the domain's bias.
+REWARDS = ("oracle", *LABELERS)
+
+
+def _traj_returns(r: np.ndarray, bounds: np.ndarray) -> np.ndarray:
+    return np.add.reduceat(np.asarray(r, dtype=np.float64), bounds[:-1])
+
+
+def select_experts(dataset: dict, info: DatasetInfo, n_experts: int = 1) -> np.ndarray:
+    """Indices of the top-K trajectories by true return, best first.
+
+    PAPER/OTR: AntMaze ranks by return / (1e-4 + |xy of the first observation|): trajectories that
+    succeed and start near the origin. (OTR uses np.argpartition, i.e. the same set, unordered.)
+    """
+    bounds = dataset["traj_bounds"]
+    score = _traj_returns(dataset["rewards"], bounds)
+    if info.domain == "antmaze":
+        score = score / (1e-4 + np.linalg.norm(dataset["observations"][bounds[:-1], :2], axis=1))
+    if not 1 <= n_experts <= len(score):
+        raise ValueError(f"n_experts must be in [1, {len(score)}] (trajectories), got {n_experts}")
+    return np.argsort(-score, kind="stable")[:n_experts]
+
+
+def _squash_fn(reward: str, T: int, S: int, antmaze: bool) -> Callable[[np.ndarray], np.ndarray]:
+    """The squashing of App. A.1 / Table 3 for one trajectory of length T (S: obs dim).
+
+    PAPER (Table 3): OT and TemporalOT use 5 exp(5 T r / S) with T = 1000, OTR's episode_length
+    (AntMaze: beta = 1 and no /S, OTR's normalize_by_atom=False); Seg-match and Min-Dist exp(r).
+    How T relates to OTR's padding: OTR pads the trajectory and the expert to 1000 atoms with zeros,
+    gives every real atom mass 1/1000 (padding 0), and its last Sinkhorn update makes each plan row
+    sum to exactly 1/1000. So OTR's T r_i = -1000 sum_j C_ij P_ij is minus the plan-weighted mean
+    cost of state i, for any trajectory length n. Our Sinkhorn gives the n real atoms mass 1/n (rows
+    sum exactly to 1/n), so we multiply by T = n, the trajectory's own length: -n r_i is the same
+    mean cost. For full MuJoCo episodes n = 999 ~ 1000; the literal constant 1000 with 1/n masses
+    would sharpen the exponent by 1000/n (5-10x for Adroit's 100-200-step episodes).
+    DEVIATION: the remaining difference is the expert side. OTR's masses n/1000 and m/1000 differ
+    when n != m, so only its rows are exact (unbalanced columns); we solve the balanced problem
+    (columns sum to 1/m). For n = m both plans are the same.
+    """
+    if reward in ("ot", "temporalOT"):
+        beta = 1.0 if antmaze else 5.0 / S
+        return lambda raw: squash(T * raw, alpha=5.0, beta=beta)
+    return lambda raw: squash(raw, alpha=1.0, beta=1.0)
+
+
+def relabel(
+    dataset: dict,
+    reward: str,
+    info: DatasetInfo,
+    n_experts: int = 1,
+    metric: str = "cosine",
+    verbose: bool = True,
+) -> tuple[np.ndarray, dict]:
+    """Per-transition rewards (N,) float32 for `dataset` after squash, scale and bias, and stats.
+
+    reward: "oracle" (the true rewards, OTR's use_dataset_reward scaling) or a LABELERS name.
+    """
+    if reward not in REWARDS:
+        raise ValueError(f"unknown reward {reward!r}; choose one of {REWARDS}")
+    obs, bounds = dataset["observations"], np.asarray(dataset["traj_bounds"])
+    n, lengths = len(obs), np.diff(bounds)
+    if bounds[0] != 0 or bounds[-1] != n or (lengths <= 0).any():
+        raise ValueError(f"traj_bounds must increase strictly from 0 to {n}")
+    antmaze = info.domain == "antmaze"
+    true_returns = _traj_returns(dataset["rewards"], bounds)
+    stats = {"expert_indices": [], "expert_lengths": [], "expert_returns": []}
+    t0 = time.perf_counter()
+    if reward == "oracle":
+        # PAPER/OTR use_dataset_reward=True: AntMaze r - 1; others r * 1000 / (max - min return).
+        r = np.asarray(dataset["rewards"], dtype=np.float64)
+    else:
+        idx = select_experts(dataset, info, n_experts)
+        experts = [obs[bounds[k] : bounds[k + 1]] for k in idx]
+        stats["expert_indices"] = idx.tolist()
+        stats["expert_lengths"] = lengths[idx].tolist()
+        stats["expert_returns"] = true_returns[idx].tolist()
+        S = obs.shape[1]
+        labeler = functools.partial(LABELERS[reward], metric=metric)
+        r = np.empty(n)
+        if reward == "minDist":
+            # Min-Dist labels each state on its own, so all N states go against each expert in one
+            # chunked pass; the best expert per trajectory (highest squashed return, first on ties)
+            # is then what best_expert_rewards picks one trajectory at a time.
+            cand = np.stack([_squash_fn(reward, 0, S, antmaze)(labeler(obs, e)) for e in experts])
+            best = np.argmax(np.add.reduceat(cand, bounds[:-1], axis=1), axis=0)
+            r = cand[np.repeat(best, lengths), np.arange(n)]
+        else:
+            for k in range(len(lengths)):
+                lo, hi = bounds[k], bounds[k + 1]
+                fn = _squash_fn(reward, hi - lo, S, antmaze)
+                r[lo:hi] = best_expert_rewards(obs[lo:hi], experts, labeler, fn)
+                slow = time.perf_counter() - t0 > 5.0  # progress only for long runs
+                if verbose and slow and (k + 1) % max(1, len(lengths) // 10) == 0:
+                    print(
+                        f"[relabel]   {k + 1}/{len(lengths)} trajectories, "
+                        f"{time.perf_counter() - t0:.1f} s",
+                        flush=True,
+                    )
+    seconds = time.perf_counter() - t0
+    returns = _traj_returns(r, bounds)
+    spread = returns.max() - returns.min()
+    if reward == "oracle" and antmaze:
+        scale, bias = 1.0, -1.0
+    else:
+        # PAPER App. A.1: 1000 / (max_return - min_return) over the (relabeled) trajectories.
+        scale, bias = (
+            (1000.0 / spread if spread > 0 else 1.0),
+            (-2.0 if antmaze else 0.0),
+        )
+    rewards = (r * scale + bias).astype(np.float32)
+    rho = float("nan")
+    if len(returns) > 1 and np.ptp(returns) > 0 and np.ptp(true_returns) > 0:
+        from scipy.stats import spearmanr
+
+        rho = float(spearmanr(returns, true_returns).statistic)
+    stats.update(
+        labeling_seconds=seconds,
+        spearman=rho,
+        scale=scale,
+        bias=bias,
+        relabeled_returns=returns,
+        true_returns=true_returns,
+    )
+    if verbose:
+        print(
+            f"[relabel] {reward} ({metric}, K={n_experts}) on {info.name}: {len(lengths)} "
+            f"trajectories, {n} transitions labeled in {seconds:.2f} s"
+        )
+        for j, k in enumerate(stats["expert_indices"]):
+            print(
+                f"[relabel]   expert {j + 1}: trajectory #{k}, length {lengths[k]}, "
+                f"true return {true_returns[k]:.1f}"
+            )
+        if spread <= 0:
+            print("[relabel]   WARNING: all trajectories have the same return; scale set to 1")
+        print(
+            f"[relabel]   scale {scale:.4g}, bias {bias:g}; Spearman rho(relabeled, true "
+            f"trajectory returns) = {rho:.3f}"
+        )
+    return rewards, stats
