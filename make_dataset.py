@@ -1,0 +1,528 @@
+"""D4RL-style MuJoCo datasets made locally: train a SAC behaviour policy, then roll it out.
+
+    python make_dataset.py train --env Hopper-v5 --time-budget-min 55   # SAC behaviour policy
+    python make_dataset.py export --run-dir data/behaviour/hopper       # medium/expert -> policies/
+    python make_dataset.py --env hopper-medium-replay-local [--size N] [--seed S]   # one dataset
+
+Files go to $D4RL_DATASET_DIR or ~/.d4rl/datasets as "<id>.hdf5" (the otirl_min.dataset_dir rule).
+PAPER: SAC v2 (Haarnoja et al. 2018, "Soft Actor-Critic Algorithms and Applications"); recipes from
+D4RL (Fu et al. 2020, Sec. 5 and scripts/generation/mujoco).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import re
+import sys
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import h5py
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+import tyro
+
+ENVS = {"hopper": "Hopper-v5", "halfcheetah": "HalfCheetah-v5", "walker2d": "Walker2d-v5"}
+RECIPES = ("random", "medium", "medium-replay", "expert", "medium-expert")
+POLICY_DIR = Path(__file__).resolve().parent / "policies"
+BUFFER_KEYS = ("observations", "actions", "rewards", "terminals", "timeouts", "next_observations")
+BUFFER_KEYS += ("qpos", "qvel")
+LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0  # PAPER: SAC reference implementation's clamp
+
+
+@dataclasses.dataclass
+class TrainArgs:
+    """Train a SAC behaviour policy; checkpoints + eval returns + replay buffer go to --out-dir."""
+
+    env: str = "Hopper-v5"  # gymnasium id
+    total_steps: int = 1_000_000  # environment steps (buffer capacity)
+    time_budget_min: float = 0.0  # stop (with a final checkpoint) after this many minutes; 0 = none
+    learning_starts: int = 10_000  # PAPER: uniform-random warm-up steps before any update
+    batch_size: int = 256  # PAPER: SAC v2 Table 1
+    lr: float = 3e-4  # PAPER: SAC v2 Table 1 (all networks and alpha)
+    gamma: float = 0.99
+    tau: float = 5e-3  # PAPER: target smoothing coefficient
+    hidden: int = 256  # PAPER: 2 hidden layers of 256
+    eval_every: int = 10_000  # env steps between checkpoints
+    eval_episodes: int = 10  # deterministic (mean-action) evaluation episodes
+    seed: int = 0
+    out_dir: str | None = None  # default data/behaviour/<env short name>
+    resume: bool = True  # continue from <out-dir>/train_state.pt if it exists
+
+
+@dataclasses.dataclass
+class ExportArgs:
+    """Copy the medium (eval return nearest 1/3 of the final one) and expert (final) actors to
+    policies/, with a manifest and the replay-buffer prefix for medium-replay."""
+
+    run_dir: str  # a `train` output folder
+    policy_dir: str = str(POLICY_DIR)
+
+
+@dataclasses.dataclass
+class BuildArgs:
+    """Build one "<hopper|halfcheetah|walker2d>-<recipe>-local" dataset in D4RL's HDF5 layout."""
+
+    env: str  # e.g. hopper-medium-replay-local
+    size: int | None = None  # transitions (per part of medium-expert); default 1M / whole buffer
+    seed: int = 0
+    num_envs: int = 10  # rollouts batched over a gymnasium vector env
+    policy_dir: str = str(POLICY_DIR)
+    out: str | None = None  # output file; default <dataset_dir>/<env>.hdf5
+
+
+# ----------------------------------------------------------------------------- networks
+def mlp(d_in: int, d_out: int, hidden: int) -> nn.Sequential:
+    """PAPER: SAC v2 Table 1, two hidden layers of 256 ReLU units."""
+    layers = [nn.Linear(d_in, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU()]
+    return nn.Sequential(*layers, nn.Linear(hidden, d_out))
+
+
+class Actor(nn.Module):
+    """PAPER: tanh-squashed diagonal Gaussian policy, 2x256 ReLU MLP."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int = 256):
+        super().__init__()
+        self.net = mlp(obs_dim, 2 * act_dim, hidden)
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mean, log_std = self.net(obs).chunk(2, dim=-1)
+        return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
+
+    def sample(self, obs: torch.Tensor, generator: torch.Generator | None = None):
+        """Reparameterised a = tanh(mu + sigma*eps) and its log-probability (SAC v2 App. C)."""
+        mean, log_std = self(obs)
+        eps = torch.randn(mean.shape, generator=generator, dtype=mean.dtype)
+        u = mean + log_std.exp() * eps
+        # log N(u) - sum log(1 - tanh(u)^2), the latter as 2(log2 - u - softplus(-2u)) (stable)
+        logp = (-0.5 * eps.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+        logp = logp - (2 * (math.log(2) - u - F.softplus(-2 * u))).sum(-1)
+        return torch.tanh(u), logp
+
+    def act(self, obs: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self(obs)[0])
+
+
+class EnsembleCritic(nn.Module):
+    """PAPER: twin soft Q-functions (clipped double Q), 2x256 ReLU MLPs on [s, a]; output (E, B)."""
+
+    def __init__(self, in_dim: int, hidden: int = 256, n: int = 2):
+        super().__init__()
+        # DEVIATION (speed only): measured on 1 CPU thread, E separate Linear stacks are ~25% faster
+        # than one batched torch.baddbmm ensemble (2.4 vs 3.2 ms fwd+bwd at batch 256), so no bmm.
+        self.qs = nn.ModuleList(mlp(in_dim, 1, hidden) for _ in range(n))
+
+    def forward(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        x = torch.cat([obs, act], -1)
+        return torch.stack([q(x).squeeze(-1) for q in self.qs])
+
+
+# ----------------------------------------------------------------------------- losses (pure)
+def critic_loss(critic, critic_target, actor, alpha, batch, gamma: float) -> torch.Tensor:
+    obs, act, rew, next_obs, term = batch
+    with torch.no_grad():
+        next_act, next_logp = actor.sample(next_obs)
+        q_next = critic_target(next_obs, next_act).min(0).values - alpha * next_logp
+        target = rew + gamma * (1.0 - term) * q_next  # PAPER: soft Bellman backup, eq. (3)
+    return F.mse_loss(critic(obs, act), target.expand(2, -1), reduction="none").mean(1).sum()
+
+
+def actor_loss(critic, actor, alpha, obs) -> tuple[torch.Tensor, torch.Tensor]:
+    act, logp = actor.sample(obs)
+    return (alpha * logp - critic(obs, act).min(0).values).mean(), logp.detach()  # PAPER: eq. (7)
+
+
+def alpha_loss(log_alpha, logp, target_entropy: float) -> torch.Tensor:
+    return -(log_alpha * (logp + target_entropy)).mean()  # PAPER: eq. (18), softlearning form
+
+
+# ----------------------------------------------------------------------------- training
+class SAC:
+    def __init__(self, obs_dim: int, act_dim: int, args: TrainArgs):
+        self.args = args
+        self.actor = Actor(obs_dim, act_dim, args.hidden)
+        self.critic = EnsembleCritic(obs_dim + act_dim, args.hidden)
+        self.critic_target = EnsembleCritic(obs_dim + act_dim, args.hidden)
+        self.critic_target.load_state_dict(self.critic.state_dict())
+        self.critic_target.requires_grad_(False)
+        self.log_alpha = nn.Parameter(torch.zeros(()))
+        self.target_entropy = -float(act_dim)  # PAPER: target entropy -|A|
+        params = {"actor": self.actor.parameters(), "critic": self.critic.parameters()}
+        params["alpha"] = [self.log_alpha]
+        self.opts = {k: torch.optim.Adam(p, lr=args.lr, fused=True) for k, p in params.items()}
+
+    def state_dict(self) -> dict:
+        sd = {k: getattr(self, k).state_dict() for k in ("actor", "critic", "critic_target")}
+        sd |= {f"opt_{k}": o.state_dict() for k, o in self.opts.items()}
+        return sd | {"log_alpha": self.log_alpha.data}
+
+    def load_state_dict(self, sd: dict) -> None:
+        for k in ("actor", "critic", "critic_target"):
+            getattr(self, k).load_state_dict(sd[k])
+        self.log_alpha.data.copy_(sd["log_alpha"])
+        for k, o in self.opts.items():
+            o.load_state_dict(sd[f"opt_{k}"])
+
+    def update(self, batch) -> torch.Tensor:
+        """One SAC v2 step: critics, actor, temperature, Polyak target; no host synchronisation."""
+        alpha = self.log_alpha.detach().exp()
+        q_loss = critic_loss(
+            self.critic, self.critic_target, self.actor, alpha, batch, self.args.gamma
+        )
+        self._step("critic", q_loss)
+        self.critic.requires_grad_(False)
+        pi_loss, logp = actor_loss(self.critic, self.actor, alpha, batch[0])
+        self._step("actor", pi_loss)
+        self.critic.requires_grad_(True)
+        self._step("alpha", alpha_loss(self.log_alpha, logp, self.target_entropy))
+        tgt, src = list(self.critic_target.parameters()), list(self.critic.parameters())
+        torch._foreach_lerp_(tgt, src, self.args.tau)  # PAPER: Polyak averaging with tau
+        return torch.stack([q_loss.detach(), pi_loss.detach(), alpha])
+
+    def _step(self, name: str, loss: torch.Tensor) -> None:
+        self.opts[name].zero_grad(set_to_none=True)
+        loss.backward()
+        self.opts[name].step()
+
+
+def evaluate(actor: Actor, env_name: str, episodes: int, seed: int) -> np.ndarray:
+    """Deterministic (mean-action) returns of `episodes` episodes, run in lockstep."""
+    envs = [gym.make(env_name) for _ in range(episodes)]
+    obs = np.stack([e.reset(seed=seed + i)[0] for i, e in enumerate(envs)])
+    returns, alive = np.zeros(episodes), np.ones(episodes, bool)
+    while alive.any():
+        with torch.no_grad():
+            act = actor.act(torch.as_tensor(obs, dtype=torch.float32)).numpy()
+        for i in np.flatnonzero(alive):
+            obs[i], r, term, trunc, _ = envs[i].step(act[i])
+            returns[i] += r
+            alive[i] = not (term or trunc)
+    return returns
+
+
+def open_buffer(out_dir: Path, env: gym.Env, n: int, mode: str) -> dict[str, np.ndarray]:
+    """The full replay buffer as float32 .npy memmaps (kept for medium-replay, reused on resume)."""
+    d_obs, d_act = env.observation_space.shape[0], env.action_space.shape[0]
+    dims = [d_obs, d_act, None, None, None, d_obs, env.unwrapped.model.nq, env.unwrapped.model.nv]
+    return {
+        k: np.lib.format.open_memmap(
+            out_dir / f"buffer_{k}.npy", mode, np.float32, (n,) if d is None else (n, d)
+        )
+        for k, d in zip(BUFFER_KEYS, dims, strict=True)
+    }
+
+
+def write_json(path: Path, obj) -> None:
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(obj, indent=1))
+    tmp.replace(path)
+
+
+def train(args: TrainArgs) -> None:
+    torch.set_num_threads(1)
+    out_dir = Path(args.out_dir or f"data/behaviour/{args.env.split('-')[0].lower()}")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    env = gym.make(args.env)
+    if not (np.all(env.action_space.low == -1) and np.all(env.action_space.high == 1)):
+        raise ValueError(f"{args.env}: actions must lie in [-1, 1]")
+    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+    data = env.unwrapped.data  # MuJoCo state: infos/qpos, infos/qvel
+    sac = SAC(obs_dim, act_dim, args)
+    state_path, log_path = out_dir / "train_state.pt", out_dir / "log.json"
+    resume = args.resume and state_path.exists()
+    buf = open_buffer(out_dir, env, args.total_steps, "r+" if resume else "w+")
+    if len(buf["rewards"]) != args.total_steps:
+        raise ValueError(
+            f"{out_dir} holds a buffer of {len(buf['rewards'])} steps; resume with "
+            f"--total-steps {len(buf['rewards'])} or use a new --out-dir"
+        )
+    if resume:
+        state = torch.load(state_path, weights_only=True)
+        sac.load_state_dict(state["sac"])
+        torch.set_rng_state(state["rng"])
+        step, episode = int(state["step"]), int(state["episode"])
+        log = json.loads(log_path.read_text())
+        print(f"resumed at step {step}")
+        # DEVIATION: a resumed run starts a fresh episode (the simulator state is not saved).
+    else:
+        torch.manual_seed(args.seed)
+        step, episode = 0, 0
+        log = {"env": args.env, "args": dataclasses.asdict(args), "checkpoints": []}
+    tensors = {k: torch.from_numpy(v) for k, v in buf.items()}  # shares memory with the memmaps
+    obs, _ = env.reset(seed=args.seed + episode)
+    ep_ret, ep_len, t0, metrics, step0 = 0.0, 0, time.monotonic(), torch.zeros(3), step
+    recent: list[float] = []
+    while step < args.total_steps:
+        buf["observations"][step] = obs
+        buf["qpos"][step], buf["qvel"][step] = data.qpos, data.qvel
+        if step < args.learning_starts:
+            act = (torch.rand(act_dim) * 2 - 1).numpy()  # PAPER: uniform warm-up
+        else:
+            with torch.no_grad():
+                act = sac.actor.sample(torch.as_tensor(obs, dtype=torch.float32))[0].numpy()
+        next_obs, rew, term, trunc, _ = env.step(act)
+        ep_ret, ep_len = ep_ret + rew, ep_len + 1
+        buf["actions"][step], buf["rewards"][step] = act, rew
+        buf["next_observations"][step] = next_obs
+        buf["terminals"][step], buf["timeouts"][step] = term, trunc and not term
+        step += 1
+        obs = next_obs
+        if term or trunc:
+            recent = (recent + [ep_ret])[-10:]
+            episode += 1
+            obs, _ = env.reset(seed=args.seed + episode)
+            ep_ret, ep_len = 0.0, 0
+        if step >= args.learning_starts:
+            idx = torch.randint(0, step, (args.batch_size,))
+            batch = [
+                tensors[k][idx]
+                for k in ("observations", "actions", "rewards", "next_observations", "terminals")
+            ]
+            metrics = sac.update(batch)
+        out_of_time = args.time_budget_min > 0 and time.monotonic() - t0 > 60 * args.time_budget_min
+        if step % args.eval_every == 0 or step == args.total_steps or out_of_time:
+            returns = evaluate(sac.actor, args.env, args.eval_episodes, seed=10_000)
+            ckpt = f"actor_{step:07d}.pt"
+            torch.save(sac.actor.state_dict(), out_dir / ckpt)
+            q_loss, pi_loss, alpha = metrics.tolist()
+            row = dict(step=step, file=ckpt, return_mean=returns.mean(), return_std=returns.std())
+            row |= dict(train_return_last10=np.mean(recent or 0), q_loss=q_loss, pi_loss=pi_loss)
+            row |= dict(alpha=alpha, wall_s=round(time.monotonic() - t0, 1), episode=episode)
+            log["checkpoints"].append(
+                {k: getattr(v, "item", lambda v=v: v)() for k, v in row.items()}
+            )
+            for v in buf.values():
+                v.flush()
+            state = {"sac": sac.state_dict(), "rng": torch.get_rng_state(), "step": step}
+            torch.save(state | {"episode": episode}, state_path)
+            log["steps_done"] = step
+            write_json(log_path, log)
+            sps = (step - step0) / max(time.monotonic() - t0, 1e-9)
+            print(
+                f"step {step} return {returns.mean():.1f} +- {returns.std():.1f} "
+                f"alpha {alpha:.3f} {sps:.0f} sps",
+                flush=True,
+            )
+            if out_of_time:
+                break
+
+
+# ----------------------------------------------------------------------------- export
+def sha256(path: Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def pick_medium(checkpoints: list[dict], expert_return: float) -> dict:
+    """PAPER (D4RL Sec. 5): medium = the policy trained to ~1/3 of the expert's performance."""
+    return min(checkpoints, key=lambda c: abs(c["return_mean"] - expert_return / 3))
+
+
+def export(args: ExportArgs) -> None:
+    run, out = Path(args.run_dir), Path(args.policy_dir)
+    log = json.loads((run / "log.json").read_text())
+    short = next(k for k, v in ENVS.items() if v == log["env"])
+    expert = log["checkpoints"][-1]  # PAPER: D4RL expert = the fully trained policy
+    medium = pick_medium(log["checkpoints"], expert["return_mean"])
+    out.mkdir(parents=True, exist_ok=True)
+    manifest_path = out / "manifest.json"
+    manifest = json.loads(manifest_path.read_text()) if manifest_path.exists() else {}
+    entry = {"env": log["env"], "train_steps": log["steps_done"], "args": log["args"]}
+    for name, ckpt in (("medium", medium), ("expert", expert)):
+        dst = out / f"{short}-{name}.pt"
+        dst.write_bytes((run / ckpt["file"]).read_bytes())
+        entry[name] = {"file": dst.name, "sha256": sha256(dst)} | {
+            k: ckpt[k] for k in ("step", "return_mean", "return_std")
+        }
+    # PAPER: D4RL medium-replay = the replay buffer up to the point the medium policy was saved.
+    n = medium["step"]
+    buf = {k: np.load(run / f"buffer_{k}.npy", mmap_mode="r")[:n] for k in BUFFER_KEYS}
+    dst = out / f"{short}-medium-replay-buffer.npz"
+    np.savez_compressed(dst, **buf)
+    entry["medium_replay_buffer"] = {"file": dst.name, "size": n, "sha256": sha256(dst)}
+    entry["all_checkpoints"] = [
+        {k: c[k] for k in ("step", "return_mean", "return_std")} for c in log["checkpoints"]
+    ]
+    manifest[short] = entry
+    write_json(manifest_path, manifest)
+    mb = dst.stat().st_size / 2**20
+    print(
+        f"{short}: medium step {medium['step']} ({medium['return_mean']:.0f}), expert step "
+        f"{expert['step']} ({expert['return_mean']:.0f}), medium-replay buffer {mb:.1f} MB"
+    )
+
+
+# ----------------------------------------------------------------------------- datasets
+def dataset_dir() -> Path:
+    """$D4RL_DATASET_DIR or ~/.d4rl/datasets (the rule of otirl_min.dataset_dir)."""
+    return Path(os.environ.get("D4RL_DATASET_DIR", Path.home() / ".d4rl" / "datasets"))
+
+
+def parse_id(env_id: str) -> tuple[str, str]:
+    m = re.fullmatch(rf"({'|'.join(ENVS)})-({'|'.join(RECIPES)})-local", env_id)
+    if m is None:
+        known = [f"{e}-{r}-local" for e in ENVS for r in RECIPES]
+        raise ValueError(f"unknown local dataset id {env_id!r}; known ids: {', '.join(known)}")
+    return m.group(1), m.group(2)
+
+
+def load_manifest(policy_dir: Path, short: str) -> dict:
+    path = Path(policy_dir) / "manifest.json"
+    if not path.exists():
+        raise FileNotFoundError(
+            f"{path} not found: train and export a policy first "
+            f"(python make_dataset.py train --env {ENVS[short]})"
+        )
+    manifest = json.loads(path.read_text())
+    if short not in manifest:
+        raise FileNotFoundError(
+            f"no {short} policies in {path}; run `python make_dataset.py "
+            f"train --env {ENVS[short]}` then export"
+        )
+    return manifest[short]
+
+
+def load_actor(path: Path, expected_sha256: str | None = None) -> Actor:
+    """Load an actor state_dict (weights only); clear errors for a missing or corrupt file."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"policy checkpoint {path} not found")
+    if expected_sha256 is not None and sha256(path) != expected_sha256:
+        raise ValueError(f"policy checkpoint {path} is corrupt: sha256 differs from the manifest")
+    try:
+        sd = torch.load(path, map_location="cpu", weights_only=True)
+        (hidden, obs_dim), act_dim = sd["net.0.weight"].shape, sd["net.4.weight"].shape[0] // 2
+        actor = Actor(obs_dim, act_dim, hidden)
+        actor.load_state_dict(sd)
+    except Exception as e:  # unpickling, missing keys, wrong shapes
+        raise ValueError(
+            f"policy checkpoint {path} is corrupt (not an actor state_dict): {e}"
+        ) from e
+    return actor
+
+
+def rollout(env_name: str, actor: Actor | None, size: int, seed: int, num_envs: int) -> dict:
+    """`size` transitions of whole episodes (the last one cut), episodes stored contiguously.
+
+    actor=None: uniform random actions. Otherwise the stochastic policy is sampled, as D4RL did.
+    """
+    envs = gym.vector.SyncVectorEnv(
+        [lambda: gym.make(env_name) for _ in range(num_envs)],
+        autoreset_mode=gym.vector.AutoresetMode.SAME_STEP,
+    )
+    gen = torch.Generator().manual_seed(seed)
+    obs, _ = envs.reset(seed=seed)  # sub-env i gets seed + i, later resets use its own RNG
+    steps, episodes, start = [], [], np.zeros(num_envs, int)  # episodes: (env, first t, last t)
+    n_done, t = 0, 0
+    while n_done < size:
+        sims = [e.unwrapped.data for e in envs.envs]
+        qpos, qvel = np.stack([d.qpos for d in sims]), np.stack([d.qvel for d in sims])
+        with torch.no_grad():
+            if actor is None:  # DEVIATION: issue asks for uniform actions (D4RL: random-init SAC)
+                act = torch.rand((num_envs, envs.single_action_space.shape[0]), generator=gen)
+                act = act * 2 - 1
+            else:
+                act = actor.sample(torch.as_tensor(obs, dtype=torch.float32), generator=gen)[0]
+        act = act.numpy()
+        next_obs, rew, term, trunc, info = envs.step(act)
+        done = term | trunc
+        final = next_obs.copy()
+        for i in np.flatnonzero(done):  # SAME_STEP autoreset: next_obs is already the reset obs
+            final[i] = info["final_obs"][i]
+            episodes.append((i, start[i], t))
+            n_done += t - start[i] + 1
+            start[i] = t + 1
+        steps.append((obs, act, rew, term, trunc & ~term, final, qpos, qvel))
+        obs, t = next_obs, t + 1
+    envs.close()
+    env_idx = np.concatenate([np.full(b - a + 1, i) for i, a, b in episodes])[:size]
+    t_idx = np.concatenate([np.arange(a, b + 1) for i, a, b in episodes])[:size]
+    data = {
+        k: np.stack([s[j] for s in steps])[t_idx, env_idx].astype(np.float32)
+        for j, k in enumerate(BUFFER_KEYS)
+    }
+    data["timeouts"][-1] = data["terminals"][-1] == 0  # the cut final episode ends with a timeout
+    return data
+
+
+def episode_returns(data: dict) -> np.ndarray:
+    ends = np.flatnonzero((data["terminals"] > 0) | (data["timeouts"] > 0))
+    return np.array([s.sum() for s in np.split(data["rewards"], ends + 1)[:-1]])
+
+
+def write_hdf5(path: Path, data: dict, metadata: dict) -> None:
+    """D4RL layout; no timestamps so that equal inputs give byte-identical files."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    with h5py.File(tmp, "w", track_order=False) as f:
+        for k in BUFFER_KEYS:
+            name = f"infos/{k}" if k in ("qpos", "qvel") else k
+            v = data[k].astype(bool) if k in ("terminals", "timeouts") else data[k]
+            f.create_dataset(name, data=v, track_times=False)
+        meta = f.create_group("metadata", track_order=False)
+        for k, v in metadata.items():
+            meta.attrs[k] = v
+    tmp.replace(path)
+
+
+def build(args: BuildArgs) -> Path:
+    short, recipe = parse_id(args.env)
+    env_name, t0 = ENVS[short], time.monotonic()
+    size = args.size or 1_000_000  # PAPER: D4RL MuJoCo sets hold 1M transitions
+    meta = dict(env_id=args.env, gym_env=env_name, recipe=recipe, seed=args.seed)
+    meta |= dict(gymnasium_version=gym.__version__, generator="otirl-min make_dataset.py (SAC)")
+    if recipe == "random":
+        data = rollout(env_name, None, size, args.seed, args.num_envs)
+        meta["policy_sha256"] = "uniform"
+    elif recipe == "medium-replay":
+        entry = load_manifest(args.policy_dir, short)["medium_replay_buffer"]
+        path = Path(args.policy_dir) / entry["file"]
+        if not path.exists():
+            raise FileNotFoundError(f"{path} not found (needed for {args.env})")
+        if sha256(path) != entry["sha256"]:
+            raise ValueError(f"{path} is corrupt: sha256 differs from the manifest")
+        with np.load(path) as z:
+            data = {k: z[k][: args.size] for k in BUFFER_KEYS}
+        data["timeouts"][-1] = data["terminals"][-1] == 0  # the buffer's last episode is cut
+        meta["policy_sha256"] = entry["sha256"]
+    else:
+        entry = load_manifest(args.policy_dir, short)
+        parts = ["medium", "expert"] if recipe == "medium-expert" else [recipe]
+        chunks = []
+        for j, part in enumerate(parts):  # PAPER: medium-expert = medium ++ expert
+            actor = load_actor(Path(args.policy_dir) / entry[part]["file"], entry[part]["sha256"])
+            chunks.append(rollout(env_name, actor, size, args.seed + 1000 * j, args.num_envs))
+        data = {k: np.concatenate([c[k] for c in chunks]) for k in BUFFER_KEYS}
+        meta["policy_sha256"] = ",".join(entry[p]["sha256"] for p in parts)
+        meta["policy_train_step"] = ",".join(str(entry[p]["step"]) for p in parts)
+    returns = episode_returns(data)
+    meta |= dict(size=len(data["rewards"]), n_episodes=len(returns))
+    meta |= dict(return_mean=float(returns.mean()), return_std=float(returns.std()))
+    out = Path(args.out) if args.out else dataset_dir() / f"{args.env}.hdf5"
+    write_hdf5(out, data, meta)
+    print(
+        f"{out}: {meta['size']} transitions, {len(returns)} episodes, return "
+        f"{returns.mean():.1f} +- {returns.std():.1f}, {out.stat().st_size / 2**20:.1f} MB, "
+        f"{time.monotonic() - t0:.1f} s"
+    )
+    return out
+
+
+def main(argv: list[str] | None = None) -> None:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ["train"]:
+        train(tyro.cli(TrainArgs, args=argv[1:]))
+    elif argv[:1] == ["export"]:
+        export(tyro.cli(ExportArgs, args=argv[1:]))
+    else:
+        build(tyro.cli(BuildArgs, args=argv))
+
+
+if __name__ == "__main__":
+    main()
