@@ -72,11 +72,11 @@ def write_tiny_d4rl(
 ) -> dict:
     """Write a tiny D4RL-format HDF5 at `path`; return the expected q-learning dataset.
 
-    Episode k has `episode_lengths[k]` rows. If `terminal_last[k]` its last row is a real
-    terminal; otherwise every episode but the last gets `timeouts=True` on its last row (the
-    horizon), and the last episode is cut by the end of the file (no flag). In AntMaze mode
-    obs_dim is forced to 29 (xy first), `timeouts` is all False and `infos/goal` changes at each
-    episode end (see the module docstring).
+    Episode k has `episode_lengths[k]` rows. If `terminal_last[k]` its last row (AntMaze: the
+    row before it) is a real terminal; otherwise every episode but the last gets `timeouts=True`
+    on its last row (the horizon), and the last episode is cut by the end of the file (no flag).
+    In AntMaze mode obs_dim is forced to 29 (xy first), `timeouts` is all False and `infos/goal`
+    changes at each episode end (see the module docstring).
 
     Returns a dict with:
       n_transitions: int, the exact q-learning transition count;
