@@ -4,7 +4,7 @@
     python make_dataset.py export --run-dir data/behaviour/hopper       # medium/expert -> policies/
     python make_dataset.py --env hopper-medium-replay-local [--size N] [--seed S]   # one dataset
 
-Files go to $D4RL_DATASET_DIR or ~/.d4rl/datasets as "<id>.hdf5" (the otirl_min.dataset_dir rule).
+Files go to otirl_min.dataset_dir() ($D4RL_DATASET_DIR or ~/.d4rl/datasets) as "<id>.hdf5".
 PAPER: SAC v2 (Haarnoja et al. 2018, "Soft Actor-Critic Algorithms and Applications"); recipes from
 D4RL (Fu et al. 2020, Sec. 5 and scripts/generation/mujoco).
 """
@@ -15,7 +15,6 @@ import dataclasses
 import hashlib
 import json
 import math
-import os
 import re
 import sys
 import time
@@ -28,6 +27,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 import tyro
+
+from otirl_min import dataset_dir  # $D4RL_DATASET_DIR or ~/.d4rl/datasets
 
 ENVS = {"hopper": "Hopper-v5", "halfcheetah": "HalfCheetah-v5", "walker2d": "Walker2d-v5"}
 RECIPES = ("random", "medium", "medium-replay", "expert", "medium-expert")
@@ -359,11 +360,6 @@ def export(args: ExportArgs) -> None:
 
 
 # ----------------------------------------------------------------------------- datasets
-def dataset_dir() -> Path:
-    """$D4RL_DATASET_DIR or ~/.d4rl/datasets (the rule of otirl_min.dataset_dir)."""
-    return Path(os.environ.get("D4RL_DATASET_DIR", Path.home() / ".d4rl" / "datasets"))
-
-
 def parse_id(env_id: str) -> tuple[str, str]:
     m = re.fullmatch(rf"({'|'.join(ENVS)})-({'|'.join(RECIPES)})-local", env_id)
     if m is None:
@@ -447,7 +443,8 @@ def rollout(env_name: str, actor: Actor | None, size: int, seed: int, num_envs: 
         k: np.stack([s[j] for s in steps])[t_idx, env_idx].astype(np.float32)
         for j, k in enumerate(BUFFER_KEYS)
     }
-    data["timeouts"][-1] = data["terminals"][-1] == 0  # the cut final episode ends with a timeout
+    # DEVIATION: D4RL leaves the cut last episode unflagged; a timeout there marks its end too.
+    data["timeouts"][-1] = data["terminals"][-1] == 0
     return data
 
 
@@ -487,6 +484,8 @@ def build(args: BuildArgs) -> Path:
             raise FileNotFoundError(f"{path} not found (needed for {args.env})")
         if sha256(path) != entry["sha256"]:
             raise ValueError(f"{path} is corrupt: sha256 differs from the manifest")
+        if args.size is not None and args.size > entry["size"]:
+            raise ValueError(f"--size {args.size}: the medium-replay buffer holds {entry['size']}")
         with np.load(path) as z:
             data = {k: z[k][: args.size] for k in BUFFER_KEYS}
         data["timeouts"][-1] = data["terminals"][-1] == 0  # the buffer's last episode is cut
