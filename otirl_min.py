@@ -383,67 +383,37 @@ class DatasetInfo:
     minari_id: str | None = None  # set for datasets read from the local Minari store
 
 
-# env: (domain, gymnasium evaluation id, obs dim, act dim, horizon, D4RL REF_MIN, REF_MAX).
-# PAPER/D4RL: d4rl/infos.py (v1/v2 MuJoCo copy the -random-v0 refs, Adroit v1 copies -human-v0);
-# horizons from d4rl's register() calls.
+# env: (domain, gymnasium evaluation id, obs dim, act dim, horizon = d4rl's max_episode_steps).
 ENVS = {
-    "hopper": ("mujoco", "Hopper-v5", 11, 3, 1000, -20.272305, 3234.3),
-    "halfcheetah": ("mujoco", "HalfCheetah-v5", 17, 6, 1000, -280.178953, 12135.0),
-    "walker2d": ("mujoco", "Walker2d-v5", 17, 6, 1000, 1.629008, 4592.3),
-    "pen": ("adroit", "AdroitHandPen-v1", 45, 24, 100, 96.262799, 3076.8331017826877),
-    "door": (
-        "adroit",
-        "AdroitHandDoor-v1",
-        39,
-        28,
-        200,
-        -56.512833,
-        2880.5693087298737,
-    ),
-    "hammer": (
-        "adroit",
-        "AdroitHandHammer-v1",
-        46,
-        26,
-        200,
-        -274.856578,
-        12794.134825156867,
-    ),
-    "relocate": (
-        "adroit",
-        "AdroitHandRelocate-v1",
-        39,
-        30,
-        200,
-        -6.425911,
-        4233.877797728884,
-    ),
+    "hopper": ("mujoco", "Hopper-v5", 11, 3, 1000),
+    "halfcheetah": ("mujoco", "HalfCheetah-v5", 17, 6, 1000),
+    "walker2d": ("mujoco", "Walker2d-v5", 17, 6, 1000),
+    "pen": ("adroit", "AdroitHandPen-v1", 45, 24, 100),
+    "door": ("adroit", "AdroitHandDoor-v1", 39, 28, 200),
+    "hammer": ("adroit", "AdroitHandHammer-v1", 46, 26, 200),
+    "relocate": ("adroit", "AdroitHandRelocate-v1", 39, 30, 200),
     # DEVIATION: gymnasium-robotics' AntMaze samples goal/reset cells and centres the map at (0, 0)
     # with y up, while D4RL evaluated one fixed goal with the start cell at the origin. Minari's
     # regenerated AntMaze data live in the gymnasium-robotics frame; D4RL's files do not.
-    "antmaze-umaze": ("antmaze", "AntMaze_UMaze-v4", 29, 8, 700, 0.0, 1.0),
-    "antmaze-medium-play": ("antmaze", "AntMaze_Medium-v4", 29, 8, 1000, 0.0, 1.0),
-    "antmaze-medium-diverse": (
-        "antmaze",
-        "AntMaze_Medium_Diverse_GR-v4",
-        29,
-        8,
-        1000,
-        0.0,
-        1.0,
-    ),
-    "antmaze-large-play": ("antmaze", "AntMaze_Large-v4", 29, 8, 1000, 0.0, 1.0),
-    "antmaze-large-diverse": (
-        "antmaze",
-        "AntMaze_Large_Diverse_GR-v4",
-        29,
-        8,
-        1000,
-        0.0,
-        1.0,
-    ),
+    "antmaze-umaze": ("antmaze", "AntMaze_UMaze-v4", 29, 8, 700),
+    "antmaze-umaze-diverse": ("antmaze", "AntMaze_UMaze-v4", 29, 8, 700),
+    "antmaze-medium-play": ("antmaze", "AntMaze_Medium-v4", 29, 8, 1000),
+    "antmaze-medium-diverse": ("antmaze", "AntMaze_Medium_Diverse_GR-v4", 29, 8, 1000),
+    "antmaze-large-play": ("antmaze", "AntMaze_Large-v4", 29, 8, 1000),
+    "antmaze-large-diverse": ("antmaze", "AntMaze_Large_Diverse_GR-v4", 29, 8, 1000),
 }
-ENVS["antmaze-umaze-diverse"] = ENVS["antmaze-umaze"]
+# PAPER/D4RL: REF_MIN/MAX_SCORE of d4rl/infos.py (v1/v2 MuJoCo copy the -random-v0 entries, Adroit
+# v1 copies -human-v0); every AntMaze set is 0..1 (success).
+D4RL_REF = {
+    "hopper": (-20.272305, 3234.3),
+    "halfcheetah": (-280.178953, 12135.0),
+    "walker2d": (1.629008, 4592.3),
+    "pen": (96.262799, 3076.8331017826877),
+    "door": (-56.512833, 2880.5693087298737),
+    "hammer": (-274.856578, 12794.134825156867),
+    "relocate": (-6.425911, 4233.877797728884),
+    **{k: (0.0, 1.0) for k in ENVS if k.startswith("antmaze")},
+}
 
 # D4RL id -> (env, path under D4RL_URL); the file keeps D4RL's own name (the last part of the URL).
 _MAZE = "Ant_maze_{}_noisy_multistart_{}_multigoal_{}_sparse"
@@ -497,7 +467,8 @@ def dataset_dir() -> Path:
 
 
 def _info(name: str, env: str, filename=None, url=None, minari_id=None) -> DatasetInfo:
-    domain, env_name, obs_dim, act_dim, horizon, ref_min, ref_max = ENVS[env]
+    domain, env_name, obs_dim, act_dim, horizon = ENVS[env]
+    ref_min, ref_max = D4RL_REF[env]
     return DatasetInfo(
         name,
         domain,
@@ -575,7 +546,13 @@ def _find_file(info: DatasetInfo) -> Path:
     file = folder / info.filename
     if file.exists():
         return file
-    reason = _download(info.url, file) if info.url else "no download URL (a locally built dataset)"
+    where = f"{folder} ($D4RL_DATASET_DIR, else ~/.d4rl/datasets)"
+    if info.url is None:  # a "-local" id: only make_dataset.py can produce it
+        raise FileNotFoundError(
+            f"dataset file {info.filename!r} not found in {where}. Build it with: "
+            f"python make_dataset.py --env {info.name}  (or pass --dataset PATH)"
+        )
+    reason = _download(info.url, file)
     if reason is None:
         return file
     env, dset = info.name.split("-", 1)[0], info.name.split("-", 1)[1].rsplit("-", 1)[0]
@@ -584,10 +561,9 @@ def _find_file(info: DatasetInfo) -> Path:
         "" if local else " (make_dataset.py builds MuJoCo datasets only)"
     )
     raise FileNotFoundError(
-        f"dataset file {info.filename!r} for {info.name!r} not found in {folder} "
-        f"(looked in $D4RL_DATASET_DIR, else ~/.d4rl/datasets). Download from {info.url} failed: "
-        f"{reason}. Put the file there, pass --dataset PATH to any D4RL-format HDF5 file, or build "
-        f"a local D4RL-format dataset with: {build}"
+        f"dataset file {info.filename!r} for {info.name!r} not found in {where}, and the "
+        f"download from {info.url} failed ({reason}). Put the file there, pass --dataset PATH "
+        f"to any D4RL-format HDF5 file, or build a local D4RL-format dataset: {build}"
     )
 
 
