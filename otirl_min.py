@@ -864,14 +864,10 @@ def relabel(
     seconds = time.perf_counter() - t0
     returns = _traj_returns(r, bounds)
     spread = returns.max() - returns.min()
-    if reward == "oracle" and antmaze:
-        scale, bias = 1.0, -1.0
-    else:
-        # PAPER App. A.1: 1000 / (max_return - min_return) over the (relabeled) trajectories.
-        scale, bias = (
-            (1000.0 / spread if spread > 0 else 1.0),
-            (-2.0 if antmaze else 0.0),
-        )
+    # PAPER App. A.1: scale 1000 / (max_return - min_return) over the (relabeled) trajectories,
+    # bias -2 for AntMaze, 0 otherwise; OTR's oracle on AntMaze: scale 1, bias -1.
+    scale = 1.0 if (reward == "oracle" and antmaze) or spread <= 0 else 1000.0 / spread
+    bias = (-1.0 if reward == "oracle" else -2.0) if antmaze else 0.0
     rewards = (r * scale + bias).astype(np.float32)
     rho = float("nan")
     if len(returns) > 1 and np.ptp(returns) > 0 and np.ptp(true_returns) > 0:
@@ -896,7 +892,7 @@ def relabel(
                 f"[relabel]   expert {j + 1}: trajectory #{k}, length {lengths[k]}, "
                 f"true return {true_returns[k]:.1f}"
             )
-        if spread <= 0:
+        if spread <= 0 and not (reward == "oracle" and antmaze):
             print("[relabel]   WARNING: all trajectories have the same return; scale set to 1")
         print(
             f"[relabel]   scale {scale:.4g}, bias {bias:g}; Spearman rho(relabeled, true "
