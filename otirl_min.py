@@ -618,17 +618,23 @@ def _read_hdf5(file: Path, info: DatasetInfo) -> dict[str, np.ndarray]:
 
 
 def _horizon_finals(terminals: np.ndarray, horizon: int) -> np.ndarray:
-    """Files without `timeouts`: d4rl's step counter, a timeout at step `horizon` of an episode."""
+    """Files without `timeouts`: d4rl's step counter, a final step where it reaches horizon - 1.
+
+    d4rl resets the counter to 0 at a final step (skipped) and at a terminal, but then counts the
+    terminal's own row, so an episode after a terminal starts at 1 (a d4rl quirk, kept).
+    """
     n = len(terminals)
-    final, term_idx, s = np.zeros(n - 1, dtype=bool), np.flatnonzero(terminals[:-1]), 0
+    final, term_idx = np.zeros(n - 1, dtype=bool), np.flatnonzero(terminals[:-1])
+    s, c = 0, 0  # first row of the episode and the counter there
     while s < n - 1:  # one iteration per episode
+        f = s + horizon - 1 - c  # the row where the counter reaches horizon - 1
         k = np.searchsorted(term_idx, s)
-        if k < len(term_idx) and term_idx[k] < s + horizon - 1:
-            s = term_idx[k] + 1  # a real terminal ends the episode first (and is kept)
+        if k < len(term_idx) and term_idx[k] < f:
+            s, c = term_idx[k] + 1, 1  # a real terminal ends the episode first (and is kept)
             continue
-        if s + horizon - 1 < n - 1:
-            final[s + horizon - 1] = True
-        s += horizon
+        if f < n - 1:
+            final[f] = True
+        s, c = f + 1, 0
     return final
 
 

@@ -25,26 +25,37 @@ import h5py
 import numpy as np
 
 
-def _reference_qlearning(data: dict, antmaze: bool) -> dict:
-    """D4RL `qlearning_dataset` (terminate_on_end=False) / IQL's AntMaze variant, row by row."""
-    obs, act, rew = data["observations"], data["actions"], data["rewards"]
-    term, tout = data["terminals"], data["timeouts"]
+def reference_qlearning(data: dict, antmaze: bool = False, horizon: int = 1000) -> dict:
+    """D4RL `qlearning_dataset` (terminate_on_end=False) / IQL's AntMaze variant, row by row.
+
+    Without a "timeouts" key, d4rl counts steps: a final step when episode_step == horizon - 1.
+    """
+    obs, act, rew, term = data["observations"], data["actions"], data["rewards"], data["terminals"]
     n = len(rew)
     out = {k: [] for k in ("observations", "actions", "next_observations", "next_actions")}
     out["rewards"], out["terminals"] = [], []
+    episode_step = 0
     for i in range(n - 1):  # the last sample is always dropped
         if antmaze:
             final_timestep = bool((data["infos/goal"][i] != data["infos/goal"][i + 1]).any())
+        elif "timeouts" in data:
+            final_timestep = bool(data["timeouts"][i])
         else:
-            final_timestep = bool(tout[i])
+            final_timestep = episode_step == horizon - 1
         if final_timestep:  # skip, and do not mark the timeout as terminal
+            episode_step = 0
             continue
+        if term[i]:
+            episode_step = 0
         out["observations"].append(obs[i])
         out["actions"].append(act[i])
         out["next_observations"].append(obs[i + 1])  # D4RL ignores the file's next_observations
         out["next_actions"].append(act[i + 1])
         out["rewards"].append(rew[i])
         out["terminals"].append(float(term[i]))
+        episode_step += (
+            1  # as d4rl: also right after a reset at a terminal (the count restarts at 1)
+        )
     q = {k: np.asarray(v, dtype=np.float32) for k, v in out.items()}
     # IQL/OTR split: a trajectory ends after i if obs[i+1] != next_obs[i] or terminals[i].
     m = len(q["rewards"])
@@ -134,7 +145,7 @@ def write_tiny_d4rl(
             f.create_dataset(key, data=value)
         f.create_group("metadata").attrs["source"] = "tests/d4rl_fixtures.py"
 
-    q = _reference_qlearning(raw, antmaze)
+    q = reference_qlearning(raw, antmaze)
     b = q["traj_bounds"]
     q["traj_returns"] = np.array(
         [q["rewards"][b[i] : b[i + 1]].sum() for i in range(len(b) - 1)], dtype=np.float64

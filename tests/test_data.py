@@ -7,7 +7,7 @@ import os
 import h5py
 import numpy as np
 import pytest
-from d4rl_fixtures import write_tiny_d4rl
+from d4rl_fixtures import reference_qlearning, write_tiny_d4rl
 
 import otirl_min as om
 
@@ -114,9 +114,28 @@ def test_file_in_dataset_dir_and_no_timeouts_key(tmp_path):
     (tmp_path / "d4rl").mkdir()
     os.replace(tmp_path / "d4rl.hdf5", tmp_path / "d4rl" / "hopper_medium-v2.hdf5")
     _check_equal(om.load_dataset("hopper-medium-v2"), exp)
-    # Without a `timeouts` key, d4rl counts steps: a final step at the horizon (5 here).
+    # Without a `timeouts` key, d4rl counts steps: a final step at the horizon (5 here), but after
+    # the terminal of episode 1 its count restarts at 1, so episode 2 "times out" one row early.
     raw = {k: v for k, v in exp["raw"].items() if k != "timeouts"}
-    _check_equal(om.qlearning_dataset(raw, "mujoco", horizon=5), exp)
+    d = om.qlearning_dataset(raw, "mujoco", horizon=5)
+    _check_equal(d, reference_qlearning(raw, horizon=5))
+    np.testing.assert_array_equal(d["traj_bounds"], [0, 4, 7, 10, 12])
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_vectorised_matches_row_by_row_reference(seed):
+    rng = np.random.default_rng(seed)
+    n = 300
+    raw = {
+        "observations": np.cumsum(rng.normal(size=(n, 3)), axis=0).astype(np.float32),
+        "actions": rng.normal(size=(n, 2)).astype(np.float32),
+        "rewards": rng.normal(size=n).astype(np.float32),
+        "terminals": rng.uniform(size=n) < 0.03,
+        "timeouts": rng.uniform(size=n) < 0.05,
+    }
+    for data in (raw, {k: v for k, v in raw.items() if k != "timeouts"}):
+        exp = reference_qlearning(data, horizon=7)
+        _check_equal(om.qlearning_dataset(data, "mujoco", horizon=7), exp)
 
 
 def test_antmaze_goal_change_split(tmp_path):
