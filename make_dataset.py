@@ -235,6 +235,7 @@ def train(args: TrainArgs) -> None:
         raise ValueError(f"{args.env}: actions must lie in [-1, 1]")
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     data = env.unwrapped.data  # MuJoCo state: infos/qpos, infos/qvel
+    torch.manual_seed(args.seed)  # before the networks are initialised
     sac = SAC(obs_dim, act_dim, args)
     state_path, log_path = out_dir / "train_state.pt", out_dir / "log.json"
     resume = args.resume and state_path.exists()
@@ -253,7 +254,6 @@ def train(args: TrainArgs) -> None:
         print(f"resumed at step {step}")
         # DEVIATION: a resumed run starts a fresh episode (the simulator state is not saved).
     else:
-        torch.manual_seed(args.seed)
         step, episode = 0, 0
         log = {"env": args.env, "args": dataclasses.asdict(args), "checkpoints": []}
     tensors = {k: torch.from_numpy(v) for k, v in buf.items()}  # shares memory with the memmaps
@@ -472,7 +472,9 @@ def build(args: BuildArgs) -> Path:
     short, recipe = parse_id(args.env)
     env_name, t0 = ENVS[short], time.monotonic()
     size = args.size or 1_000_000  # PAPER: D4RL MuJoCo sets hold 1M transitions
-    meta = dict(env_id=args.env, gym_env=env_name, recipe=recipe, seed=args.seed)
+    meta = dict(
+        env_id=args.env, gym_env=env_name, recipe=recipe, seed=args.seed, num_envs=args.num_envs
+    )
     meta |= dict(gymnasium_version=gym.__version__, generator="otirl-min make_dataset.py (SAC)")
     if recipe == "random":
         data = rollout(env_name, None, size, args.seed, args.num_envs)
