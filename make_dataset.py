@@ -35,6 +35,7 @@ RECIPES = ("random", "medium", "medium-replay", "expert", "medium-expert")
 POLICY_DIR = Path(__file__).resolve().parent / "policies"
 BUFFER_KEYS = ("observations", "actions", "rewards", "terminals", "timeouts", "next_observations")
 BUFFER_KEYS += ("qpos", "qvel")
+SAMPLE_KEYS = ("observations", "actions", "rewards", "next_observations", "terminals")
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0  # PAPER: SAC reference implementation's clamp
 
 
@@ -237,7 +238,7 @@ def train(args: TrainArgs) -> None:
     data = env.unwrapped.data  # MuJoCo state: infos/qpos, infos/qvel
     torch.manual_seed(args.seed)  # before the networks are initialised
     sac = SAC(obs_dim, act_dim, args)
-    state_path, log_path = out_dir / "train_state.pt", out_dir / "log.json"
+    state_path = out_dir / "train_state.pt"
     resume = args.resume and state_path.exists()
     buf = open_buffer(out_dir, env, args.total_steps, "r+" if resume else "w+")
     if len(buf["rewards"]) != args.total_steps:
@@ -250,7 +251,7 @@ def train(args: TrainArgs) -> None:
         sac.load_state_dict(state["sac"])
         torch.set_rng_state(state["rng"])
         step, episode = int(state["step"]), int(state["episode"])
-        log = json.loads(log_path.read_text())
+        log = json.loads((out_dir / "log.json").read_text())
         print(f"resumed at step {step}")
         # DEVIATION: a resumed run starts a fresh episode (the simulator state is not saved).
     else:
@@ -258,8 +259,7 @@ def train(args: TrainArgs) -> None:
         log = {"env": args.env, "args": dataclasses.asdict(args), "checkpoints": []}
     tensors = {k: torch.from_numpy(v) for k, v in buf.items()}  # shares memory with the memmaps
     obs, _ = env.reset(seed=args.seed + episode)
-    ep_ret, ep_len, t0, metrics, step0 = 0.0, 0, time.monotonic(), torch.zeros(3), step
-    recent: list[float] = []
+    ep_ret, t0, metrics, step0, recent = 0.0, time.monotonic(), torch.zeros(3), step, [0.0]
     while step < args.total_steps:
         buf["observations"][step] = obs
         buf["qpos"][step], buf["qvel"][step] = data.qpos, data.qvel
@@ -269,7 +269,7 @@ def train(args: TrainArgs) -> None:
             with torch.no_grad():
                 act = sac.actor.sample(torch.as_tensor(obs, dtype=torch.float32))[0].numpy()
         next_obs, rew, term, trunc, _ = env.step(act)
-        ep_ret, ep_len = ep_ret + rew, ep_len + 1
+        ep_ret += rew
         buf["actions"][step], buf["rewards"][step] = act, rew
         buf["next_observations"][step] = next_obs
         buf["terminals"][step], buf["timeouts"][step] = term, trunc and not term
@@ -279,40 +279,43 @@ def train(args: TrainArgs) -> None:
             recent = (recent + [ep_ret])[-10:]
             episode += 1
             obs, _ = env.reset(seed=args.seed + episode)
-            ep_ret, ep_len = 0.0, 0
+            ep_ret = 0.0
         if step >= args.learning_starts:
             idx = torch.randint(0, step, (args.batch_size,))
-            batch = [
-                tensors[k][idx]
-                for k in ("observations", "actions", "rewards", "next_observations", "terminals")
-            ]
+            batch = [tensors[k][idx] for k in SAMPLE_KEYS]
             metrics = sac.update(batch)
         out_of_time = args.time_budget_min > 0 and time.monotonic() - t0 > 60 * args.time_budget_min
         if step % args.eval_every == 0 or step == args.total_steps or out_of_time:
             returns = evaluate(sac.actor, args.env, args.eval_episodes, seed=10_000)
-            ckpt = f"actor_{step:07d}.pt"
-            torch.save(sac.actor.state_dict(), out_dir / ckpt)
-            q_loss, pi_loss, alpha = metrics.tolist()
-            row = dict(step=step, file=ckpt, return_mean=returns.mean(), return_std=returns.std())
-            row |= dict(train_return_last10=np.mean(recent or 0), q_loss=q_loss, pi_loss=pi_loss)
-            row |= dict(alpha=alpha, wall_s=round(time.monotonic() - t0, 1), episode=episode)
-            log["checkpoints"].append(
-                {k: getattr(v, "item", lambda v=v: v)() for k, v in row.items()}
+            stats = dict(
+                wall_s=round(time.monotonic() - t0, 1), train_return_last10=np.mean(recent)
             )
-            for v in buf.values():
-                v.flush()
-            state = {"sac": sac.state_dict(), "rng": torch.get_rng_state(), "step": step}
-            torch.save(state | {"episode": episode}, state_path)
-            log["steps_done"] = step
-            write_json(log_path, log)
-            sps = (step - step0) / max(time.monotonic() - t0, 1e-9)
+            save_checkpoint(out_dir, sac, buf, log, step, episode, returns, metrics, stats)
+            sps = (step - step0) / (time.monotonic() - t0)
             print(
-                f"step {step} return {returns.mean():.1f} +- {returns.std():.1f} "
-                f"alpha {alpha:.3f} {sps:.0f} sps",
+                f"step {step} return {returns.mean():.1f} +- {returns.std():.1f} {sps:.0f} sps",
                 flush=True,
             )
             if out_of_time:
                 break
+
+
+def save_checkpoint(out_dir, sac, buf, log, step, episode, returns, metrics, stats) -> None:
+    """The actor (weights only) with its eval return in log.json, and the full training state."""
+    ckpt = f"actor_{step:07d}.pt"
+    torch.save(sac.actor.state_dict(), out_dir / ckpt)
+    q_loss, pi_loss, alpha = metrics.tolist()
+    row = dict(step=step, file=ckpt, return_mean=returns.mean(), return_std=returns.std())
+    row |= dict(q_loss=q_loss, pi_loss=pi_loss, alpha=alpha, episode=episode) | stats
+    log["checkpoints"].append(
+        {k: v if isinstance(v, str | int) else float(v) for k, v in row.items()}
+    )
+    for v in buf.values():
+        v.flush()
+    state = {"sac": sac.state_dict(), "rng": torch.get_rng_state(), "step": step}
+    torch.save(state | {"episode": episode}, out_dir / "train_state.pt")
+    log["steps_done"] = step
+    write_json(out_dir / "log.json", log)
 
 
 # ----------------------------------------------------------------------------- export
