@@ -1,0 +1,207 @@
+"""Tests of iql.py: loss functions on hand-computed values, presets, the schedule, end-to-end
+smoke runs on a tiny D4RL-format file evaluated in Hopper-v5 (every reward; segMatch through
+the command line in a subprocess), determinism across processes, exact resume after a kill,
+and clear errors for bad input."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+import iql
+from tests.d4rl_fixtures import write_tiny_d4rl
+
+ROOT = Path(__file__).resolve().parents[1]
+ENV = "hopper-medium-v2"  # hopper dims (obs 11, act 3): evaluation runs in Hopper-v5
+# Tiny networks and batches keep a smoke run at ~2 s (mostly imports); the defaults are tested
+# by the unit tests and benchmarks/iql_update.py.
+SMALL = ["--hidden-dims", "32", "32", "--batch-size", "32", "--eval-episodes", "1",
+         "--eval-max-steps", "20", "--log-every", "50"]  # fmt: skip
+
+
+# ----- losses -----
+def test_expectile_loss_is_asymmetric():
+    # weight τ where Q - V > 0, 1 - τ otherwise (OTR's jnp.where(diff > 0, τ, 1 - τ))
+    assert iql.expectile_loss(torch.tensor([1.0]), 0.9).item() == pytest.approx(0.9)
+    assert iql.expectile_loss(torch.tensor([-1.0]), 0.9).item() == pytest.approx(0.1)
+    assert iql.expectile_loss(torch.tensor([2.0, -2.0]), 0.7).item() == pytest.approx(2.0)
+    assert iql.expectile_loss(torch.tensor([0.0]), 0.7).item() == 0.0
+    # τ = 0.5 is half the MSE
+    d = torch.tensor([0.3, -1.2, 2.0])
+    assert iql.expectile_loss(d, 0.5).item() == pytest.approx(0.5 * d.square().mean().item())
+
+
+def test_awr_weights_are_clipped_at_100():
+    w = iql.awr_weights(torch.tensor([0.0, 1.0, -1.0, 10.0]), 3.0)
+    expected = [1.0, math.exp(3.0), math.exp(-3.0), 100.0]
+    assert w.tolist() == pytest.approx(expected, rel=1e-6)
+
+
+def test_td_target_masks_terminals():
+    y = iql.td_target(torch.tensor([1.0, 1.0]), torch.tensor([1.0, 0.0]), torch.tensor([2.0, 2.0]),
+                      0.99)  # fmt: skip
+    assert y.tolist() == pytest.approx([1.0 + 0.99 * 2.0, 1.0])
+
+
+def test_gaussian_log_prob_and_losses():
+    a, mean, log_std = torch.randn(5, 3), torch.randn(5, 3), torch.randn(3)
+    ref = torch.distributions.Normal(mean, log_std.exp()).log_prob(a).sum(-1)
+    torch.testing.assert_close(iql.gaussian_log_prob(a, mean, log_std), ref)
+    assert iql.actor_loss(torch.tensor([1.0, 2.0]), torch.tensor([-1.0, -3.0])).item() == 3.5
+    q, target = torch.tensor([[1.0, 2.0], [3.0, 4.0]]), torch.tensor([1.0, 1.0])
+    assert iql.critic_loss(q, target).item() == pytest.approx(0.5 + 6.5)  # sum of the two MSEs
+
+
+# ----- networks, presets, schedule -----
+def test_ensemble_members_match_separate_mlps():
+    torch.manual_seed(0)
+    ens = iql.EnsembleMLP(5, 1, (8, 8), n=2)
+    torch.manual_seed(0)
+    nets = [iql.mlp(5, 1, (8, 8)) for _ in range(2)]
+    x = torch.randn(4, 5)
+    torch.testing.assert_close(ens(x), torch.stack([n(x) for n in nets]))
+
+
+def test_presets_and_overrides():
+    mujoco = iql.resolve(iql.Args(env="hopper-medium-replay-v2"))
+    assert (mujoco.temperature, mujoco.expectile, mujoco.normalize_states) == (3.0, 0.7, True)
+    assert (mujoco.eval_every, mujoco.eval_episodes, mujoco.actor_dropout) == (10_000, 10, 0.0)
+    adroit = iql.resolve(iql.Args(env="pen-human-v1"))
+    assert (adroit.temperature, adroit.expectile, adroit.normalize_states) == (0.5, 0.7, True)
+    ant = iql.resolve(iql.Args(env="antmaze-umaze-v2"))
+    assert (ant.temperature, ant.expectile, ant.normalize_states) == (10.0, 0.9, False)
+    assert (ant.eval_every, ant.eval_episodes) == (50_000, 100)
+    mine = iql.resolve(iql.Args(env="antmaze-umaze-v2", temperature=1.0, normalize_states=True))
+    assert (mine.temperature, mine.normalize_states, mine.expectile) == (1.0, True, 0.9)
+
+
+def test_cosine_decay_on_the_policy_only():
+    args = iql.resolve(iql.Args(steps=10, hidden_dims=(8, 8)))
+    agent = iql.make_agent(11, 3, args)
+    lrs = []
+    for _ in range(10):
+        lrs.append([g["lr"] for g in agent.aq_opt.param_groups])
+        agent.scheduler.step()
+    assert lrs[0] == pytest.approx([3e-4, 3e-4])
+    assert lrs[5] == pytest.approx([1.5e-4, 3e-4])
+    assert [g["lr"] for g in agent.aq_opt.param_groups] == pytest.approx([0.0, 3e-4])
+
+
+# ----- end to end -----
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("data") / "tiny-hopper.hdf5"
+    write_tiny_d4rl(path, obs_dim=11, act_dim=3)
+    return path
+
+
+def cli(tiny: Path, out: Path, *extra: str) -> list[str]:
+    base = [sys.executable, str(ROOT / "iql.py"), "--env", ENV, "--dataset", str(tiny)]
+    return base + ["--out", str(out), *SMALL, *extra]
+
+
+def run_dir(out: Path, reward: str, seed: int = 0) -> Path:
+    return out / f"{ENV}__iql__{reward}__{seed}"
+
+
+def check_summary(d: Path, reward: str, steps: int, every: int) -> dict:
+    summary = json.loads((d / "summary.json").read_text())
+    assert summary["steps"] == steps and summary["reward"] == reward
+    assert [s["step"] for s in summary["normalized_scores"]] == list(range(every, steps + 1, every))
+    assert all(math.isfinite(s["normalized_score"]) for s in summary["normalized_scores"])
+    assert math.isfinite(summary["normalized_score_avg4"])
+    assert summary["labeling_seconds"] >= 0 and summary["updates_per_second"] > 0
+    assert (d / "checkpoint.pt").exists() and list(d.glob("events.out.tfevents.*"))
+    return summary
+
+
+@pytest.mark.parametrize("reward", ["oracle", "ot", "temporalOT", "minDist"])
+def test_smoke_run_in_process(tiny, tmp_path, reward):
+    """main() end to end; segMatch runs through the command line in the resume test below."""
+    args = iql.Args(env=ENV, dataset=str(tiny), out=str(tmp_path), reward=reward, steps=200,
+                    eval_every=100, eval_episodes=1, eval_max_steps=20, log_every=50,
+                    hidden_dims=(32, 32), batch_size=32)  # fmt: skip
+    result = iql.main(args)
+    summary = check_summary(run_dir(tmp_path, reward), reward, 200, 100)
+    assert result["normalized_scores"] == summary["normalized_scores"]
+
+
+def assert_same_state(c1: dict, c2: dict) -> None:
+    for name in ("vf", "actor", "qf", "q_target"):
+        for k, v in c1[name].items():
+            assert torch.equal(v, c2[name][k]), f"{name}.{k}"
+    for name in ("v_opt", "aq_opt"):
+        for i, st in c1[name]["state"].items():
+            for k, v in st.items():
+                assert torch.equal(v, c2[name]["state"][i][k]), f"{name}.{i}.{k}"
+    assert c1["scheduler"]["last_epoch"] == c2["scheduler"]["last_epoch"]
+
+
+def test_cli_smoke_and_resume_after_kill(tiny, tmp_path):
+    """Command-line smoke run (segMatch) = the uninterrupted reference; a second run of the same
+    seed is SIGKILLed after its first checkpoint and resumed: both must end bitwise equal."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    # dropout on, so the resumed run must also restore the torch RNG
+    args = ["--reward", "segMatch", "--steps", "300", "--eval-every", "100"]
+    args += ["--actor-dropout", "0.1"]
+    full = subprocess.Popen(cli(tiny, tmp_path / "full", *args), env=env, text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)  # fmt: skip
+    ckpt = run_dir(tmp_path / "cut", "segMatch") / "checkpoint.pt"
+    proc = subprocess.Popen(cli(tiny, tmp_path / "cut", *args), env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+    while not ckpt.exists() and proc.poll() is None:
+        time.sleep(0.002)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    cut = torch.load(ckpt, weights_only=True)["progress"]["step"]
+    assert cut < 300, "the run finished before it could be killed"
+    resumed = subprocess.run(cli(tiny, tmp_path / "cut", *args, "--resume"), env=env,
+                             capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert resumed.returncode == 0, resumed.stderr
+    _, err = full.communicate(timeout=120)
+    assert full.returncode == 0, err
+    s_full = check_summary(run_dir(tmp_path / "full", "segMatch"), "segMatch", 300, 100)
+    s_cut = check_summary(run_dir(tmp_path / "cut", "segMatch"), "segMatch", 300, 100)
+    # two processes, same seed: same first losses (the cut run's come from its first process)
+    # and, via the checkpoints below, the same relabeled rewards
+    assert s_cut["first_losses"] == s_full["first_losses"]
+    assert s_cut["normalized_scores"] == s_full["normalized_scores"]
+    assert s_cut["normalized_score_avg4"] == s_full["normalized_score_avg4"]
+    c_full, c_cut = (torch.load(run_dir(tmp_path / n, "segMatch") / "checkpoint.pt",
+                                weights_only=True) for n in ("full", "cut"))  # fmt: skip
+    assert torch.equal(c_full["rewards"], c_cut["rewards"])
+    assert_same_state(c_full, c_cut)
+    assert torch.equal(c_full["rng"]["sampler"], c_cut["rng"]["sampler"])
+
+
+# ----- errors -----
+@pytest.mark.parametrize(
+    "flags, message",
+    [
+        (["--env", "hopper-nonsense-v9"], "unknown dataset id"),
+        (["--dataset", "/nonexistent/x.hdf5"], "no such file"),
+        (["--reward", "maxEnt"], "maxEnt"),
+    ],
+)
+def test_clear_errors(flags, message, monkeypatch, capsys):
+    """The command line prints a one-line error (no traceback) and exits non-zero."""
+    monkeypatch.setattr(sys, "argv", ["iql.py", "--env", ENV, "--reward", "oracle", *flags])
+    with pytest.raises(SystemExit) as exit_info:
+        iql.cli()
+    assert exit_info.value.code != 0
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err
+
+
+def test_unknown_reward_in_python_api():
+    with pytest.raises(iql.UsageError, match="unknown reward"):
+        iql.resolve(iql.Args(reward="maxEnt"))  # type: ignore[arg-type]
