@@ -21,7 +21,6 @@ Example: python iql.py --env hopper-medium-replay-v2 --reward segMatch --seed 0
 
 from __future__ import annotations
 
-import ctypes
 import dataclasses
 import json
 import math
@@ -63,57 +62,34 @@ PRESETS = {
 
 @dataclass
 class Args:
-    env: str = "hopper-medium-v2"
-    """dataset id (D4RL, Minari or '<env>-<kind>-local'), see otirl_min.dataset_info"""
-    dataset: str | None = None
-    """path of the HDF5 file (default: the id's file in $D4RL_DATASET_DIR or ~/.d4rl/datasets)"""
-    reward: Literal["oracle", "ot", "temporalOT", "segMatch", "minDist"] = "oracle"
-    """reward used for training: the dataset's true reward (oracle) or an IRL labeler"""
-    n_experts: int = 1
-    """number of expert trajectories for the IRL labelers (best-matching expert per episode)"""
-    metric: Literal["cosine", "euclidean"] = "cosine"
-    """state distance used by the labelers"""
-    seed: int = 0
-    """seed of torch, numpy, python and the batch sampler"""
-    steps: int = 1_000_000
-    """number of gradient updates"""
-    eval_every: int | None = None
-    """evaluate every this many updates (None: preset, 1e4; AntMaze 5e4)"""
-    eval_episodes: int | None = None
-    """episodes per evaluation (None: preset, 10; AntMaze 100)"""
-    eval_max_steps: int | None = None
-    """cap on the length of an evaluation episode (None: the env's limit); for smoke tests only"""
-    out: str = "results"
-    """results root; the run writes to <out>/<env>__iql__<reward>__<seed>/"""
-    device: str = "cpu"
-    """torch device"""
-    resume: bool = False
-    """continue from the run folder's checkpoint (weights, optimizers, schedule, RNGs, step)"""
-    threads: int = 1
-    """torch CPU threads (1 is fastest when the other cores are busy)"""
-    deterministic: bool = True
-    """torch.use_deterministic_algorithms on CUDA (on CPU the kernels used are deterministic)"""
-    log_every: int = 1000
-    """write losses to TensorBoard every this many updates (each read is a host sync)"""
-    # Algorithm (PAPER: Table 3 / OTR's IQL); None = the domain preset above
-    temperature: float | None = None
-    """inverse temperature β of the advantage weights exp(β·adv)"""
-    expectile: float | None = None
-    """expectile τ of the value loss"""
-    actor_dropout: float | None = None
-    """dropout after each hidden layer of the actor (training only)"""
-    normalize_states: bool | None = None
-    """normalize observations by the dataset's mean and std + 1e-3 (also in evaluation)"""
-    batch_size: int = 256
-    hidden_dims: tuple[int, ...] = (256, 256)
-    gamma: float = 0.99
-    """discount factor"""
-    tau: float = 5e-3
-    """Polyak rate of the Q target"""
-    actor_lr: float = 3e-4
-    """policy learning rate, cosine-decayed to 0 over --steps"""
-    critic_lr: float = 3e-4
-    value_lr: float = 3e-4
+    env: str = "hopper-medium-v2"  # dataset id (D4RL, Minari or '<env>-<kind>-local')
+    dataset: str | None = None  # HDF5 path (default: the id's file in the D4RL dataset dir)
+    reward: Literal["oracle", "ot", "temporalOT", "segMatch", "minDist"] = "oracle"  # or true r
+    n_experts: int = 1  # expert trajectories for the labelers (best-matching one per episode)
+    metric: Literal["cosine", "euclidean"] = "cosine"  # state distance used by the labelers
+    seed: int = 0  # seeds torch, numpy, python and the batch sampler
+    steps: int = 1_000_000  # gradient updates
+    eval_every: int | None = None  # updates between evaluations (None: preset, 1e4 / AntMaze 5e4)
+    eval_episodes: int | None = None  # episodes per evaluation (None: preset, 10 / AntMaze 100)
+    eval_max_steps: int | None = None  # cap on evaluation episode length (smoke tests only)
+    out: str = "results"  # results root: the run writes <out>/<env>__iql__<reward>__<seed>/
+    device: str = "cpu"  # torch device
+    resume: bool = False  # continue from the run's checkpoint (weights, optimizers, RNGs, step)
+    threads: int = 1  # torch CPU threads (1 is fastest when the other cores are busy)
+    deterministic: bool = True  # torch deterministic algorithms on CUDA (CPU kernels already are)
+    log_every: int = 1000  # updates between loss logs (each read of a loss is a host sync)
+    # Algorithm (PAPER: Table 3 / OTR's IQL); None = the domain preset
+    temperature: float | None = None  # inverse temperature β of the AWR weights exp(β·adv)
+    expectile: float | None = None  # expectile τ of the value loss
+    actor_dropout: float | None = None  # dropout after the actor's hidden layers (training only)
+    normalize_states: bool | None = None  # obs ← (obs − mean) / (std + 1e-3), also in evaluation
+    batch_size: int = 256  # transitions per update
+    hidden_dims: tuple[int, ...] = (256, 256)  # hidden layers of V, Q1, Q2 and the actor
+    gamma: float = 0.99  # discount
+    tau: float = 5e-3  # Polyak rate of the Q target
+    actor_lr: float = 3e-4  # policy learning rate, cosine-decayed to 0 over --steps
+    critic_lr: float = 3e-4  # Q learning rate (constant)
+    value_lr: float = 3e-4  # V learning rate (constant)
 
 
 class UsageError(Exception):
@@ -290,7 +266,7 @@ def make_agent(obs_dim: int, act_dim: int, args: Args) -> Agent:
     qf = TwinQ(obs_dim, act_dim, h).to(dev)
     q_target = TwinQ(obs_dim, act_dim, h).to(dev).requires_grad_(False)
     q_target.load_state_dict(qf.state_dict())
-    fused = dict(fused=True) if dev in ("cpu", "cuda") or dev.startswith("cuda") else {}
+    fused = {"fused": True} if dev.split(":")[0] in ("cpu", "cuda") else {}
     v_opt = torch.optim.Adam(vf.parameters(), lr=args.value_lr, **fused)
     groups = [
         {"params": list(actor.parameters()), "lr": args.actor_lr},
@@ -404,7 +380,7 @@ def summary(args: Args, progress: dict, label_info: dict) -> dict:
         "normalized_score_last": last4[-1] if last4 else None,
         "labeling_seconds": progress["labeling_seconds"], "wall_seconds": progress["wall_seconds"],
         "train_seconds": train_s, "eval_seconds": progress["eval_seconds"],
-        "updates_per_second": progress["updates"] / train_s if train_s > 0 else None,
+        "updates_per_second": progress["step"] / train_s if train_s > 0 else None,
         "first_losses": progress.get("first_losses"), "label_info": label_info,
         "config": dataclasses.asdict(args), "torch": torch.__version__,
     }  # fmt: skip
@@ -416,18 +392,6 @@ def write_summary(path: Path, payload: dict) -> None:
 
 
 # ===== Training =====
-def tune_malloc() -> None:
-    """IMPL: glibc returns freed buffers above 128 KiB (a 256×256 activation is 256 KiB) to the OS
-    and page-faults them back on the next step; keeping them in the heap makes a CPU update ~X%
-    faster (benchmarks/iql_update.py). No-op where glibc is absent."""
-    try:
-        libc = ctypes.CDLL("libc.so.6")
-    except OSError:
-        return
-    libc.mallopt(-3, 32 << 20)  # M_MMAP_THRESHOLD
-    libc.mallopt(-1, 1 << 30)  # M_TRIM_THRESHOLD
-
-
 def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed)  # noqa: NPY002
@@ -462,7 +426,7 @@ def train(args: Args, agent: Agent, packed, gen, env, info, data, writer, progre
             score = otirl_min.normalized_score(info, ret)
             progress["eval_seconds"] += time.perf_counter() - t_eval
             progress["history"].append({"step": step, "normalized_score": score, "return": ret})
-            progress["step"] = progress["updates"] = step
+            progress["step"] = step
             writer.add_scalar("charts/normalized_score", score, step)
             writer.add_scalar("charts/episodic_return", ret, step)
             bar.set_postfix(SPS=f"{sps:.0f}", score=f"{score:.1f}")
@@ -478,7 +442,6 @@ def main(args: Args) -> dict:
     torch.set_num_threads(args.threads)
     if args.deterministic and args.device != "cpu":  # the CPU kernels used here are already
         torch.use_deterministic_algorithms(True)  # deterministic (tests check bitwise equality)
-    tune_malloc()
     info = otirl_min.dataset_info(args.env)
     run_dir = Path(args.out) / f"{args.env}__iql__{args.reward}__{args.seed}"
     ckpt_path = run_dir / "checkpoint.pt"
@@ -489,7 +452,7 @@ def main(args: Args) -> dict:
     t_label = time.perf_counter()
     packed, data = load_buffer(args, info, None if ckpt is None else ckpt["rewards"].numpy())
     label_seconds = data["label_info"].get("labeling_seconds", time.perf_counter() - t_label)
-    progress = {"step": 0, "updates": 0, "history": [], "train_seconds": 0.0, "eval_seconds": 0.0,
+    progress = {"step": 0, "history": [], "train_seconds": 0.0, "eval_seconds": 0.0,
                 "wall_seconds": 0.0, "labeling_seconds": float(label_seconds),
                 "label_info": json.dumps(data["label_info"], default=_jsonable)}  # fmt: skip
     seed_everything(args.seed)

@@ -1,0 +1,203 @@
+"""Time one IQL update: iql.py's, a straightforward CORL-style one, and the pure-matmul limit.
+
+All three run in one process on the same batch indices and at the same shapes, interleaved in
+rounds (the machine is shared, so the median over rounds is reported, and the minimum too):
+  (a) ours: iql.update on iql.make_agent (batched twin critics, fused Adam, one backward for the
+      actor and Q, losses left on device), batches gathered from one packed tensor;
+  (b) CORL-style: the same networks (same initial weights) written as CORL's
+      algorithms/offline/iql.py does: separate Q1/Q2 modules, torch.distributions.Normal,
+      three non-fused Adams, CosineAnnealingLR, five per-field gathers, `.item()` logging every
+      step, update order V, Q, Polyak, actor;
+  (c) limit: only the GEMMs of one update (forward and backward of every layer, same shapes),
+      each as one torch.mm into a preallocated output: the FLOP-bound time of this CPU.
+
+Example: OMP_NUM_THREADS=1 python benchmarks/iql_update.py --threads 1
+"""
+
+from __future__ import annotations
+
+import copy
+import statistics
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+import torch.nn as nn
+import tyro
+from torch.distributions import Normal
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import iql  # noqa: E402
+
+
+@dataclass
+class Config:
+    obs_dim: int = 11
+    """observation size (hopper 11, halfcheetah/walker2d 17)"""
+    act_dim: int = 3
+    batch_size: int = 256
+    hidden: int = 256
+    n_transitions: int = 200_000
+    """synthetic buffer size"""
+    rounds: int = 10
+    updates_per_round: int = 50
+    threads: int = 1
+
+
+# ----- (b) CORL-style update (structure of CORL's algorithms/offline/iql.py) -----
+class CorlTwinQ(nn.Module):
+    def __init__(self, q1: nn.Module, q2: nn.Module):
+        super().__init__()
+        self.q1, self.q2 = q1, q2
+
+    def both(self, s, a):
+        sa = torch.cat([s, a], 1)
+        return self.q1(sa).squeeze(-1), self.q2(sa).squeeze(-1)
+
+    def forward(self, s, a):
+        return torch.min(*self.both(s, a))
+
+
+class CorlPolicy(nn.Module):
+    def __init__(self, net: nn.Module, log_std: torch.Tensor):
+        super().__init__()
+        self.net, self.log_std = net, nn.Parameter(log_std.clone())
+
+    def forward(self, s):
+        mean = torch.tanh(self.net(s))
+        return Normal(mean, torch.exp(self.log_std.clamp(iql.LOG_STD_MIN, iql.LOG_STD_MAX)))
+
+
+class CorlIQL:
+    def __init__(self, agent: iql.Agent, steps: int):
+        # the same networks and initial weights as ours, as separate modules
+        def member(k):  # rebuild critic k of the ensemble as an nn.Sequential
+            net = iql.mlp(agent.obs_dim + agent.act_dim, 1, (256, 256))
+            lin = [m for m in net if isinstance(m, nn.Linear)]
+            for layer, w, b in zip(lin, agent.qf.net.weights, agent.qf.net.biases, strict=True):
+                layer.weight.data.copy_(w[k].T)
+                layer.bias.data.copy_(b[k, 0])
+            return net
+
+        self.qf = CorlTwinQ(member(0), member(1))
+        self.q_target = copy.deepcopy(self.qf).requires_grad_(False)
+        self.vf = copy.deepcopy(agent.vf)
+        self.actor = CorlPolicy(copy.deepcopy(agent.actor.net), agent.actor.log_std.data)
+        self.v_opt = torch.optim.Adam(self.vf.parameters(), lr=3e-4)
+        self.q_opt = torch.optim.Adam(self.qf.parameters(), lr=3e-4)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=3e-4)
+        self.sched = torch.optim.lr_scheduler.CosineAnnealingLR(self.actor_opt, steps)
+
+    def train(self, batch) -> dict:
+        s, a, r, s2, d = batch
+        log = {}
+        with torch.no_grad():
+            target_q = self.q_target(s, a)
+            next_v = self.vf(s2).squeeze(-1)
+        v = self.vf(s).squeeze(-1)
+        adv = target_q - v
+        v_loss = iql.expectile_loss(adv, 0.7)
+        log["value_loss"] = v_loss.item()
+        self.v_opt.zero_grad()
+        v_loss.backward()
+        self.v_opt.step()
+        targets = r + (1.0 - d) * 0.99 * next_v.detach()
+        q1, q2 = self.qf.both(s, a)
+        q_loss = sum(nn.functional.mse_loss(q, targets) for q in (q1, q2)) / 2
+        log["q_loss"] = q_loss.item()
+        self.q_opt.zero_grad()
+        q_loss.backward()
+        self.q_opt.step()
+        with torch.no_grad():
+            for p_t, p in zip(self.q_target.parameters(), self.qf.parameters(), strict=True):
+                p_t.data.copy_((1 - 5e-3) * p_t.data + 5e-3 * p.data)
+        exp_adv = torch.exp(3.0 * adv.detach()).clamp(max=iql.EXP_ADV_MAX)
+        bc_losses = -self.actor(s).log_prob(a).sum(-1)
+        policy_loss = torch.mean(exp_adv * bc_losses)
+        log["actor_loss"] = policy_loss.item()
+        self.actor_opt.zero_grad()
+        policy_loss.backward()
+        self.actor_opt.step()
+        self.sched.step()
+        return log
+
+
+# ----- (c) the GEMMs of one update -----
+def update_gemms(b: int, d: int, a: int, h: int) -> list[tuple[int, int, int]]:
+    """(m, k, n) of every matmul in one update: forward X·W, backward dW = Xᵀ·dY and dX = dY·Wᵀ
+    (no dX for the first layer, whose input needs no gradient)."""
+
+    def net(i, o, rows, grad):
+        out = []
+        for k, (fi, fo) in enumerate([(i, h), (h, h), (h, o)]):
+            out.append((rows, fi, fo))
+            out += [(fi, rows, fo)] + ([(rows, fo, fi)] if k > 0 else []) if grad else []
+        return out
+
+    return (
+        2 * net(d + a, 1, b, False)  # Q target, both members
+        + net(d, 1, b, True)  # V step
+        + net(d, 1, 2 * b, False)  # new V on s and s'
+        + net(d, a, b, True)  # actor step
+        + 2 * net(d + a, 1, b, True)  # Q step, both members
+    )
+
+
+def main(cfg: Config) -> dict:
+    torch.set_num_threads(cfg.threads)
+    torch.manual_seed(0)
+    d, a, b = cfg.obs_dim, cfg.act_dim, cfg.batch_size
+    args = iql.resolve(iql.Args(env="hopper-medium-v2", hidden_dims=(cfg.hidden, cfg.hidden)))
+    agent = iql.make_agent(d, a, args)
+    corl = CorlIQL(agent, args.steps)
+    packed = torch.randn(cfg.n_transitions, 2 * d + a + 2)
+    packed[:, d + a + 1] = (torch.rand(cfg.n_transitions) > 0.01).float()  # mask
+    # CORL's buffer layout: one tensor per field (states, actions, rewards, next_states, dones)
+    fields = [packed[:, :d], packed[:, d : d + a], packed[:, d + a], packed[:, -d:]]
+    fields = [f.clone() for f in fields] + [1.0 - packed[:, d + a + 1]]
+    gen = torch.Generator().manual_seed(0)
+    n_idx = cfg.updates_per_round
+    indices = [torch.randint(cfg.n_transitions, (b,), generator=gen) for _ in range(n_idx)]
+    gemms = update_gemms(b, d, a, cfg.hidden)
+    mats = [(torch.randn(m, k), torch.randn(k, n), torch.empty(m, n)) for m, k, n in gemms]
+
+    def ours():
+        for idx in indices:
+            iql.update(agent, packed.index_select(0, idx), args)
+
+    def corl_style():
+        for idx in indices:
+            corl.train([f[idx] for f in fields])
+
+    def limit():
+        for _ in indices:
+            for x, w, out in mats:
+                torch.mm(x, w, out=out)
+
+    fns = {"ours": ours, "corl_style": corl_style, "limit": limit}
+    times = {k: [] for k in fns}
+    for fn in fns.values():  # warm-up
+        fn()
+    for _ in range(cfg.rounds):
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            times[name].append((time.perf_counter() - t0) / n_idx * 1e3)
+    flops = sum(2 * m * k * n for m, k, n in gemms)
+    med = {k: statistics.median(v) for k, v in times.items()}
+    best = {k: min(v) for k, v in times.items()}
+    print(f"shapes: batch {b}, obs {d}, act {a}, hidden {cfg.hidden}; threads {cfg.threads}; "
+          f"{len(gemms)} GEMMs, {flops / 1e9:.3f} GFLOP per update")  # fmt: skip
+    for k in fns:
+        print(f"{k:>11}: median {med[k]:6.2f} ms/update (min {best[k]:6.2f})")
+    print(f"limit throughput: {flops / med['limit'] / 1e6:.0f} GFLOP/s (median)")
+    for stat, s in (("median", med), ("min", best)):
+        print(f"{stat:>6}: corl_style/ours = {s['corl_style'] / s['ours']:.2f}x, "
+              f"ours/limit = {s['ours'] / s['limit']:.2f}x")  # fmt: skip
+    return {"median_ms": med, "min_ms": best, "gflop": flops / 1e9}
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Config))
