@@ -96,6 +96,38 @@ def test_cosine_decay_on_the_policy_only():
     assert [g["lr"] for g in agent.aq_opt.param_groups] == pytest.approx([0.0, 3e-4])
 
 
+def test_update_equals_sequential_otr_steps():
+    """The fused update (one backward/Adam call for actor + Q) equals OTR's plain sequence:
+    V step, actor step with the new V, Q step onto r + γ·mask·V_new(s'), Polyak."""
+    args = iql.resolve(iql.Args(steps=4, hidden_dims=(16, 16), temperature=3.0))
+    torch.manual_seed(0)
+    ours = iql.make_agent(11, 3, args)
+    torch.manual_seed(0)
+    ref = iql.make_agent(11, 3, args)
+    opt = {k: torch.optim.Adam(m.parameters(), lr=3e-4, foreach=False)
+           for k, m in (("v", ref.vf), ("pi", ref.actor), ("q", ref.qf))}  # fmt: skip
+    batches = torch.randn(4, 64, 2 * 11 + 3 + 2)
+    batches[:, :, 11 + 3 + 1] = (batches[:, :, 11 + 3 + 1] > -1).float()  # mask in {0, 1}
+    for t, batch in enumerate(batches):
+        iql.update(ours, batch, args)
+        obs, act, rew, mask, nxt = iql.split_batch(batch, 11, 3)
+        q = ref.q_target(obs, act).min(0).values.detach()
+        iql.optimizer_step(opt["v"], iql.expectile_loss(q - ref.vf(obs).squeeze(-1), 0.7))
+        w = iql.awr_weights(q - ref.vf(obs).squeeze(-1).detach(), 3.0)
+        opt["pi"].param_groups[0]["lr"] = 3e-4 * 0.5 * (1 + math.cos(math.pi * t / 4))
+        iql.optimizer_step(
+            opt["pi"], iql.actor_loss(w, iql.gaussian_log_prob(act, *ref.actor(obs)))
+        )
+        y = iql.td_target(rew, mask, ref.vf(nxt).squeeze(-1).detach(), 0.99)
+        iql.optimizer_step(opt["q"], iql.critic_loss(ref.qf(obs, act), y))
+        for p_t, p in zip(ref.q_target.parameters(), ref.qf.parameters(), strict=True):
+            p_t.data.mul_(1 - 5e-3).add_(5e-3 * p.data)
+    for name in ("vf", "actor", "qf", "q_target"):
+        for (k, a), b in zip(getattr(ours, name).state_dict().items(),
+                             getattr(ref, name).state_dict().values(), strict=True):  # fmt: skip
+            torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6, msg=f"{name}.{k}")
+
+
 # ----- end to end -----
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory) -> Path:
