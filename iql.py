@@ -113,7 +113,7 @@ def resolve(args: Args) -> Args:
 def load_buffer(args: Args, info, rewards: np.ndarray | None = None) -> tuple[torch.Tensor, dict]:
     """Load and relabel the dataset (unless `rewards` is given, e.g. on resume); pack the rows
     [obs, act, reward, mask, next_obs] of all transitions into one tensor on the device."""
-    label_info: dict = {}
+    label_info: dict = {"labeling_seconds": None}  # on resume: taken from the checkpoint
     try:
         data = otirl_min.load_dataset(args.env, args.dataset)
         if rewards is None:
@@ -128,7 +128,8 @@ def load_buffer(args: Args, info, rewards: np.ndarray | None = None) -> tuple[to
     mean, std = np.zeros(obs.shape[1], np.float32), np.ones(obs.shape[1], np.float32)
     if args.normalize_states:  # CORL / paper: dataset mean and std + 1e-3
         mean, std = obs.mean(0), obs.std(0) + 1e-3
-    # OTR clips the critic's input actions to the action bounds; D4RL actions already lie in them.
+    # DEVIATION: OTR clips only the critic's input actions to [-1, 1]; we clip once for both
+    # (a no-op on D4RL and our SAC-generated data, whose actions lie in [-1, 1]).
     act = np.clip(data["actions"], -1.0, 1.0)
     mask = 1.0 - data["terminals"]  # PAPER: bootstrap through timeouts, not terminals
     cols = [(obs - mean) / std, act, rewards[:, None], mask[:, None], (next_obs - mean) / std]
@@ -449,11 +450,9 @@ def main(args: Args) -> dict:
     if args.resume and ckpt is None:
         print(f"iql.py: no checkpoint in {run_dir}, starting from scratch", file=sys.stderr)
     seed_everything(args.seed)
-    t_label = time.perf_counter()
     packed, data = load_buffer(args, info, None if ckpt is None else ckpt["rewards"].numpy())
-    label_seconds = data["label_info"].get("labeling_seconds", time.perf_counter() - t_label)
     progress = {"step": 0, "history": [], "train_seconds": 0.0, "eval_seconds": 0.0,
-                "wall_seconds": 0.0, "labeling_seconds": float(label_seconds),
+                "wall_seconds": 0.0, "labeling_seconds": data["label_info"]["labeling_seconds"],
                 "label_info": json.dumps(data["label_info"], default=_jsonable)}  # fmt: skip
     seed_everything(args.seed)
     agent = make_agent(info.obs_dim, info.act_dim, args)
