@@ -9,7 +9,10 @@ rounds (the machine is shared, so the median over rounds is reported, and the mi
       three non-fused Adams, CosineAnnealingLR, five per-field gathers, `.item()` logging every
       step, update order V, Q, Polyak, actor;
   (c) limit: only the GEMMs of one update (forward and backward of every layer, same shapes),
-      each as one torch.mm into a preallocated output: the FLOP-bound time of this CPU.
+      each as one torch.mm into a preallocated output: the FLOP-bound time of this CPU;
+  (d) manual: the same update with hand-written backward passes (no autograd, gradients written
+      into preallocated buffers, same fused Adam), checked to give the same weights as (a).
+      It shows how much of the gap between (a) and (c) is framework overhead.
 
 Example: OMP_NUM_THREADS=1 python benchmarks/iql_update.py --threads 1
 """
@@ -17,6 +20,7 @@ Example: OMP_NUM_THREADS=1 python benchmarks/iql_update.py --threads 1
 from __future__ import annotations
 
 import copy
+import math
 import statistics
 import sys
 import time
@@ -124,6 +128,93 @@ class CorlIQL:
         return log
 
 
+# ----- (d) hand-written backward passes (no autograd) -----
+class ManualIQL:
+    """Same math as iql.update; weights stored (in, out) so forward is x @ W + b."""
+
+    def __init__(self, agent: iql.Agent):
+        def mlp_params(seq):
+            lin = [m for m in seq if isinstance(m, nn.Linear)]
+            ws = [m.weight.detach().T.clone(memory_format=torch.contiguous_format) for m in lin]
+            return ws, [m.bias.detach().clone() for m in lin]
+
+        self.d, self.a = agent.obs_dim, agent.act_dim
+        self.v = mlp_params(agent.vf)
+        self.pi = mlp_params(agent.actor.net)
+        self.log_std = agent.actor.log_std.detach().clone()
+        self.q = ([w.detach().clone() for w in agent.qf.net.weights],
+                  [b.detach().clone() for b in agent.qf.net.biases])  # fmt: skip
+        self.qt = ([w.clone() for w in self.q[0]], [b.clone() for b in self.q[1]])
+        params = [*self.v[0], *self.v[1], *self.pi[0], *self.pi[1], self.log_std, *self.q[0],
+                  *self.q[1]]  # fmt: skip
+        for p in params:
+            p.requires_grad_(True).grad = torch.zeros_like(p)
+        self.v_opt = torch.optim.Adam([*self.v[0], *self.v[1]], lr=3e-4, fused=True)
+        self.aq_opt = torch.optim.Adam([{"params": [*self.pi[0], *self.pi[1], self.log_std]},
+                                        {"params": [*self.q[0], *self.q[1]]}], lr=3e-4,
+                                       fused=True)  # fmt: skip
+        self.steps, self.t = 1_000_000, 0
+
+    @staticmethod
+    def forward(x, ws, bs):
+        hs = [x]
+        for i, (w, b) in enumerate(zip(ws, bs, strict=True)):
+            h = torch.baddbmm(b, hs[-1], w) if w.dim() == 3 else torch.addmm(b, hs[-1], w)
+            hs.append(h.relu_() if i < len(ws) - 1 else h)
+        return hs
+
+    @staticmethod
+    def backward(hs, ws, bs, g):
+        for i in reversed(range(len(ws))):
+            w, b = ws[i], bs[i]
+            if w.dim() == 3:
+                torch.bmm(hs[i].transpose(1, 2), g, out=w.grad)
+                torch.sum(g, 1, keepdim=True, out=b.grad)
+                g = torch.bmm(g, w.transpose(1, 2)).mul_(hs[i] > 0) if i > 0 else g
+            else:
+                torch.mm(hs[i].T, g, out=w.grad)
+                torch.sum(g, 0, out=b.grad)
+                g = torch.mm(g, w.T).mul_(hs[i] > 0) if i > 0 else g
+
+    @torch.no_grad()
+    def train(self, batch: torch.Tensor) -> None:
+        d, a, n = self.d, self.a, len(batch)
+        obs, act, rew, mask, nxt = iql.split_batch(batch, d, a)
+        sa = batch[:, : d + a].expand(2, n, d + a)
+        q = self.forward(sa, *self.qt)[-1].squeeze(-1).amin(0)
+        hv = self.forward(obs, *self.v)
+        u = q - hv[-1].squeeze(-1)  # value step: d/dV of mean(|τ - 1(u<=0)| u²)
+        self.backward(hv, *self.v, (torch.where(u > 0, 0.7, 0.3) * u * (-2.0 / n))[:, None])
+        self.v_opt.step()
+        v, next_v = self.forward(torch.cat([obs, nxt]), *self.v)[-1].squeeze(-1).chunk(2)
+        w = iql.awr_weights(q - v, 3.0)[:, None]
+        hp = self.forward(obs, *self.pi)
+        mu, ls = torch.tanh(hp[-1]), self.log_std.clamp(iql.LOG_STD_MIN, iql.LOG_STD_MAX)
+        diff, inv_var = act - mu, torch.exp(-2 * ls)  # actor step: d/dμ, d/dlogσ of -w·logπ
+        inside = (self.log_std > iql.LOG_STD_MIN) & (self.log_std < iql.LOG_STD_MAX)
+        self.log_std.grad.copy_((w * (1 - diff * diff * inv_var)).sum(0) / n * inside)
+        self.backward(hp, *self.pi, diff * inv_var * (-w / n) * (1 - mu * mu))
+        hq = self.forward(sa, *self.q)  # Q step onto r + γ·mask·V_new(s')
+        target = iql.td_target(rew, mask, next_v, 0.99)
+        self.backward(hq, *self.q, (hq[-1] - target[None, :, None]) * (2.0 / n))
+        self.aq_opt.step()
+        self.t += 1
+        self.aq_opt.param_groups[0]["lr"] = 1.5e-4 * (1 + math.cos(math.pi * self.t / self.steps))
+        torch._foreach_lerp_([*self.qt[0], *self.qt[1]], [*self.q[0], *self.q[1]], 5e-3)
+
+
+def check_manual(args: iql.Args, d: int, a: int, packed: torch.Tensor, indices) -> None:
+    """(d) must reproduce (a): same weights after a few updates from the same start."""
+    agent = iql.make_agent(d, a, args)
+    manual = ManualIQL(agent)
+    for idx in indices[:5]:
+        iql.update(agent, packed.index_select(0, idx), args)
+        manual.train(packed.index_select(0, idx))
+    ours = [m.weight.T for m in agent.vf if isinstance(m, nn.Linear)] + list(agent.qf.net.weights)
+    for x, y in zip(ours, manual.v[0] + manual.q[0], strict=True):
+        torch.testing.assert_close(x, y, rtol=1e-5, atol=1e-6)
+
+
 # ----- (c) the GEMMs of one update -----
 def update_gemms(b: int, d: int, a: int, h: int) -> list[tuple[int, int, int]]:
     """(m, k, n) of every matmul in one update: forward X·W, backward dW = Xᵀ·dY and dX = dY·Wᵀ
@@ -152,6 +243,7 @@ def main(cfg: Config) -> dict:
     args = iql.resolve(iql.Args(env="hopper-medium-v2", hidden_dims=(cfg.hidden, cfg.hidden)))
     agent = iql.make_agent(d, a, args)
     corl = CorlIQL(agent, args.steps)
+    manual = ManualIQL(agent)
     packed = torch.randn(cfg.n_transitions, 2 * d + a + 2)
     packed[:, d + a + 1] = (torch.rand(cfg.n_transitions) > 0.01).float()  # mask
     # CORL's buffer layout: one tensor per field (states, actions, rewards, next_states, dones)
@@ -171,12 +263,17 @@ def main(cfg: Config) -> dict:
         for idx in indices:
             corl.train([f[idx] for f in fields])
 
+    def manual_update():
+        for idx in indices:
+            manual.train(packed.index_select(0, idx))
+
     def limit():
         for _ in indices:
             for x, w, out in mats:
                 torch.mm(x, w, out=out)
 
-    fns = {"ours": ours, "corl_style": corl_style, "limit": limit}
+    check_manual(args, d, a, packed, indices)
+    fns = {"ours": ours, "corl_style": corl_style, "manual": manual_update, "limit": limit}
     times = {k: [] for k in fns}
     for fn in fns.values():  # warm-up
         fn()
@@ -195,7 +292,8 @@ def main(cfg: Config) -> dict:
     print(f"limit throughput: {flops / med['limit'] / 1e6:.0f} GFLOP/s (median)")
     for stat, s in (("median", med), ("min", best)):
         print(f"{stat:>6}: corl_style/ours = {s['corl_style'] / s['ours']:.2f}x, "
-              f"ours/limit = {s['ours'] / s['limit']:.2f}x")  # fmt: skip
+              f"ours/limit = {s['ours'] / s['limit']:.2f}x, "
+              f"manual/limit = {s['manual'] / s['limit']:.2f}x")  # fmt: skip
     return {"median_ms": med, "min_ms": best, "gflop": flops / 1e9}
 
 
