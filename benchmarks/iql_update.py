@@ -15,6 +15,18 @@ rounds (the machine is shared, so the median over rounds is reported, and the mi
       It shows how much of the gap between (a) and (c) is framework overhead.
 
 Example: OMP_NUM_THREADS=1 python benchmarks/iql_update.py --threads 1
+
+Measured 2026-12-12 (Xeon, Sapphire Rapids, 1 thread, the other core busy with a training job;
+median / min over 15 rounds of 50 updates, ms per update):
+  hopper dims (obs 11, act 3):  ours 9.50 / 7.77, CORL-style 10.81 / 8.89, manual 7.92 / 7.01,
+                                limit 4.45 / 4.25 (126 GFLOP/s)
+  obs 17, act 6:                ours 9.93 / 8.45, CORL-style 12.70 / 9.67, manual 8.72 / 7.59,
+                                limit 5.14 / 4.31
+i.e. CORL-style/ours 1.14-1.28x, ours/limit 1.8-2.1x, manual/limit 1.65-1.8x: at these shapes
+the update is bound by the GEMMs plus memory-bound elementwise/Adam passes, not by framework
+overhead. bf16 autocast (AMX) made the whole update ~1.4x faster but is not used: Q and V in
+bf16 leave ~0.4% relative error, large against the advantages Q - V that the AWR weights
+exp(3·adv) amplify, and no learning-curve evidence was collected.
 """
 
 from __future__ import annotations
