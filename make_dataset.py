@@ -66,6 +66,7 @@ class ExportArgs:
 
     run_dir: str  # a `train` output folder
     policy_dir: str = str(POLICY_DIR)
+    expert_step: int | None = None  # checkpoint step to use as expert; default: the final one
 
 
 @dataclasses.dataclass
@@ -332,8 +333,13 @@ def export(args: ExportArgs) -> None:
     run, out = Path(args.run_dir), Path(args.policy_dir)
     log = json.loads((run / "log.json").read_text())
     short = next(k for k, v in ENVS.items() if v == log["env"])
-    expert = log["checkpoints"][-1]  # PAPER: D4RL expert = the fully trained policy
-    medium = pick_medium(log["checkpoints"], expert["return_mean"])
+    by_step = {c["step"]: c for c in log["checkpoints"]}
+    if args.expert_step is not None and args.expert_step not in by_step:
+        raise ValueError(f"--expert-step {args.expert_step}: no such checkpoint in {run}")
+    # PAPER: D4RL expert = the fully trained policy (the final checkpoint unless --expert-step)
+    expert = by_step[args.expert_step] if args.expert_step else log["checkpoints"][-1]
+    earlier = [c for c in log["checkpoints"] if c["step"] <= expert["step"]]
+    medium = pick_medium(earlier, expert["return_mean"])
     out.mkdir(parents=True, exist_ok=True)
     manifest_path = out / "manifest.json"
     manifest = json.loads(manifest_path.read_text()) if manifest_path.exists() else {}
