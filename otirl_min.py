@@ -792,6 +792,14 @@ def select_experts(dataset: dict, info: DatasetInfo, n_experts: int = 1) -> np.n
     return np.argsort(-score, kind="stable")[:n_experts]
 
 
+def _spearman(x: np.ndarray, y: np.ndarray) -> float:
+    if len(x) < 2 or np.ptp(x) == 0 or np.ptp(y) == 0:
+        return float("nan")
+    from scipy.stats import spearmanr
+
+    return float(spearmanr(x, y).statistic)
+
+
 def _squash_fn(reward: str, T: int, S: int, antmaze: bool) -> Callable[[np.ndarray], np.ndarray]:
     """The squashing of App. A.1 / Table 3 for one trajectory of length T (S: obs dim).
 
@@ -875,14 +883,14 @@ def relabel(
     scale = 1.0 if (reward == "oracle" and antmaze) or spread <= 0 else 1000.0 / spread
     bias = (-1.0 if reward == "oracle" else -2.0) if antmaze else 0.0
     rewards = (r * scale + bias).astype(np.float32)
-    rho = float("nan")
-    if len(returns) > 1 and np.ptp(returns) > 0 and np.ptp(true_returns) > 0:
-        from scipy.stats import spearmanr
-
-        rho = float(spearmanr(returns, true_returns).statistic)
+    # How well relabeled returns rank the true ones. Returns grow with length (alive bonuses), so
+    # the rank correlation of per-step means shows whether a labeler ranks beyond length.
+    rho = _spearman(returns, true_returns)
+    rho_step = _spearman(returns / lengths, true_returns / lengths)
     stats.update(
         labeling_seconds=seconds,
         spearman=rho,
+        spearman_per_step=rho_step,
         scale=scale,
         bias=bias,
         relabeled_returns=returns,
@@ -902,6 +910,6 @@ def relabel(
             print("[relabel]   WARNING: all trajectories have the same return; scale set to 1")
         print(
             f"[relabel]   scale {scale:.4g}, bias {bias:g}; Spearman rho(relabeled, true "
-            f"trajectory returns) = {rho:.3f}"
+            f"trajectory returns) = {rho:.3f} (per-step means: {rho_step:.3f})"
         )
     return rewards, stats
