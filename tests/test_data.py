@@ -396,6 +396,7 @@ def test_oracle_scaling():
     r, stats = om.relabel(d, "oracle", om.dataset_info("walker2d-medium-v2"), verbose=False)
     np.testing.assert_allclose(r, d["rewards"] * 1000 / (4 - 1), rtol=1e-6)
     assert stats["spearman"] == pytest.approx(1.0) and stats["expert_indices"] == []
+    assert stats["spearman_per_step"] == pytest.approx(1.0)
     r, _ = om.relabel(d, "oracle", om.dataset_info("antmaze-large-play-v2"), verbose=False)
     np.testing.assert_allclose(r, d["rewards"] - 1)  # OTR: AntMaze scale 1, bias -1
 
