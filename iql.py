@@ -16,6 +16,10 @@ IMPL NOTES
   so this equals two separate steps); batches are gathered on-device with a torch.Generator; losses
   are read back only every --log-every steps. See benchmarks/iql_update.py for measurements.
 
+Outputs in <out>/<env>__iql__<reward>__<seed>/: TensorBoard events, summary.json (scores per
+evaluation, avg4 = mean of the last four, timings) and checkpoint.pt (overwritten at every
+evaluation; --resume continues from it and ends bitwise equal to an uninterrupted run).
+
 Example: python iql.py --env hopper-medium-replay-v2 --reward segMatch --seed 0
 """
 
