@@ -325,8 +325,18 @@ def sha256(path: Path) -> str:
 
 
 def pick_medium(checkpoints: list[dict], expert_return: float) -> dict:
-    """PAPER (D4RL Sec. 5): medium = the policy trained to ~1/3 of the expert's performance."""
-    return min(checkpoints, key=lambda c: abs(c["return_mean"] - expert_return / 3))
+    """PAPER (D4RL Sec. 5): medium = the policy trained to ~1/3 of the expert's performance.
+
+    D4RL stopped a run once it reached that level, so only checkpoints from before the run first
+    reaches 2/3 of the expert return qualify (a later dip of a near-expert policy is no medium
+    policy, and its replay buffer would be mostly near-expert data); of those, the one nearest 1/3.
+    """
+    first_good = next(
+        i for i, c in enumerate(checkpoints) if c["return_mean"] >= 2 * expert_return / 3
+    )
+    return min(
+        checkpoints[: max(first_good, 1)], key=lambda c: abs(c["return_mean"] - expert_return / 3)
+    )
 
 
 def export(args: ExportArgs) -> None:
