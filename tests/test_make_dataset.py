@@ -1,0 +1,128 @@
+"""make_dataset.py: tiny D4RL-layout datasets from the shipped hopper policies (fast, CPU only)."""
+
+from __future__ import annotations
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+import make_dataset as md
+
+N = 3000  # transitions per tiny build
+MANIFEST = md.load_manifest(md.POLICY_DIR, "hopper")
+
+
+def build(tmp_path, env="hopper-medium-local", size=N, seed=0, name=None):
+    out = tmp_path / (name or f"{env}-{seed}.hdf5")
+    return md.build(md.BuildArgs(env=env, size=size, seed=seed, num_envs=4, out=str(out)))
+
+
+def read(path) -> dict[str, np.ndarray]:
+    with h5py.File(path, "r") as f:
+        keys = []
+        f.visit(lambda k: keys.append(k) if isinstance(f[k], h5py.Dataset) else None)
+        return {k: f[k][()] for k in keys} | {"meta": dict(f["metadata"].attrs)}
+
+
+@pytest.fixture(scope="module")
+def medium(tmp_path_factory):
+    path = build(tmp_path_factory.mktemp("ds"))
+    return path, read(path)
+
+
+def test_layout_keys_dtypes_shapes(medium):
+    _, d = medium
+    floats = ["observations", "actions", "rewards", "next_observations", "infos/qpos", "infos/qvel"]
+    assert set(d) == {*floats, "terminals", "timeouts", "meta"}
+    shapes = {"observations": (N, 11), "actions": (N, 3), "rewards": (N,), "infos/qpos": (N, 6)}
+    shapes |= {"next_observations": (N, 11), "infos/qvel": (N, 6)}
+    for k, shape in shapes.items():
+        assert d[k].dtype == np.float32 and d[k].shape == shape, k
+    assert d["terminals"].dtype == bool and d["timeouts"].dtype == bool
+    assert d["terminals"].shape == d["timeouts"].shape == (N,)
+    meta = d["meta"]
+    assert meta["env_id"] == "hopper-medium-local" and meta["gym_env"] == "Hopper-v5"
+    assert meta["policy_sha256"] == MANIFEST["medium"]["sha256"] and meta["size"] == N
+    assert meta["seed"] == 0 and np.isfinite(meta["return_mean"])
+
+
+def test_flags_and_continuity(medium):
+    _, d = medium
+    term, tout = d["terminals"], d["timeouts"]
+    assert not (term & tout).any()
+    ends = np.flatnonzero(term | tout)
+    assert ends[-1] == N - 1  # the cut last episode is closed by a timeout
+    lengths = np.diff(np.r_[-1, ends])
+    assert lengths.max() <= 1000
+    # a timeout exactly at the 1000th step of an episode, unless it terminated (or the file ends)
+    full = lengths[:-1] == 1000
+    np.testing.assert_array_equal(tout[ends[:-1]], full)
+    inside = np.ones(N, bool)
+    inside[ends] = False
+    np.testing.assert_array_equal(
+        d["next_observations"][:-1][inside[:-1]], d["observations"][1:][inside[:-1]]
+    )
+    # the MuJoCo state belongs to the observation: hopper obs = qpos[1:] ++ clip(qvel, -10, 10)
+    np.testing.assert_allclose(d["observations"][:, :5], d["infos/qpos"][:, 1:], atol=1e-6)
+    np.testing.assert_allclose(
+        d["observations"][:, 5:], np.clip(d["infos/qvel"], -10, 10), atol=1e-6
+    )
+
+
+def test_medium_return_in_recorded_range():
+    rec, expert = MANIFEST["medium"], MANIFEST["expert"]
+    assert rec["return_mean"] < 0.75 * expert["return_mean"]  # medium is clearly below expert
+    actor = md.load_actor(md.POLICY_DIR / rec["file"], rec["sha256"])
+    returns = md.evaluate(actor, "Hopper-v5", episodes=3, seed=10_000)  # 3 of the 10 eval seeds
+    lo, hi = 0.5 * rec["return_mean"], min(1.5 * rec["return_mean"], 0.9 * expert["return_mean"])
+    assert lo <= returns.mean() <= hi, (returns, rec)
+
+
+def test_byte_identical_rebuild(tmp_path, medium):
+    path, _ = medium
+    again = build(tmp_path, name="again.hdf5")
+    assert again.read_bytes() == path.read_bytes()
+    other = build(tmp_path, seed=1)
+    assert other.read_bytes() != path.read_bytes()
+
+
+def test_medium_replay_and_random(tmp_path):
+    d = read(build(tmp_path, "hopper-medium-replay-local", size=2000))
+    assert len(d["rewards"]) == 2000 and d["timeouts"][-1]
+    with np.load(md.POLICY_DIR / MANIFEST["medium_replay_buffer"]["file"]) as z:
+        np.testing.assert_array_equal(d["observations"], z["observations"][:2000])  # the prefix
+    assert d["meta"]["policy_sha256"] == MANIFEST["medium_replay_buffer"]["sha256"]
+    r = read(build(tmp_path, "hopper-random-local", size=500))
+    assert len(r["rewards"]) == 500 and np.abs(r["actions"]).max() <= 1
+
+
+def test_loads_through_otirl_loader(medium):
+    otirl_min = pytest.importorskip("otirl_min")
+    if not hasattr(otirl_min, "load_dataset"):
+        pytest.skip("otirl_min.load_dataset not written yet")
+    path, d = medium
+    q = otirl_min.load_dataset("hopper-medium-local", path=str(path))
+    expected = N - 1 - int(d["timeouts"][:-1].sum())  # D4RL: drop timeouts and the last sample
+    assert len(q["rewards"]) == len(q["observations"]) == expected
+    assert q["traj_bounds"][-1] == expected
+
+
+def test_clear_errors(tmp_path):
+    with pytest.raises(ValueError, match="unknown local dataset id"):
+        md.build(md.BuildArgs(env="hopper-mediocre-local"))
+    with pytest.raises(FileNotFoundError, match="not found"):
+        md.load_actor(tmp_path / "missing.pt")
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="corrupt"):
+        md.load_actor(bad)
+    torch.save({"net.0.weight": torch.zeros(3, 3)}, bad)  # loads, but is not an actor
+    with pytest.raises(ValueError, match="corrupt"):
+        md.load_actor(bad)
+    good = (md.POLICY_DIR / MANIFEST["medium"]["file"]).read_bytes()
+    bad.write_bytes(good[:-10] + b"0123456789")  # flipped bytes: caught by the manifest hash
+    with pytest.raises(ValueError, match="sha256"):
+        md.load_actor(bad, MANIFEST["medium"]["sha256"])
+    with pytest.raises(FileNotFoundError, match="train"):
+        md.load_manifest(tmp_path, "hopper")
