@@ -12,6 +12,9 @@ given as (T, d) and (T_e, d) arrays of states, to raw rewards r (T,), r <= 0 (pa
 
 plus the general window form W(t) of Appendix C.2, multi-expert selection (§5.3), squashing
 alpha*exp(beta*r) (App. A.1) and the Gaussian smoothing of online Seg-match (App. B.1).
+Sections 6-7 are the offline data path shared by iql.py: D4RL/Minari/local datasets read with h5py
+as OTR read them (`load_dataset`), their evaluation envs and scores, and `relabel`, which turns a
+dataset's true rewards into the paper's post-processed IRL rewards (§5.1, App. A.1).
 
     >>> import numpy as np, otirl_min
     >>> r = otirl_min.seg_match_reward(np.random.rand(500, 17), np.random.rand(1000, 17))
@@ -19,7 +22,13 @@ alpha*exp(beta*r) (App. A.1) and the Gaussian smoothing of online Seg-match (App
 
 from __future__ import annotations
 
+import dataclasses
+import functools
+import json
+import os
+import time
 from collections.abc import Callable, Sequence
+from pathlib import Path
 
 import numpy as np
 from scipy.ndimage import gaussian_filter1d
@@ -356,12 +365,6 @@ def gaussian_smooth(r, std: float = 0.5, radius: int | None = None) -> np.ndarra
 # AntMaze-v2 ones. We read D4RL's HDF5 files with h5py only (no d4rl, gym or mujoco-py) and rebuild
 # `d4rl.qlearning_dataset` as OTR used it. Optional packages (h5py, gymnasium, minari) are imported
 # where they are used, so the labelers above import with NumPy and SciPy only.
-import dataclasses  # noqa: E402  (sections 6-7 keep their imports next to their code)
-import functools  # noqa: E402
-import json  # noqa: E402
-import os  # noqa: E402
-import time  # noqa: E402
-from pathlib import Path  # noqa: E402
 
 D4RL_URL = "http://rail.eecs.berkeley.edu/datasets/offline_rl/"
 
