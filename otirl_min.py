@@ -825,6 +825,48 @@ def _squash_fn(reward: str, T: int, S: int, antmaze: bool) -> Callable[[np.ndarr
     return lambda raw: squash(raw, alpha=1.0, beta=1.0)
 
 
+def _label_all(obs, bounds, experts, reward, metric, antmaze, verbose) -> np.ndarray:
+    """Squashed rewards of every trajectory against its best-matching expert (K >= 1)."""
+    S, lengths, t0 = obs.shape[1], np.diff(bounds), time.perf_counter()
+    labeler = functools.partial(LABELERS[reward], metric=metric)
+    if reward == "minDist":
+        # Min-Dist labels each state on its own, so all N states go against each expert in one
+        # chunked pass; the best expert per trajectory (highest squashed return, first on ties)
+        # is then what best_expert_rewards picks one trajectory at a time.
+        cand = np.stack([_squash_fn(reward, 0, S, antmaze)(labeler(obs, e)) for e in experts])
+        best = np.argmax(np.add.reduceat(cand, bounds[:-1], axis=1), axis=0)
+        return cand[np.repeat(best, lengths), np.arange(len(obs))]
+    r = np.empty(len(obs))
+    for k, (lo, hi) in enumerate(zip(bounds[:-1], bounds[1:], strict=True)):
+        fn = _squash_fn(reward, hi - lo, S, antmaze)
+        r[lo:hi] = best_expert_rewards(obs[lo:hi], experts, labeler, fn)
+        slow = time.perf_counter() - t0 > 5.0  # progress only for long runs
+        if verbose and slow and (k + 1) % max(1, len(lengths) // 10) == 0:
+            elapsed = time.perf_counter() - t0
+            print(f"[relabel]   {k + 1}/{len(lengths)} trajectories, {elapsed:.1f} s", flush=True)
+    return r
+
+
+def _print_report(stats: dict, reward: str, metric: str, info: DatasetInfo, lengths) -> None:
+    print(
+        f"[relabel] {reward} ({metric}, K={max(1, len(stats['expert_indices']))}) on {info.name}: "
+        f"{len(lengths)} trajectories, {lengths.sum()} transitions labeled in "
+        f"{stats['labeling_seconds']:.2f} s"
+    )
+    for j, k in enumerate(stats["expert_indices"]):
+        print(
+            f"[relabel]   expert {j + 1}: trajectory #{k}, length {lengths[k]}, "
+            f"true return {stats['true_returns'][k]:.1f}"
+        )
+    if stats["constant_returns"]:
+        print("[relabel]   WARNING: all trajectories have the same return; scale set to 1")
+    print(
+        f"[relabel]   scale {stats['scale']:.4g}, bias {stats['bias']:g}; Spearman rho(relabeled, "
+        f"true trajectory returns) = {stats['spearman']:.3f} "
+        f"(per-step means: {stats['spearman_per_step']:.3f})"
+    )
+
+
 def relabel(
     dataset: dict,
     reward: str,
@@ -852,32 +894,11 @@ def relabel(
         r = np.asarray(dataset["rewards"], dtype=np.float64)
     else:
         idx = select_experts(dataset, info, n_experts)
-        experts = [obs[bounds[k] : bounds[k + 1]] for k in idx]
         stats["expert_indices"] = idx.tolist()
         stats["expert_lengths"] = lengths[idx].tolist()
         stats["expert_returns"] = true_returns[idx].tolist()
-        S = obs.shape[1]
-        labeler = functools.partial(LABELERS[reward], metric=metric)
-        r = np.empty(n)
-        if reward == "minDist":
-            # Min-Dist labels each state on its own, so all N states go against each expert in one
-            # chunked pass; the best expert per trajectory (highest squashed return, first on ties)
-            # is then what best_expert_rewards picks one trajectory at a time.
-            cand = np.stack([_squash_fn(reward, 0, S, antmaze)(labeler(obs, e)) for e in experts])
-            best = np.argmax(np.add.reduceat(cand, bounds[:-1], axis=1), axis=0)
-            r = cand[np.repeat(best, lengths), np.arange(n)]
-        else:
-            for k in range(len(lengths)):
-                lo, hi = bounds[k], bounds[k + 1]
-                fn = _squash_fn(reward, hi - lo, S, antmaze)
-                r[lo:hi] = best_expert_rewards(obs[lo:hi], experts, labeler, fn)
-                slow = time.perf_counter() - t0 > 5.0  # progress only for long runs
-                if verbose and slow and (k + 1) % max(1, len(lengths) // 10) == 0:
-                    print(
-                        f"[relabel]   {k + 1}/{len(lengths)} trajectories, "
-                        f"{time.perf_counter() - t0:.1f} s",
-                        flush=True,
-                    )
+        experts = [obs[bounds[k] : bounds[k + 1]] for k in idx]
+        r = _label_all(obs, bounds, experts, reward, metric, antmaze, verbose)
     seconds = time.perf_counter() - t0
     returns = _traj_returns(r, bounds)
     spread = returns.max() - returns.min()
@@ -885,34 +906,18 @@ def relabel(
     # bias -2 for AntMaze, 0 otherwise; OTR's oracle on AntMaze: scale 1, bias -1.
     scale = 1.0 if (reward == "oracle" and antmaze) or spread <= 0 else 1000.0 / spread
     bias = (-1.0 if reward == "oracle" else -2.0) if antmaze else 0.0
-    rewards = (r * scale + bias).astype(np.float32)
     # How well relabeled returns rank the true ones. Returns grow with length (alive bonuses), so
     # the rank correlation of per-step means shows whether a labeler ranks beyond length.
-    rho = _spearman(returns, true_returns)
-    rho_step = _spearman(returns / lengths, true_returns / lengths)
     stats.update(
         labeling_seconds=seconds,
-        spearman=rho,
-        spearman_per_step=rho_step,
+        spearman=_spearman(returns, true_returns),
+        spearman_per_step=_spearman(returns / lengths, true_returns / lengths),
         scale=scale,
         bias=bias,
+        constant_returns=bool(spread <= 0 and not (reward == "oracle" and antmaze)),
         relabeled_returns=returns,
         true_returns=true_returns,
     )
     if verbose:
-        print(
-            f"[relabel] {reward} ({metric}, K={n_experts}) on {info.name}: {len(lengths)} "
-            f"trajectories, {n} transitions labeled in {seconds:.2f} s"
-        )
-        for j, k in enumerate(stats["expert_indices"]):
-            print(
-                f"[relabel]   expert {j + 1}: trajectory #{k}, length {lengths[k]}, "
-                f"true return {true_returns[k]:.1f}"
-            )
-        if spread <= 0 and not (reward == "oracle" and antmaze):
-            print("[relabel]   WARNING: all trajectories have the same return; scale set to 1")
-        print(
-            f"[relabel]   scale {scale:.4g}, bias {bias:g}; Spearman rho(relabeled, true "
-            f"trajectory returns) = {rho:.3f} (per-step means: {rho_step:.3f})"
-        )
-    return rewards, stats
+        _print_report(stats, reward, metric, info, lengths)
+    return (r * scale + bias).astype(np.float32), stats
