@@ -71,7 +71,8 @@ class ExportArgs:
 
 @dataclasses.dataclass
 class BuildArgs:
-    """Build one "<hopper|halfcheetah|walker2d>-<recipe>-local" dataset in D4RL's HDF5 layout."""
+    """Build one "<hopper|halfcheetah|walker2d>-<recipe>-local" dataset in D4RL's HDF5 layout.
+    Other commands: `make_dataset.py train --help`, `make_dataset.py export --help`."""
 
     env: str  # e.g. hopper-medium-replay-local
     size: int | None = None  # transitions (per part of medium-expert); default 1M / whole buffer
@@ -537,9 +538,9 @@ def build(args: BuildArgs) -> Path:
 def main(argv: list[str] | None = None) -> None:
     argv = sys.argv[1:] if argv is None else argv
     if argv[:1] == ["train"]:
-        train(tyro.cli(TrainArgs, args=argv[1:]))
+        train(tyro.cli(TrainArgs, args=argv[1:], prog="make_dataset.py train"))
     elif argv[:1] == ["export"]:
-        export(tyro.cli(ExportArgs, args=argv[1:]))
+        export(tyro.cli(ExportArgs, args=argv[1:], prog="make_dataset.py export"))
     else:
         build(tyro.cli(BuildArgs, args=argv))
 
