@@ -546,4 +546,7 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except (ValueError, FileNotFoundError) as e:  # a user error: the message, not a traceback
+        sys.exit(f"make_dataset.py: error: {e}")

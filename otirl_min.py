@@ -515,8 +515,11 @@ def dataset_info(env: str) -> DatasetInfo:
         return _info(name, name.split("-", 1)[0], filename=f"{name}.hdf5")
     if name in MINARI_IDS:
         return _minari_refs(_info(name, MINARI_IDS[name], minari_id=name))
-    known = sorted(D4RL_FILES) + sorted(_ALIASES) + LOCAL_IDS + sorted(MINARI_IDS)
-    raise ValueError(f"unknown dataset id {env!r}; known ids: {', '.join(known)}")
+    known = sorted(D4RL_FILES) + LOCAL_IDS + sorted(MINARI_IDS)
+    raise ValueError(
+        f"unknown dataset id {env!r}; known ids (D4RL ones also without the version, e.g. "
+        f"hopper-medium-replay): {', '.join(known)}"
+    )
 
 
 def normalized_score(info: DatasetInfo, mean_return: float) -> float:
