@@ -11,13 +11,16 @@ Run it with one thread (OMP_NUM_THREADS=1) on an idle machine for repeatable num
 """
 
 import argparse
+import sys
 import time
 import warnings
+from pathlib import Path
 
 import numpy as np
 import ot
 
-import otirl_min as om
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # works uninstalled too
+import otirl_min as om  # noqa: E402
 
 
 def synthetic_trajectories(n: int, T: int, d: int, seed: int) -> np.ndarray:
@@ -58,17 +61,16 @@ def bench_ot(trajs, expert) -> None:
         pot_log.append(t)
         pot_plain.append(timed(pot_plan, C, "sinkhorn")[1])
         diff = max(diff, np.abs(P - Q).max())
-    ms = {k: 1e3 * np.median(v) for k, v in
-          dict(ot=ours, temporalOT=ours_t, pot_log=pot_log, pot_plain=pot_plain).items()}  # fmt: skip
+    runs = {"ot": ours, "temporalOT": ours_t, "pot_log": pot_log, "pot_plain": pot_plain}
+    ms = {k: 1e3 * float(np.median(v)) for k, v in runs.items()}
     print(f"  OT (ours)            {ms['ot']:8.1f} ms/trajectory")
     print(f"  TemporalOT (ours)    {ms['temporalOT']:8.1f} ms/trajectory")
-    print(f"  POT sinkhorn_log     {ms['pot_log']:8.1f} ms/trajectory (plan = ours: max |dP| {diff:.1e})")
+    print(f"  POT sinkhorn_log     {ms['pot_log']:8.1f} ms/trajectory (|dP| <= {diff:.0e})")
     print(f"  POT sinkhorn (plain) {ms['pot_plain']:8.1f} ms/trajectory (underflows for small eps)")
-    print(f"  speed-up of OT vs POT sinkhorn_log: {ms['pot_log'] / ms['ot']:.1f}x, "
-          f"vs plain: {ms['pot_plain'] / ms['ot']:.2f}x")  # fmt: skip
-    n = len(trajs)
-    print(f"  -> OT on 1000 trajectories ~ {ms['ot']:.0f} s, TemporalOT ~ {ms['temporalOT']:.0f} s"
-          f" (measured on {n})")  # fmt: skip
+    speedup_log, speedup_plain = ms["pot_log"] / ms["ot"], ms["pot_plain"] / ms["ot"]
+    print(f"  OT speed-up vs POT sinkhorn_log: {speedup_log:.1f}x, vs plain: {speedup_plain:.2f}x")
+    total_ot, total_tot = ms["ot"], ms["temporalOT"]  # ms per trajectory = s per 1000
+    print(f"  -> 1000 trajectories: OT ~ {total_ot:.0f} s, TemporalOT ~ {total_tot:.0f} s")
 
 
 def main() -> None:
@@ -83,12 +85,12 @@ def main() -> None:
     n_trans = args.n_trajs * args.T
     print(f"{args.n_trajs} trajectories x T = {args.T}, T_e = {args.T}, d = {args.d} "
           f"({n_trans:,} transitions)")  # fmt: skip
-    for name, kw in [("segMatch", {}), ("minDist", {}), ("minDist", {"method": "kdtree"})]:
-        t = label_all(om.LABELERS[name], trajs, expert, **kw)
-        print(f"  {name:<8} {kw.get('method', ''):<7} {t:8.2f} s for all ({1e6 * t / n_trans:.2f} us/step)")
-    for metric in ("euclidean",):
-        t = label_all(om.seg_match_reward, trajs, expert, metric=metric)
-        print(f"  segMatch {metric:<9}{t:6.2f} s for all")
+    runs = [("segMatch", "cosine", {}), ("segMatch", "euclidean", {}), ("minDist", "cosine", {}),
+            ("minDist", "cosine", {"method": "kdtree"})]  # fmt: skip
+    for name, metric, kw in runs:
+        t = label_all(om.LABELERS[name], trajs, expert, metric=metric, **kw)
+        how = f"{name} {metric} {kw.get('method', '')}"
+        print(f"  {how:<24} {t:6.2f} s for all ({1e6 * t / n_trans:.2f} us/step)")
     bench_ot(trajs[: args.ot_trajs], expert)
 
 
