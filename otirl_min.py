@@ -112,6 +112,11 @@ def _lse_potential(log_w, f, logits, eps: float, axis: int) -> np.ndarray:
     return eps * (log_w - logsumexp(logits + other / eps, axis=axis))
 
 
+def _kernel(logits, f, g, eps: float) -> np.ndarray:
+    """K_ij = exp((f_i + g_j - C_ij) / eps), the plan before the scalings u, v."""
+    return np.exp(logits + (f[..., :, None] + g[..., None, :]) / eps)
+
+
 def sinkhorn(cost, epsilon=0.01, n_iters=100, a=None, b=None, mask=None, tol=None) -> np.ndarray:
     """Entropic OT plan P = argmin <P, C> - eps H(P) s.t. P1 = a, P^T 1 = b (uniform by default).
 
@@ -147,7 +152,7 @@ def sinkhorn(cost, epsilon=0.01, n_iters=100, a=None, b=None, mask=None, tol=Non
     log_a, log_b = np.log(a), np.log(b)
     f = np.zeros(C.shape[:-2] + (n,))
     g = _lse_potential(log_b, f, logits, epsilon, axis=-2)  # first column half step, exact
-    K = np.exp(logits + (f[..., :, None] + g[..., None, :]) / epsilon)
+    K = _kernel(logits, f, g, epsilon)
     u, v = np.ones_like(f), np.ones_like(g)
     for it in range(int(n_iters)):
         if it > 0:
@@ -155,19 +160,19 @@ def sinkhorn(cost, epsilon=0.01, n_iters=100, a=None, b=None, mask=None, tol=Non
             if not (col > 1e-250).all():  # underflow: absorb, exact log-domain g step
                 f, g = f + epsilon * np.log(u), g + epsilon * np.log(v)
                 g = _lse_potential(log_b, f, logits, epsilon, axis=-2)
-                K = np.exp(logits + (f[..., :, None] + g[..., None, :]) / epsilon)
+                K = _kernel(logits, f, g, epsilon)
                 u, col = np.ones_like(f), K.sum(-2)
             v = b / col
         row = (K @ v[..., None])[..., 0]
         if not (row > 1e-250).all():  # underflow: absorb, exact log-domain f step
             f, g = f + epsilon * np.log(u), g + epsilon * np.log(v)
             f = _lse_potential(log_a, g, logits, epsilon, axis=-1)
-            K = np.exp(logits + (f[..., :, None] + g[..., None, :]) / epsilon)
+            K = _kernel(logits, f, g, epsilon)
             v, row = np.ones_like(g), K.sum(-1)
         u = a / row
         if max(np.abs(np.log(u)).max(), np.abs(np.log(v)).max()) > 30.0:
             f, g = f + epsilon * np.log(u), g + epsilon * np.log(v)
-            K = np.exp(logits + (f[..., :, None] + g[..., None, :]) / epsilon)
+            K = _kernel(logits, f, g, epsilon)
             u, v = np.ones_like(f), np.ones_like(g)
         if tol is not None and (it + 1) % 10 == 0:
             err = np.abs(v * (u[..., None, :] @ K)[..., 0, :] - b).sum(-1).max()
