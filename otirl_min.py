@@ -76,6 +76,14 @@ def _unit_rows(x: np.ndarray, name: str) -> np.ndarray:
     return x / norms
 
 
+def _checked_unit(states, expert, metric: str) -> tuple[np.ndarray, np.ndarray]:
+    """_check_pair, then unit rows for cosine (where Dist is 1 - x.y of the unit vectors)."""
+    states, expert = _check_pair(states, expert, metric)
+    if metric == "cosine":
+        return _unit_rows(states, "states"), _unit_rows(expert, "expert")
+    return states, expert
+
+
 def _pair_dist(x: np.ndarray, y: np.ndarray, metric: str) -> np.ndarray:
     """Dist(x_k, y_k) row by row (x, y already unit-normalised for cosine)."""
     if metric == "cosine":
@@ -85,11 +93,11 @@ def _pair_dist(x: np.ndarray, y: np.ndarray, metric: str) -> np.ndarray:
 
 def cost_matrix(x, y, metric: str = "cosine") -> np.ndarray:
     """(n, m) costs c(x_i, y_j). cosine: 1 - x.y/(|x||y|) in [0, 2]; euclidean: |x - y|_2."""
-    x, y = _check_pair(x, y, metric)
+    x, y = _checked_unit(x, y, metric)
     if metric == "cosine":
         # PAPER: OTR uses OTT's Cosine cost, 1 - x.y/(|x||y| + 1e-8), clipped to [0, 2].
         # DEVIATION: no 1e-8 ridge; zero-norm states raise instead of getting cost ~1.
-        return np.clip(1.0 - _unit_rows(x, "states") @ _unit_rows(y, "expert").T, 0.0, 2.0)
+        return np.clip(1.0 - x @ y.T, 0.0, 2.0)
     sq = (x * x).sum(1)[:, None] + (y * y).sum(1)[None, :] - 2.0 * (x @ y.T)
     return np.sqrt(np.maximum(sq, 0.0))
 
@@ -234,9 +242,7 @@ def min_dist_reward(states, expert, metric="cosine", method="brute") -> np.ndarr
     "kdtree": scipy's cKDTree over expert states (App. C.1, O(T log T_e)), fast when d is small.
     For cosine both search unit vectors, where |x - y|^2 = 2 cos-distance keeps the order.
     """
-    states, expert = _check_pair(states, expert, metric)
-    if metric == "cosine":
-        states, expert = _unit_rows(states, "states"), _unit_rows(expert, "expert")
+    states, expert = _checked_unit(states, expert, metric)
     if method == "kdtree":
         d, _ = cKDTree(expert).query(states, k=1)
         return -(0.5 * d * d if metric == "cosine" else d)
@@ -281,13 +287,6 @@ def _window_min_dist(states, expert, bounds: np.ndarray, metric: str) -> np.ndar
     expert_idx = np.repeat(bounds[:, 0], lengths) + offsets
     d = _pair_dist(states[agent_idx], expert[expert_idx], metric)
     return np.minimum.reduceat(d, np.cumsum(lengths) - lengths)
-
-
-def _checked_unit(states, expert, metric):
-    states, expert = _check_pair(states, expert, metric)
-    if metric == "cosine":
-        return _unit_rows(states, "states"), _unit_rows(expert, "expert")
-    return states, expert
 
 
 def seg_match_reward(states, expert, metric="cosine") -> np.ndarray:
