@@ -733,8 +733,6 @@ def load_dataset(env: str, path: str | None = None) -> dict[str, np.ndarray]:
         return _load_minari(info)
     if path is not None and not Path(path).exists():
         raise FileNotFoundError(f"--dataset {path}: no such file")
-    if path is None and info.filename is None:
-        raise ValueError(f"{env} has no D4RL file; pass --dataset PATH")
     file = Path(path) if path is not None else _find_file(info)
     return qlearning_dataset(_read_hdf5(file, info), info.domain, info.max_episode_steps)
 
