@@ -28,7 +28,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 import tyro
 
-from otirl_min import dataset_dir  # $D4RL_DATASET_DIR or ~/.d4rl/datasets
+from otirl_min import LOCAL_IDS, dataset_dir  # dataset_dir: $D4RL_DATASET_DIR or ~/.d4rl/datasets
 
 ENVS = {"hopper": "Hopper-v5", "halfcheetah": "HalfCheetah-v5", "walker2d": "Walker2d-v5"}
 RECIPES = ("random", "medium", "medium-replay", "expert", "medium-expert")
@@ -383,8 +383,7 @@ def export(args: ExportArgs) -> None:
 def parse_id(env_id: str) -> tuple[str, str]:
     m = re.fullmatch(rf"({'|'.join(ENVS)})-({'|'.join(RECIPES)})-local", env_id)
     if m is None:
-        known = [f"{e}-{r}-local" for e in ENVS for r in RECIPES]
-        raise ValueError(f"unknown local dataset id {env_id!r}; known ids: {', '.join(known)}")
+        raise ValueError(f"unknown local dataset id {env_id!r}; known ids: {', '.join(LOCAL_IDS)}")
     return m.group(1), m.group(2)
 
 
