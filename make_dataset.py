@@ -28,7 +28,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 import tyro
 
-from otirl_min import LOCAL_IDS, dataset_dir  # dataset_dir: $D4RL_DATASET_DIR or ~/.d4rl/datasets
+from offline_data import LOCAL_IDS, dataset_dir  # dataset_dir: $D4RL_DATASET_DIR or ~/.d4rl/datasets
 
 ENVS = {"hopper": "Hopper-v5", "halfcheetah": "HalfCheetah-v5", "walker2d": "Walker2d-v5"}
 RECIPES = ("random", "medium", "medium-replay", "expert", "medium-expert")
@@ -119,8 +119,9 @@ class EnsembleCritic(nn.Module):
 
     def __init__(self, in_dim: int, hidden: int = 256, n: int = 2):
         super().__init__()
-        # DEVIATION (speed only): measured on 1 CPU thread, E separate Linear stacks are ~25% faster
-        # than one batched torch.baddbmm ensemble (2.4 vs 3.2 ms fwd+bwd at batch 256), so no bmm.
+        # Separate Linear stacks: on 1 CPU thread they take the same time as iql.py's baddbmm
+        # ensemble (2.16-2.18 vs 2.01-2.20 ms fwd+bwd, twin 2x256 critics, batch 256, measured
+        # twice, alternating), so the plainer form is kept here.
         self.qs = nn.ModuleList(mlp(in_dim, 1, hidden) for _ in range(n))
 
     def forward(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:

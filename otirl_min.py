@@ -11,10 +11,10 @@ given as (T, d) and (T_e, d) arrays of states, to raw rewards r (T,), r <= 0 (pa
               expert segments                                                               (§4.2)
 
 plus the general window form W(t) of Appendix C.2, multi-expert selection (§5.3), squashing
-alpha*exp(beta*r) (App. A.1) and the Gaussian smoothing of online Seg-match (App. B.1).
-Sections 6-7 are the offline data path shared by iql.py: D4RL/Minari/local datasets read with h5py
-as OTR read them (`load_dataset`), their evaluation envs and scores, and `relabel`, which turns a
-dataset's true rewards into the paper's post-processed IRL rewards (§5.1, App. A.1).
+alpha*exp(beta*r) (App. A.1) and the Gaussian smoothing of online Seg-match (App. B.1). Section 6,
+`relabel`, turns a dataset's true rewards into the paper's post-processed IRL rewards (§5.1,
+App. A.1). This file imports nothing of the project: datasets, their envs and scores are in
+offline_data.py, the learners in iql.py.
 
     >>> import numpy as np, otirl_min
     >>> r = otirl_min.seg_match_reward(np.random.rand(500, 17), np.random.rand(1000, 17))
@@ -22,13 +22,10 @@ dataset's true rewards into the paper's post-processed IRL rewards (§5.1, App. 
 
 from __future__ import annotations
 
-import dataclasses
-import functools
-import json
-import os
+import numbers
 import time
+import warnings
 from collections.abc import Callable, Sequence
-from pathlib import Path
 
 import numpy as np
 from scipy.ndimage import gaussian_filter1d
@@ -102,7 +99,31 @@ def cost_matrix(x, y, metric: str = "cosine") -> np.ndarray:
     return np.sqrt(np.maximum(sq, 0.0))
 
 
+def _as_int(x, name: str, minimum: int) -> int:
+    """An integer >= minimum (NumPy integers too; floats and bools are refused, not truncated)."""
+    if isinstance(x, bool) or not isinstance(x, numbers.Integral):
+        raise ValueError(f"{name} must be an integer, got {x!r}")
+    if x < minimum:
+        raise ValueError(f"{name} must be >= {minimum}, got {x}")
+    return int(x)
+
+
+def _finite_1d(r, name: str) -> np.ndarray:
+    r = np.asarray(r, dtype=np.float64)
+    if not np.isfinite(r).all():
+        raise ValueError(f"{name} has NaN/inf entries at {np.flatnonzero(~np.isfinite(r))[:10]}")
+    return r
+
+
 # ===== 2. Entropic optimal transport: Sinkhorn in the log domain =====
+_TINY = 1e-250  # a kernel sum below this has underflowed (float64 subnormals start at 2e-308)
+_LOG_BOUND = 30.0  # scalings outside [e^-30, e^30] are folded back into the potentials
+# Column-marginal L1 error above which `relabel` warns that Sinkhorn has not converged. The paper's
+# setting (eps = 0.01, 100 iterations) leaves a few 1e-2 on MuJoCo trajectories, which is OTR's own
+# reward; eps = 1e-3 leaves ~0.3, where the reward is tens of percent off the converged one.
+SINKHORN_WARN_ERROR = 0.1
+
+
 def _uniform(n: int) -> np.ndarray:
     return np.full(n, 1.0 / n)
 
@@ -114,9 +135,12 @@ def _marginal(w, n: int, name: str) -> np.ndarray:
     return w
 
 
-def _lse_potential(log_w, f, logits, eps: float, axis: int) -> np.ndarray:
-    """Exact log-domain half step: the potential that makes the plan's marginal on `axis` w."""
-    other = np.expand_dims(f, axis=-2 if axis == -1 else -1)
+def _lse_potential(log_w, other, logits, eps: float, axis: int) -> np.ndarray:
+    """Exact log-domain half step: the potential that makes the plan's marginal on `axis` w.
+
+    axis -1 (rows): f_i = eps (log a_i - lse_j (g_j - C_ij)/eps); axis -2 (columns): g likewise.
+    """
+    other = np.expand_dims(other, axis=-2 if axis == -1 else -1)
     return eps * (log_w - logsumexp(logits + other / eps, axis=axis))
 
 
@@ -125,30 +149,18 @@ def _kernel(logits, f, g, eps: float) -> np.ndarray:
     return np.exp(logits + (f[..., :, None] + g[..., None, :]) / eps)
 
 
-def sinkhorn(cost, epsilon=0.01, n_iters=100, a=None, b=None, mask=None, tol=None) -> np.ndarray:
-    """Entropic OT plan P = argmin <P, C> - eps H(P) s.t. P1 = a, P^T 1 = b (uniform by default).
+def _absorb(pots: list, scales: list, eps: float) -> list:
+    """Fold the scalings into the potentials: f + eps log u, g + eps log v (same plan)."""
+    return [p + eps * np.log(s) for p, s in zip(pots, scales, strict=True)]
 
-    `cost` is (n, m), or (B, n, m) to solve B problems of the same shape at once. `mask` (bool,
-    same shape) forbids the False pairs (zero mass). Each iteration updates the expert side g then
-    the agent side f, as OTT and TemporalOT do, so the rows of P sum exactly to a. `tol` stops early
-    once the column-marginal L1 error is below it (checked every 10 iterations).
 
-    The potentials f, g live in the log domain; between "absorptions" the iterations run on the
-    kernel K = exp((f_i + g_j - C_ij)/eps) with scalings u, v (log-stabilised Sinkhorn, Schmitzer
-    2019): one matrix-vector product per half step instead of an exp per entry, and the same
-    iterates as the pure log-domain algorithm. When a scaling leaves [e^-30, e^30] or a kernel sum
-    underflows, it is absorbed into f, g and the half step is redone exactly with logsumexp, which
-    keeps it stable at eps = 1e-3 with costs up to 2 (exp(-2000) would underflow in a plain kernel).
-    """
+def _sinkhorn_logits(cost, epsilon, mask) -> np.ndarray:
+    """-C/eps with forbidden pairs at -inf, shifted so its largest entry is 0 (same plan)."""
     C = np.asarray(cost, dtype=np.float64)
     if C.ndim < 2 or 0 in C.shape or not np.isfinite(C).all():
         raise ValueError(f"cost must be a finite non-empty (n, m) array, got shape {C.shape}")
     if not epsilon > 0:
         raise ValueError(f"epsilon must be > 0, got {epsilon}")
-    if int(n_iters) < 1:
-        raise ValueError(f"n_iters must be >= 1, got {n_iters}")
-    n, m = C.shape[-2:]
-    a, b = _marginal(a, n, "a"), _marginal(b, m, "b")
     logits = -C / epsilon
     if mask is not None:
         mask = np.asarray(mask)
@@ -157,50 +169,84 @@ def sinkhorn(cost, epsilon=0.01, n_iters=100, a=None, b=None, mask=None, tol=Non
         if not (mask.any(axis=-1).all() and mask.any(axis=-2).all()):
             raise ValueError("mask leaves a row or column without any allowed pair")
         logits = np.where(mask, logits, -np.inf)
-    log_a, log_b = np.log(a), np.log(b)
-    f = np.zeros(C.shape[:-2] + (n,))
-    g = _lse_potential(log_b, f, logits, epsilon, axis=-2)  # first column half step, exact
-    K = _kernel(logits, f, g, epsilon)
-    u, v = np.ones_like(f), np.ones_like(g)
-    for it in range(int(n_iters)):
-        if it > 0:
-            col = (u[..., None, :] @ K)[..., 0, :]
-            if not (col > 1e-250).all():  # underflow: absorb, exact log-domain g step
-                f, g = f + epsilon * np.log(u), g + epsilon * np.log(v)
-                g = _lse_potential(log_b, f, logits, epsilon, axis=-2)
-                K = _kernel(logits, f, g, epsilon)
-                u, col = np.ones_like(f), K.sum(-2)
-            v = b / col
-        row = (K @ v[..., None])[..., 0]
-        if not (row > 1e-250).all():  # underflow: absorb, exact log-domain f step
-            f, g = f + epsilon * np.log(u), g + epsilon * np.log(v)
-            f = _lse_potential(log_a, g, logits, epsilon, axis=-1)
-            K = _kernel(logits, f, g, epsilon)
-            v, row = np.ones_like(g), K.sum(-1)
-        u = a / row
-        if max(np.abs(np.log(u)).max(), np.abs(np.log(v)).max()) > 30.0:
-            f, g = f + epsilon * np.log(u), g + epsilon * np.log(v)
-            K = _kernel(logits, f, g, epsilon)
-            u, v = np.ones_like(f), np.ones_like(g)
+    return logits - logits.max(axis=(-2, -1), keepdims=True)
+
+
+def sinkhorn(cost, epsilon=0.01, n_iters=100, a=None, b=None, mask=None, tol=None) -> np.ndarray:
+    """Entropic OT plan P = argmin <P, C> - eps H(P) s.t. P1 = a, P^T 1 = b (uniform by default).
+
+    `cost` is (n, m), or (B, n, m) to solve B problems of the same shape at once. `mask` (bool,
+    same shape) forbids the False pairs (zero mass). Each iteration updates the expert side g then
+    the agent side f, as POT, OTT and TemporalOT do, so the rows of P sum exactly to a. `tol` stops
+    early once the column-marginal L1 error is below it (checked every 10 iterations).
+
+    Numerics. The paper's iteration is two log-domain lines per step,
+        g_j = eps (log b_j - lse_i (f_i - C_ij)/eps),
+        f_i = eps (log a_i - lse_j (g_j - C_ij)/eps),
+    an exp per entry per half step. We run the same iterates as scalings of a kernel (log-
+    stabilised Sinkhorn, Schmitzer 2019): P = diag(u) K diag(v), K_ij = exp((f_i + g_j - C_ij)/eps),
+    so that a half step is one matrix-vector product, v = b / K^T u, u = a / K v. When a scaling
+    leaves [e^-30, e^30] it is absorbed into f, g (K recomputed, u = v = 1); when a kernel sum
+    underflows, the scalings are absorbed and that half step is taken exactly as the log-domain
+    line above. This is stable at eps = 1e-3 with costs up to 2, where exp(-2000) underflows.
+    """
+    logits = _sinkhorn_logits(cost, epsilon, mask)
+    n_iters = _as_int(n_iters, "n_iters", 1)
+    n, m = logits.shape[-2:]
+    marg = [_marginal(a, n, "a"), _marginal(b, m, "b")]  # index 0: agent side f, 1: expert side g
+    pots = [np.zeros(logits.shape[:-2] + (n,)), np.zeros(logits.shape[:-2] + (m,))]
+    scales, K = [np.ones_like(p) for p in pots], _kernel(logits, *pots, epsilon)
+    for it in range(n_iters):
+        for side in (1, 0):  # PAPER/POT/OTT: the expert side g first, then the agent side f
+            u, v = scales
+            sums = (u[..., None, :] @ K)[..., 0, :] if side == 1 else (K @ v[..., None])[..., 0]
+            if (sums > _TINY).all():
+                scales[side] = marg[side] / sums
+                continue
+            pots = _absorb(pots, scales, epsilon)
+            axis = -2 if side == 1 else -1
+            pots[side] = _lse_potential(np.log(marg[side]), pots[1 - side], logits, epsilon, axis)
+            scales, K = [np.ones_like(p) for p in pots], _kernel(logits, *pots, epsilon)
+        if max(np.abs(np.log(s)).max() for s in scales) > _LOG_BOUND:
+            pots = _absorb(pots, scales, epsilon)
+            scales, K = [np.ones_like(p) for p in pots], _kernel(logits, *pots, epsilon)
         if tol is not None and (it + 1) % 10 == 0:
-            err = np.abs(v * (u[..., None, :] @ K)[..., 0, :] - b).sum(-1).max()
-            if err < tol:
+            P = scales[0][..., :, None] * K * scales[1][..., None, :]
+            if column_error(P, marg[1]) < tol:
                 break
-    return u[..., :, None] * K * v[..., None, :]
+    return scales[0][..., :, None] * K * scales[1][..., None, :]
+
+
+def column_error(P: np.ndarray, b=None) -> float:
+    """L1 error of the plan's expert-side marginal, sum_j |sum_i P_ij - b_j| (max over a batch);
+    the rows are exact after each iteration, so this says how far Sinkhorn is from converging."""
+    b = _uniform(P.shape[-1]) if b is None else b
+    return float(np.abs(P.sum(-2) - b).sum(-1).max())
 
 
 # ===== 3. OT-based labelers: OTR and TemporalOT =====
-def ot_reward(states, expert, metric="cosine", epsilon=0.01, n_iters=100) -> np.ndarray:
-    """OTR (paper §3.1): r_i = -sum_j C_ij mu*_ij with uniform marginals 1/T and 1/T_e."""
+def _transport_reward(C, mask, epsilon, n_iters, tol, return_error):
+    P = sinkhorn(C, epsilon, n_iters, mask=mask, tol=tol)
+    r = -(P * C).sum(axis=1)
+    return (r, column_error(P)) if return_error else r
+
+
+def ot_reward(
+    states, expert, metric="cosine", epsilon=0.01, n_iters=100, tol=None, return_error=False
+):
+    """OTR (paper §3.1): r_i = -sum_j C_ij mu*_ij with uniform marginals 1/T and 1/T_e.
+
+    tol: stop Sinkhorn early at this column-marginal error; return_error: also return the error
+    the plan was left with (see `column_error`), as (r, error).
+    """
     C = cost_matrix(states, expert, metric)
     # PAPER: eq. of §3.1. OTR solves with OTT (eps = 0.01 absolute, 100 iterations, log domain).
-    return -(sinkhorn(C, epsilon, n_iters) * C).sum(axis=1)
+    return _transport_reward(C, None, epsilon, n_iters, tol, return_error)
 
 
 def context_cost(C: np.ndarray, context: int) -> np.ndarray:
     """C~_ij = (1/k_c) sum_{h<k_c} C_{min(i+h, T-1), min(j+h, T_e-1)} (TemporalOT's clamping)."""
-    if int(context) < 1:
-        raise ValueError(f"context (k_c) must be >= 1, got {context}")
+    context = _as_int(context, "context (k_c)", 1)
     T, Te = C.shape
     rows, cols = np.arange(T), np.arange(Te)
     shifted = (
@@ -211,8 +257,7 @@ def context_cost(C: np.ndarray, context: int) -> np.ndarray:
 
 def band_mask(T: int, Te: int, mask_width: int) -> np.ndarray:
     """(T, T_e) bool band of half-width k_m around the diagonal of the T x T_e rectangle."""
-    if int(mask_width) < 0:
-        raise ValueError(f"mask_width (k_m) must be >= 0, got {mask_width}")
+    mask_width = _as_int(mask_width, "mask_width (k_m)", 0)
     i, j = np.arange(T)[:, None], np.arange(Te)[None, :]
     # PAPER: M_ij = 1 iff |i - j| <= k_m, for T = T_e (TemporalOT's square mask).
     # DEVIATION: the paper applies TemporalOT offline, where T != T_e, without saying how. We follow
@@ -225,13 +270,24 @@ def band_mask(T: int, Te: int, mask_width: int) -> np.ndarray:
 
 
 def temporal_ot_reward(
-    states, expert, metric="cosine", context=3, mask_width=10, epsilon=0.01, n_iters=100
-) -> np.ndarray:
-    """TemporalOT (paper §3.2): context cost, band-masked Sinkhorn, r_i = -sum_j C~_ij mu*_ij."""
+    states,
+    expert,
+    metric="cosine",
+    context=3,
+    mask_width=10,
+    epsilon=0.01,
+    n_iters=100,
+    tol=None,
+    return_error=False,
+):
+    """TemporalOT (paper §3.2): context cost, band-masked Sinkhorn, r_i = -sum_j C~_ij mu*_ij.
+
+    tol and return_error as in `ot_reward`.
+    """
     C = context_cost(cost_matrix(states, expert, metric), context)
     mask = band_mask(*C.shape, mask_width)
     # PAPER: TemporalOT's defaults: k_c = 3, k_m = 10, eps = 0.01, 100 iterations.
-    return -(sinkhorn(C, epsilon, n_iters, mask=mask) * C).sum(axis=1)
+    return _transport_reward(C, mask, epsilon, n_iters, tol, return_error)
 
 
 # ===== 4. Optimisation-free labelers: Min-Dist, Seg-match, windows =====
@@ -268,8 +324,7 @@ def segment_bounds(T: int, Te: int) -> np.ndarray:
     (1-based, inclusive); the first l segments are one state longer. For t > T_e (T > T_e) the
     segment is the last expert state.
     """
-    if int(T) < 1 or int(Te) < 1:
-        raise ValueError(f"T and T_e must be >= 1, got T={T}, T_e={Te}")
+    T, Te = _as_int(T, "T", 1), _as_int(Te, "T_e", 1)
     q, rem = divmod(Te, T)  # rem is the paper's l
     k = np.arange(T)  # k = t - 1
     start = k * q + np.minimum(k, rem)
@@ -299,19 +354,25 @@ def window_reward(states, expert, a: int, b: float, c: int, metric="cosine") -> 
     """General window form (App. C.2): r_t = -min_{s^e in W(t)} Dist(s_t, s^e),
     W(t) = {s^e_j : j in [floor(b t) - a, floor(b t) + c] cap [1, T_e]} (t, j 1-based).
 
-    PAPER: beyond the horizon W(t) = {s^e_{T_e}}; we apply this when the window lies past T_e
-    (floor(b t) - a > T_e), which is the paper's t > T_e for Seg-match-like strides and keeps
-    Min-Dist (b = 0, a = 0, c = T_e) a special case for any T. Seg-match is (a, b, c) =
-    (n - 1, n, 0) when T_e = n T and (0, 1, 0) when T >= T_e; for other T_e mod T its segments
-    have t-dependent bounds that constant a, c cannot express.
+    a, c: integers >= 0; b: a finite number >= 0. Seg-match is (a, b, c) = (n - 1, n, 0) when
+    T_e = n T and (0, 1, 0) when T >= T_e; for other T_e mod T its segments have t-dependent
+    bounds that constant a, c cannot express. Min-Dist is (0, 0, T_e).
+
+    PAPER: beyond the horizon W(t) = {s^e_{T_e}}.
+    DEVIATION: we apply that rule when the window lies past T_e (floor(b t) - a > T_e), not when
+    t > T_e: the two agree for Seg-match-like strides, and ours keeps Min-Dist (b = 0) a special
+    case for any T. A window that ends before the expert starts (floor(b t) + c < 1, e.g. t = 1
+    with b < 1 and c = 0) is, mirroring that rule, {s^e_1}; the paper does not define it.
     """
-    if a < 0 or c < 0 or b < 0:
-        raise ValueError(f"a, b, c must be non-negative, got a={a}, b={b}, c={c}")
+    a, c = _as_int(a, "a", 0), _as_int(c, "c", 0)
+    if isinstance(b, bool) or not isinstance(b, numbers.Real) or not (np.isfinite(b) and b >= 0):
+        raise ValueError(f"b must be a finite number >= 0, got {b!r}")
     states, expert = _checked_unit(states, expert, metric)
     Te = len(expert)
     center = np.floor(b * np.arange(1, len(states) + 1)).astype(np.int64)
     lo, hi = np.maximum(center - a, 1), np.minimum(center + c, Te)
-    past = lo > Te
+    before, past = hi < 1, lo > Te  # empty windows: the first / the last expert state
+    lo[before], hi[before] = 1, 1
     lo[past], hi[past] = Te, Te
     return -_window_min_dist(states, expert, np.stack([lo - 1, hi], axis=1), metric)
 
@@ -327,7 +388,7 @@ LABELERS: dict[str, Callable[..., np.ndarray]] = {
 # ===== 5. Post-processing: squashing, multiple experts, smoothing =====
 def squash(r, alpha: float = 1.0, beta: float = 1.0) -> np.ndarray:
     """alpha * exp(beta * r) (App. A.1): maps raw rewards r <= 0 into (0, alpha]."""
-    return alpha * np.exp(beta * np.asarray(r, dtype=np.float64))
+    return alpha * np.exp(beta * _finite_1d(r, "rewards to squash"))
 
 
 def best_expert_rewards(
@@ -335,19 +396,23 @@ def best_expert_rewards(
     experts: Sequence[np.ndarray],
     labeler: Callable[[np.ndarray, np.ndarray], np.ndarray],
     squash_fn: Callable[[np.ndarray], np.ndarray],
+    traj_bounds: np.ndarray | None = None,
 ) -> np.ndarray:
     """Label against every expert and keep the squashed rewards with the highest return.
 
-    PAPER: §5.3 / OTR's aggregate_top_k with k = 1: rewards of one expert, never averaged.
+    PAPER: §5.3 / OTR's aggregate_top_k with k = 1: rewards of one expert, never averaged; the
+    first expert wins a tie. `traj_bounds` (trajectory starts, then len(states)): `states` holds
+    several trajectories and each gets its own best expert; this is only right for a labeler that
+    labels each state on its own (Min-Dist), and lets it label all of them in one pass.
     """
     if len(experts) == 0:
         raise ValueError("best_expert_rewards needs at least one expert trajectory")
-    best, best_return = None, -np.inf
-    for expert in experts:
-        r = squash_fn(labeler(states, expert))
-        if r.sum() > best_return:
-            best, best_return = r, r.sum()
-    return best
+    cand = np.stack([squash_fn(labeler(states, expert)) for expert in experts])  # (K, N)
+    if not np.isfinite(cand).all():
+        raise ValueError("the labeler or squash_fn gave NaN/inf rewards")
+    bounds = np.array([0, cand.shape[1]]) if traj_bounds is None else np.asarray(traj_bounds)
+    best = np.argmax(np.add.reduceat(cand, bounds[:-1], axis=1), axis=0)  # (trajectories,)
+    return cand[np.repeat(best, np.diff(bounds)), np.arange(cand.shape[1])]
 
 
 def gaussian_smooth(r, std: float = 0.5, radius: int | None = None) -> np.ndarray:
@@ -355,7 +420,7 @@ def gaussian_smooth(r, std: float = 0.5, radius: int | None = None) -> np.ndarra
 
     The edges are reflected (scipy's default) so that the first and last steps are not pulled to 0.
     """
-    r = np.asarray(r, dtype=np.float64)
+    r = _finite_1d(r, "rewards to smooth")
     if r.ndim != 1 or r.size == 0:
         raise ValueError(f"rewards must be a non-empty 1-D array, got shape {r.shape}")
     if not std > 0:
@@ -364,428 +429,30 @@ def gaussian_smooth(r, std: float = 0.5, radius: int | None = None) -> np.ndarra
     return gaussian_filter1d(r, sigma=std, radius=radius) if radius > 0 else r.copy()
 
 
-# ===== 6. Offline datasets =====
-# The paper's offline experiments (§5.1) start from D4RL datasets: 9 MuJoCo-v2, 8 Adroit-v1 and 6
-# AntMaze-v2 ones. We read D4RL's HDF5 files with h5py only (no d4rl, gym or mujoco-py) and rebuild
-# `d4rl.qlearning_dataset` as OTR used it. Optional packages (h5py, gymnasium, minari) are imported
-# where they are used, so the labelers above import with NumPy and SciPy only.
-
-D4RL_URL = "http://rail.eecs.berkeley.edu/datasets/offline_rl/"
-
-
-@dataclasses.dataclass(frozen=True)
-class DatasetInfo:
-    """What one dataset id resolves to: the file, its evaluation env and its reference returns."""
-
-    name: str
-    domain: str  # "mujoco" | "adroit" | "antmaze"
-    env_name: str  # gymnasium id used for evaluation
-    ref_min: float  # returns of normalized score 0 and 100 (D4RL's, or Minari's metadata)
-    ref_max: float
-    obs_dim: int
-    act_dim: int
-    max_episode_steps: int
-    filename: str | None  # file name in dataset_dir(); None for Minari datasets
-    url: str | None  # official D4RL download URL; None for local and Minari datasets
-    minari_id: str | None = None  # set for datasets read from the local Minari store
-
-
-# env: (domain, gymnasium evaluation id, obs dim, act dim, horizon = d4rl's max_episode_steps).
-ENVS = {
-    "hopper": ("mujoco", "Hopper-v5", 11, 3, 1000),
-    "halfcheetah": ("mujoco", "HalfCheetah-v5", 17, 6, 1000),
-    "walker2d": ("mujoco", "Walker2d-v5", 17, 6, 1000),
-    "pen": ("adroit", "AdroitHandPen-v1", 45, 24, 100),
-    "door": ("adroit", "AdroitHandDoor-v1", 39, 28, 200),
-    "hammer": ("adroit", "AdroitHandHammer-v1", 46, 26, 200),
-    "relocate": ("adroit", "AdroitHandRelocate-v1", 39, 30, 200),
-    # DEVIATION: gymnasium-robotics' AntMaze samples goal/reset cells and centres the map at (0, 0)
-    # with y up, while D4RL evaluated one fixed goal with the start cell at the origin. Minari's
-    # regenerated AntMaze data live in the gymnasium-robotics frame; D4RL's files do not.
-    "antmaze-umaze": ("antmaze", "AntMaze_UMaze-v4", 29, 8, 700),
-    "antmaze-umaze-diverse": ("antmaze", "AntMaze_UMaze-v4", 29, 8, 700),
-    "antmaze-medium-play": ("antmaze", "AntMaze_Medium-v4", 29, 8, 1000),
-    "antmaze-medium-diverse": ("antmaze", "AntMaze_Medium_Diverse_GR-v4", 29, 8, 1000),
-    "antmaze-large-play": ("antmaze", "AntMaze_Large-v4", 29, 8, 1000),
-    "antmaze-large-diverse": ("antmaze", "AntMaze_Large_Diverse_GR-v4", 29, 8, 1000),
-}
-# PAPER/D4RL: REF_MIN/MAX_SCORE of d4rl/infos.py (v1/v2 MuJoCo copy the -random-v0 entries, Adroit
-# v1 copies -human-v0); every AntMaze set is 0..1 (success).
-D4RL_REF = {
-    "hopper": (-20.272305, 3234.3),
-    "halfcheetah": (-280.178953, 12135.0),
-    "walker2d": (1.629008, 4592.3),
-    "pen": (96.262799, 3076.8331017826877),
-    "door": (-56.512833, 2880.5693087298737),
-    "hammer": (-274.856578, 12794.134825156867),
-    "relocate": (-6.425911, 4233.877797728884),
-    **{k: (0.0, 1.0) for k in ENVS if k.startswith("antmaze")},
-}
-
-# D4RL id -> (env, path under D4RL_URL); the file keeps D4RL's own name (the last part of the URL).
-_MAZE = "Ant_maze_{}_noisy_multistart_{}_multigoal_{}_sparse"
-_ANTMAZE = {  # PAPER/D4RL: umaze False/False, *-play True/False, *-diverse True/True
-    "antmaze-umaze": ("u-maze", False, False),
-    "antmaze-umaze-diverse": ("u-maze", True, True),
-    "antmaze-medium-play": ("big-maze", True, False),
-    "antmaze-medium-diverse": ("big-maze", True, True),
-    "antmaze-large-play": ("hardest-maze", True, False),
-    "antmaze-large-diverse": ("hardest-maze", True, True),
-}
-_MUJOCO_SETS = ("random", "medium", "medium-replay", "medium-expert", "expert")
-_ADROIT = ("pen", "door", "hammer", "relocate")
-D4RL_FILES = {
-    **{
-        f"{e}-{s}-v2": (e, f"gym_mujoco_v2/{e}_{s.replace('-', '_')}-v2.hdf5")
-        for e in ("hopper", "halfcheetah", "walker2d")
-        for s in _MUJOCO_SETS
-    },
-    **{
-        f"{e}-{s}-v1": (e, f"hand_dapg_v1/{e}-{s}-v1.hdf5")
-        for e in _ADROIT
-        for s in ("human", "cloned", "expert")
-    },
-    # v0 Adroit / AntMaze: the versions OTR's own sweeps used.
-    **{f"{e}-human-v0": (e, f"hand_dapg/{e}-v0_demos_clipped.hdf5") for e in _ADROIT},
-    **{f"{e}-cloned-v0": (e, f"hand_dapg/{e}-demos-v0-bc-combined.hdf5") for e in _ADROIT},
-    **{f"{k}-v2": (k, f"ant_maze_v2/{_MAZE.format(*m)}_fixed.hdf5") for k, m in _ANTMAZE.items()},
-    **{f"{k}-v0": (k, f"ant_maze_new/{_MAZE.format(*m)}.hdf5") for k, m in _ANTMAZE.items()},
-}
-# The paper's table names datasets without a version: "hopper-medium" is hopper-medium-v2, etc.
-_ALIASES = {k.rsplit("-", 1)[0]: k for k in D4RL_FILES if k.endswith(("-v2", "-v1"))}
-# make_dataset.py writes these D4RL-format files itself (no download possible).
-LOCAL_IDS = [f"{e}-{s}-local" for e in ("hopper", "halfcheetah", "walker2d") for s in _MUJOCO_SETS]
-# Minari id -> env. MuJoCo sets were regenerated on the v5 envs (not D4RL's data, no
-# medium-replay/-expert); Adroit and AntMaze are D4RL ports (AntMaze regenerated).
-MINARI_IDS = {
-    **{
-        f"mujoco/{e}/{s}-v0": e
-        for e in ("hopper", "halfcheetah", "walker2d")
-        for s in ("simple", "medium", "expert")
-    },
-    **{f"D4RL/{e}/{s}-v2": e for e in _ADROIT for s in ("human", "cloned", "expert")},
-    **{f"D4RL/antmaze/{k[8:]}-v1": k for k in _ANTMAZE},
-}
-
-
-def dataset_dir() -> Path:
-    """Where D4RL files live: $D4RL_DATASET_DIR, else ~/.d4rl/datasets (d4rl's own default)."""
-    return Path(os.environ.get("D4RL_DATASET_DIR", "~/.d4rl/datasets")).expanduser()
-
-
-def _info(name: str, env: str, filename=None, url=None, minari_id=None) -> DatasetInfo:
-    domain, env_name, obs_dim, act_dim, horizon = ENVS[env]
-    ref_min, ref_max = D4RL_REF[env]
-    return DatasetInfo(
-        name,
-        domain,
-        env_name,
-        ref_min,
-        ref_max,
-        obs_dim,
-        act_dim,
-        horizon,
-        filename,
-        url,
-        minari_id,
-    )
-
-
-def _minari_refs(info: DatasetInfo) -> DatasetInfo:
-    """Use the ref_min_score / ref_max_score of a local Minari dataset's metadata when present."""
-    try:
-        from minari.storage import get_dataset_path
-
-        meta_file = Path(get_dataset_path(info.minari_id)) / "data" / "metadata.json"
-        meta = json.loads(meta_file.read_text())
-    except (ImportError, OSError, ValueError):
-        return info
-    if meta.get("ref_min_score") is None or meta.get("ref_max_score") is None:
-        # DEVIATION: without Minari reference scores the normalized score falls back to D4RL's
-        # references of the same env, which do not strictly apply to regenerated MuJoCo data.
-        return info
-    return dataclasses.replace(
-        info, ref_min=float(meta["ref_min_score"]), ref_max=float(meta["ref_max_score"])
-    )
-
-
-def dataset_info(env: str) -> DatasetInfo:
-    """Resolve a dataset id (D4RL, version-less alias, "-local" or Minari) to its DatasetInfo."""
-    name = _ALIASES.get(env, env)
-    if name in D4RL_FILES:
-        key, rel = D4RL_FILES[name]
-        return _info(name, key, filename=rel.rsplit("/", 1)[1], url=D4RL_URL + rel)
-    if name in LOCAL_IDS:
-        return _info(name, name.split("-", 1)[0], filename=f"{name}.hdf5")
-    if name in MINARI_IDS:
-        return _minari_refs(_info(name, MINARI_IDS[name], minari_id=name))
-    known = sorted(D4RL_FILES) + LOCAL_IDS + sorted(MINARI_IDS)
-    raise ValueError(
-        f"unknown dataset id {env!r}; known ids (D4RL ones also without the version, e.g. "
-        f"hopper-medium-replay): {', '.join(known)}"
-    )
-
-
-def normalized_score(info: DatasetInfo, mean_return: float) -> float:
-    """PAPER/D4RL: 100 (R - REF_MIN) / (REF_MAX - REF_MIN)."""
-    return 100.0 * (mean_return - info.ref_min) / (info.ref_max - info.ref_min)
-
-
-def _download(url: str, dest: Path, timeout: float = 5.0) -> str | None:
-    """Try once to fetch `url` to `dest`; return None on success, else the reason it failed."""
-    import urllib.request
-
-    tmp = dest.with_name(dest.name + ".part")
-    try:
-        dest.parent.mkdir(parents=True, exist_ok=True)
-        with (
-            urllib.request.urlopen(url, timeout=timeout) as src,
-            open(tmp, "wb") as out,
-        ):
-            while chunk := src.read(1 << 20):
-                out.write(chunk)
-        tmp.replace(dest)
-        return None
-    except Exception as e:  # noqa: BLE001  (any network/disk failure means "not available")
-        tmp.unlink(missing_ok=True)
-        return f"{type(e).__name__}: {e}"
-
-
-def _find_file(info: DatasetInfo) -> Path:
-    folder = dataset_dir()
-    file = folder / info.filename
-    if file.exists():
-        return file
-    where = f"{folder} ($D4RL_DATASET_DIR, else ~/.d4rl/datasets)"
-    if info.url is None:  # a "-local" id: only make_dataset.py can produce it
-        raise FileNotFoundError(
-            f"dataset file {info.filename!r} not found in {where}. Build it with: "
-            f"python make_dataset.py --env {info.name}  (or pass --dataset PATH)"
-        )
-    reason = _download(info.url, file)
-    if reason is None:
-        return file
-    env, dset = info.name.split("-", 1)[0], info.name.split("-", 1)[1].rsplit("-", 1)[0]
-    local = f"{env}-{dset}-local" if f"{env}-{dset}-local" in LOCAL_IDS else None
-    build = f"python make_dataset.py --env {local or 'hopper-medium-replay-local'}" + (
-        "" if local else " (make_dataset.py builds MuJoCo datasets only)"
-    )
-    raise FileNotFoundError(
-        f"dataset file {info.filename!r} for {info.name!r} not found in {where}, and the "
-        f"download from {info.url} failed ({reason}). Put the file there, pass --dataset PATH "
-        f"to any D4RL-format HDF5 file, or build a local D4RL-format dataset: {build}"
-    )
-
-
-_REQUIRED = ("observations", "actions", "rewards", "terminals")
-
-
-def _read_hdf5(file: Path, info: DatasetInfo) -> dict[str, np.ndarray]:
-    """The D4RL arrays of `file` that the q-learning conversion needs, checked against `info`."""
-    import h5py
-
-    need = _REQUIRED + (("infos/goal",) if info.domain == "antmaze" else ())
-    try:
-        with h5py.File(file, "r") as f:
-            keys = []
-            f.visit(lambda k: keys.append(k) if isinstance(f[k], h5py.Dataset) else None)
-            missing = [k for k in need if k not in keys]
-            if missing:
-                raise ValueError(
-                    f"{file}: missing D4RL keys {missing} (needs {list(need)}, has {sorted(keys)})"
-                )
-            raw = {k: f[k][()] for k in (*need, "timeouts") if k in keys}
-    except OSError as e:
-        raise ValueError(
-            f"{file} is not a readable HDF5 file ({e}): truncated or corrupt, e.g. an interrupted "
-            "download. Delete it and download or build it again."
-        ) from e
-    obs, act = raw["observations"], raw["actions"]
-    n = len(obs)
-    if obs.ndim != 2 or n < 2:
-        raise ValueError(f"{file}: observations must be (N >= 2, obs_dim), got {obs.shape}")
-    if obs.shape[1] != info.obs_dim:
-        raise ValueError(
-            f"{file}: observations have {obs.shape[1]} dims but {info.name} (env {info.env_name}) "
-            f"has {info.obs_dim}: wrong file for this --env?"
-        )
-    if act.shape != (n, info.act_dim):
-        raise ValueError(
-            f"{file}: actions must be ({n}, {info.act_dim}) for {info.name}, got {act.shape}"
-        )
-    for k in ("rewards", "terminals", "timeouts"):
-        if k in raw:
-            raw[k] = raw[k].reshape(-1) if raw[k].size == n else raw[k]
-            if raw[k].shape != (n,):
-                raise ValueError(f"{file}: {k} must have shape ({n},), got {raw[k].shape}")
-    if "infos/goal" in raw and raw["infos/goal"].shape != (n, 2):
-        raise ValueError(f"{file}: infos/goal must be ({n}, 2), got {raw['infos/goal'].shape}")
-    for k in ("observations", "actions", "rewards"):
-        bad = int((~np.isfinite(raw[k])).sum())
-        if bad:
-            raise ValueError(f"{file}: {k} has {bad} NaN/inf entries")
-    return raw
-
-
-def _horizon_finals(terminals: np.ndarray, horizon: int) -> np.ndarray:
-    """Files without `timeouts`: d4rl's step counter, a final step where it reaches horizon - 1.
-
-    d4rl resets the counter to 0 at a final step (skipped) and at a terminal, but then counts the
-    terminal's own row, so an episode after a terminal starts at 1 (a d4rl quirk, kept).
-    """
-    n = len(terminals)
-    final, term_idx = np.zeros(n - 1, dtype=bool), np.flatnonzero(terminals[:-1])
-    s, c = 0, 0  # first row of the episode and the counter there
-    while s < n - 1:  # one iteration per episode
-        f = s + horizon - 1 - c  # the row where the counter reaches horizon - 1
-        k = np.searchsorted(term_idx, s)
-        if k < len(term_idx) and term_idx[k] < f:
-            s, c = term_idx[k] + 1, 1  # a real terminal ends the episode first (and is kept)
-            continue
-        if f < n - 1:
-            final[f] = True
-        s, c = f + 1, 0
-    return final
-
-
-def qlearning_dataset(raw: dict, domain: str, horizon: int = 1000) -> dict[str, np.ndarray]:
-    """D4RL `qlearning_dataset(terminate_on_end=False)` as OTR used it, vectorised, plus
-    "next_actions" (ReBRAC) and "traj_bounds" (IQL/OTR's trajectory split).
-
-    PAPER/OTR (otr/dataset_utils.py): for each row i < N-1 (the last sample is always dropped),
-    skip it if it is a final step (`timeouts[i]`; AntMaze: infos/goal[i] != infos/goal[i+1], the
-    timeout fix), else keep (s_i, a_i, r_i, s_{i+1}, a_{i+1}, terminals[i]), where s_{i+1} =
-    observations[i+1] as d4rl builds it (the file's next_observations is ignored). A trajectory
-    ends after kept row k when |s_{k+1} - next_s_k| > 1e-6 or terminals[k] (and at the end).
-    """
-    obs, act = raw["observations"], raw["actions"]
-    rew, term = raw["rewards"], raw["terminals"].astype(bool)
-    if domain == "antmaze" and "infos/goal" in raw:
-        goal = raw["infos/goal"]
-        final = (goal[:-1] != goal[1:]).any(axis=1)
-    elif "timeouts" in raw:
-        final = raw["timeouts"][:-1].astype(bool)
-    else:
-        final = _horizon_finals(term, horizon)
-    i = np.flatnonzero(~final)  # kept rows, all < N - 1
-    if len(i) == 0:
-        raise ValueError("no transitions left after dropping timeouts and the last sample")
-    out = {
-        "observations": obs[i].astype(np.float32),
-        "actions": act[i].astype(np.float32),
-        "next_observations": obs[i + 1].astype(np.float32),
-        "next_actions": act[i + 1].astype(np.float32),
-        "rewards": rew[i].astype(np.float32),
-        "terminals": term[i].astype(np.float32),
-    }
-    gap = np.linalg.norm(out["observations"][1:] - out["next_observations"][:-1], axis=1)
-    done = np.append((gap > 1e-6) | (out["terminals"][:-1] == 1.0), True)
-    out["traj_bounds"] = np.concatenate([[0], np.flatnonzero(done) + 1]).astype(np.int64)
-    return out
-
-
-def _load_minari(info: DatasetInfo) -> dict[str, np.ndarray]:
-    """A Minari dataset from the local store, flattened to D4RL rows, then qlearning_dataset.
-
-    Minari records episodes explicitly, so an episode's last step is a timeout unless it
-    terminated (d4rl semantics then drop it); the AntMaze goal-change heuristic is not needed.
-    PAPER: AntMaze observations = achieved_goal (xy) ⊕ observation (27), D4RL's 29-dim layout.
-    """
-    try:
-        import minari
-    except ImportError as e:
-        raise ImportError(f"{info.name} needs minari: pip install 'minari==0.5.4'") from e
-    try:
-        ds = minari.load_dataset(info.minari_id)
-    except FileNotFoundError as e:
-        raise FileNotFoundError(
-            f"Minari dataset {info.minari_id!r} is not in the local Minari store "
-            f"($MINARI_DATASETS_PATH, default ~/.minari/datasets): {e}. Download it where there is "
-            f"internet (`pip install 'minari[hf]'; minari download {info.minari_id}`), or build a "
-            "local D4RL-format dataset: python make_dataset.py --env hopper-medium-replay-local"
-        ) from e
-    cols = {k: [] for k in ("observations", "actions", "rewards", "terminals", "timeouts")}
-    for ep in ds.iterate_episodes():
-        o = ep.observations
-        if isinstance(o, dict):
-            o = np.concatenate([o["achieved_goal"], o["observation"]], axis=1)
-        t = len(ep.actions)
-        ends = np.zeros(t, dtype=bool)
-        ends[-1] = True
-        cols["observations"].append(o[:t])
-        cols["actions"].append(ep.actions)
-        cols["rewards"].append(ep.rewards)
-        cols["terminals"].append(np.asarray(ep.terminations, dtype=bool))
-        cols["timeouts"].append(ends & ~np.asarray(ep.terminations, dtype=bool))
-    raw = {k: np.concatenate(v) for k, v in cols.items()}
-    if raw["observations"].shape[1] != info.obs_dim:
-        raise ValueError(
-            f"{info.minari_id}: observations have {raw['observations'].shape[1]} dims but "
-            f"{info.env_name} has {info.obs_dim}"
-        )
-    return qlearning_dataset(raw, "minari", info.max_episode_steps)
-
-
-def load_dataset(env: str, path: str | None = None) -> dict[str, np.ndarray]:
-    """q-learning dataset of `env` (see qlearning_dataset); `path`: any D4RL-format HDF5 file."""
-    info = dataset_info(env)
-    if path is None and info.minari_id is not None:
-        return _load_minari(info)
-    if path is not None and not Path(path).exists():
-        raise FileNotFoundError(f"--dataset {path}: no such file")
-    file = Path(path) if path is not None else _find_file(info)
-    return qlearning_dataset(_read_hdf5(file, info), info.domain, info.max_episode_steps)
-
-
-def make_env(info: DatasetInfo, seed: int | None = None):
-    """The gymnasium evaluation env of a dataset; AntMaze obs flattened to achieved_goal ⊕ obs."""
-    import gymnasium as gym
-
-    kwargs = {}
-    if info.domain in ("adroit", "antmaze"):
-        try:
-            import gymnasium_robotics
-        except ImportError as e:
-            raise ImportError(
-                f"{info.env_name} needs gymnasium-robotics: pip install 'gymnasium-robotics==1.4.2'"
-            ) from e
-        gym.register_envs(gymnasium_robotics)
-    if info.domain == "antmaze":
-        # PAPER/D4RL: an AntMaze return is 1 on success, 0 else (REF 0..1): stop at the goal.
-        kwargs["continuing_task"] = False
-    env = gym.make(info.env_name, max_episode_steps=info.max_episode_steps, **kwargs)
-    if info.domain == "antmaze":
-        space = env.observation_space
-        low = np.concatenate([space["achieved_goal"].low, space["observation"].low])
-        high = np.concatenate([space["achieved_goal"].high, space["observation"].high])
-        env = gym.wrappers.TransformObservation(
-            env,
-            lambda o: np.concatenate([o["achieved_goal"], o["observation"]]),
-            gym.spaces.Box(low, high, dtype=np.float64),
-        )
-    if env.observation_space.shape != (info.obs_dim,):
-        raise ValueError(
-            f"{info.env_name} observations have shape {env.observation_space.shape}, but dataset "
-            f"{info.name} has {info.obs_dim} dims"
-        )
-    if seed is not None:
-        env.reset(seed=seed)
-        env.action_space.seed(seed)
-    return env
-
-
-# ===== 7. Relabeling pipeline =====
+# ===== 6. Relabeling pipeline =====
 # PAPER §5.1 / App. A.1, OTR's train_offline.py: drop the true rewards, take the top-K trajectories
 # of the same dataset as experts, relabel every trajectory with the best expert's squashed rewards,
 # then rescale by 1000 / (max - min relabeled trajectory return) and add the domain's bias.
 REWARDS = ("oracle", *LABELERS)
+DOMAINS = ("mujoco", "adroit", "antmaze")
 
 
 def _traj_returns(r: np.ndarray, bounds: np.ndarray) -> np.ndarray:
     return np.add.reduceat(np.asarray(r, dtype=np.float64), bounds[:-1])
 
 
-def select_experts(dataset: dict, info: DatasetInfo, n_experts: int = 1) -> np.ndarray:
+def _check_bounds(bounds, n: int) -> np.ndarray:
+    bounds = np.asarray(bounds)
+    if bounds.ndim != 1 or not np.issubdtype(bounds.dtype, np.integer):
+        raise ValueError(
+            f"traj_bounds must be a 1-D integer array, got {bounds.dtype} {bounds.shape}"
+        )
+    if len(bounds) < 2 or bounds[0] != 0 or bounds[-1] != n or (np.diff(bounds) <= 0).any():
+        raise ValueError(f"traj_bounds must increase strictly from 0 to {n}")
+    return bounds
+
+
+def select_experts(dataset: dict, domain: str, n_experts: int = 1) -> np.ndarray:
     """Indices of the top-K trajectories by true return, best first.
 
     PAPER/OTR: AntMaze ranks by return / (1e-4 + |xy of the first observation|): trajectories that
@@ -793,9 +460,10 @@ def select_experts(dataset: dict, info: DatasetInfo, n_experts: int = 1) -> np.n
     """
     bounds = dataset["traj_bounds"]
     score = _traj_returns(dataset["rewards"], bounds)
-    if info.domain == "antmaze":
+    if domain == "antmaze":
         score = score / (1e-4 + np.linalg.norm(dataset["observations"][bounds[:-1], :2], axis=1))
-    if not 1 <= n_experts <= len(score):
+    n_experts = _as_int(n_experts, "n_experts", 1)
+    if n_experts > len(score):
         raise ValueError(f"n_experts must be in [1, {len(score)}] (trajectories), got {n_experts}")
     return np.argsort(-score, kind="stable")[:n_experts]
 
@@ -808,21 +476,26 @@ def _spearman(x: np.ndarray, y: np.ndarray) -> float:
     return float(spearmanr(x, y).statistic)
 
 
-def _squash_fn(reward: str, T: int, S: int, antmaze: bool) -> Callable[[np.ndarray], np.ndarray]:
-    """The squashing of App. A.1 / Table 3 for one trajectory of length T (S: obs dim).
+def _pearson(x: np.ndarray, y: np.ndarray) -> float:
+    if len(x) < 2 or np.ptp(x) == 0 or np.ptp(y) == 0:
+        return float("nan")
+    return float(np.corrcoef(x, y)[0, 1])
 
-    PAPER (Table 3): OT and TemporalOT use 5 exp(5 T r / S) with T = 1000, OTR's episode_length
-    (AntMaze: beta = 1 and no /S, OTR's normalize_by_atom=False); Seg-match and Min-Dist exp(r).
-    How T relates to OTR's padding: OTR pads the trajectory and the expert to 1000 atoms with zeros,
-    gives every real atom mass 1/1000 (padding 0), and its last Sinkhorn update makes each plan row
-    sum to exactly 1/1000. So OTR's T r_i = -1000 sum_j C_ij P_ij is minus the plan-weighted mean
-    cost of state i, for any trajectory length n. Our Sinkhorn gives the n real atoms mass 1/n (rows
-    sum exactly to 1/n), so we multiply by T = n, the trajectory's own length: -n r_i is the same
-    mean cost. For full MuJoCo episodes n = 999 ~ 1000; the literal constant 1000 with 1/n masses
-    would sharpen the exponent by 1000/n (5-10x for Adroit's 100-200-step episodes).
-    DEVIATION: the remaining difference is the expert side. OTR's masses n/1000 and m/1000 differ
-    when n != m, so only its rows are exact (unbalanced columns); we solve the balanced problem
-    (columns sum to 1/m). For n = m both plans are the same.
+
+def _squash_fn(reward: str, T: int, S: int, antmaze: bool) -> Callable[[np.ndarray], np.ndarray]:
+    """The squashing of App. A.1 / Table 3 for one trajectory of length T (S: obs size).
+
+    PAPER (Table 3): OT and TemporalOT use 5 exp(5 T r / S) with T = 1000, OTR's episode_length;
+    Seg-match and Min-Dist exp(r).
+    DEVIATION: T is the trajectory's own length n, not the constant 1000. This reproduces OTR:
+    OTR pads the trajectory and the expert to 1000 atoms, gives every real atom mass 1/1000 and
+    its last Sinkhorn update makes each plan row sum to 1/1000, so 1000 r_i is minus the
+    plan-weighted mean cost of state i. Scaling the marginals scales the plan: OTR's plan is
+    (n/1000) times ours (masses 1/n), so 1000 r_OTR = n r_ours (checked against an OTT-style loop
+    to 1e-9, the 1e-8 ridge of OTT's cosine alone). The literal 1000 with our 1/n masses would
+    sharpen the exponent by 1000/n (5-10x for Adroit's 100-200-step episodes).
+    DEVIATION: AntMaze uses beta = 1 without /S (OTR's AntMaze config, normalize_by_atom=False);
+    Table 3 and App. A.1 say 5 exp(5 T r / S) "throughout all experiments".
     """
     if reward in ("ot", "temporalOT"):
         beta = 1.0 if antmaze else 5.0 / S
@@ -830,17 +503,23 @@ def _squash_fn(reward: str, T: int, S: int, antmaze: bool) -> Callable[[np.ndarr
     return lambda raw: squash(raw, alpha=1.0, beta=1.0)
 
 
-def _label_all(obs, bounds, experts, reward, metric, antmaze, verbose) -> np.ndarray:
-    """Squashed rewards of every trajectory against its best-matching expert (K >= 1)."""
+def _label_all(obs, bounds, experts, reward, metric, antmaze, verbose) -> tuple[np.ndarray, float]:
+    """Squashed rewards of every trajectory against its best-matching expert (K >= 1), and the
+    largest Sinkhorn column-marginal error seen (0 for the optimisation-free labelers)."""
     S, lengths, t0 = obs.shape[1], np.diff(bounds), time.perf_counter()
-    labeler = functools.partial(LABELERS[reward], metric=metric)
-    if reward == "minDist":
-        # Min-Dist labels each state on its own, so all N states go against each expert in one
-        # chunked pass; the best expert per trajectory (highest squashed return, first on ties)
-        # is then what best_expert_rewards picks one trajectory at a time.
-        cand = np.stack([_squash_fn(reward, 0, S, antmaze)(labeler(obs, e)) for e in experts])
-        best = np.argmax(np.add.reduceat(cand, bounds[:-1], axis=1), axis=0)
-        return cand[np.repeat(best, lengths), np.arange(len(obs))]
+    if reward == "minDist":  # labels each state on its own: all N states in one chunked pass
+        fn = _squash_fn(reward, 1, S, antmaze)
+        labeler = lambda s, e: min_dist_reward(s, e, metric)  # noqa: E731
+        return best_expert_rewards(obs, experts, labeler, fn, traj_bounds=bounds), 0.0
+    errors = [0.0]
+
+    def labeler(s, e):  # one trajectory against one expert, keeping Sinkhorn's error
+        if reward == "segMatch":
+            return seg_match_reward(s, e, metric)
+        r, error = LABELERS[reward](s, e, metric, return_error=True)
+        errors.append(error)
+        return r
+
     r = np.empty(len(obs))
     for k, (lo, hi) in enumerate(zip(bounds[:-1], bounds[1:], strict=True)):
         fn = _squash_fn(reward, hi - lo, S, antmaze)
@@ -849,12 +528,12 @@ def _label_all(obs, bounds, experts, reward, metric, antmaze, verbose) -> np.nda
         if verbose and slow and (k + 1) % max(1, len(lengths) // 10) == 0:
             elapsed = time.perf_counter() - t0
             print(f"[relabel]   {k + 1}/{len(lengths)} trajectories, {elapsed:.1f} s", flush=True)
-    return r
+    return r, max(errors)
 
 
-def _print_report(stats: dict, reward: str, metric: str, info: DatasetInfo, lengths) -> None:
+def _print_report(stats: dict, reward: str, metric: str, name: str, lengths) -> None:
     print(
-        f"[relabel] {reward} ({metric}, K={max(1, len(stats['expert_indices']))}) on {info.name}: "
+        f"[relabel] {reward} ({metric}, K={max(1, len(stats['expert_indices']))}) on {name}: "
         f"{len(lengths)} trajectories, {lengths.sum()} transitions labeled in "
         f"{stats['labeling_seconds']:.2f} s"
     )
@@ -870,59 +549,103 @@ def _print_report(stats: dict, reward: str, metric: str, info: DatasetInfo, leng
         f"true trajectory returns) = {stats['spearman']:.3f} "
         f"(per-step means: {stats['spearman_per_step']:.3f})"
     )
+    print(
+        f"[relabel]   per-step reward {stats['reward_mean']:.3f} +- {stats['reward_std']:.3f} "
+        f"(true reward {stats['true_reward_mean']:.3f} +- {stats['true_reward_std']:.3f}); "
+        f"Pearson r(per-step relabeled, true) = {stats['pearson_per_step']:.3f}"
+    )
+    if reward in ("ot", "temporalOT"):
+        print(f"[relabel]   largest Sinkhorn column-marginal error {stats['sinkhorn_error']:.3g}")
+
+
+def _warn_unconverged(error: float) -> None:
+    if error > SINKHORN_WARN_ERROR:
+        warnings.warn(
+            f"Sinkhorn did not converge: a plan's column marginals are off by {error:.3g} (L1) "
+            f"> {SINKHORN_WARN_ERROR}; the OT rewards differ from the converged ones. Raise "
+            "n_iters or epsilon (the paper: eps = 0.01, 100 iterations).",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+
+
+def _scale_and_bias(reward: str, returns: np.ndarray, antmaze: bool) -> tuple[float, float]:
+    """PAPER App. A.1: scale 1000 / (max_return - min_return) over the (relabeled) trajectories,
+    bias -2 for AntMaze, 0 otherwise. OTR's oracle (use_dataset_reward): AntMaze scale 1, bias -1.
+    """
+    spread = returns.max() - returns.min()
+    scale = 1.0 if (reward == "oracle" and antmaze) or spread <= 0 else 1000.0 / spread
+    bias = (-1.0 if reward == "oracle" else -2.0) if antmaze else 0.0
+    return scale, bias
 
 
 def relabel(
     dataset: dict,
     reward: str,
-    info: DatasetInfo,
+    domain: str = "mujoco",
     n_experts: int = 1,
     metric: str = "cosine",
+    obs_size: int | None = None,
+    name: str = "dataset",
     verbose: bool = True,
 ) -> tuple[np.ndarray, dict]:
     """Per-transition rewards (N,) float32 for `dataset` after squash, scale and bias, and stats.
 
-    reward: "oracle" (the true rewards, OTR's use_dataset_reward scaling) or a LABELERS name.
+    dataset: "observations" (N, S), "rewards" (N,), "traj_bounds" (trajectory starts, then N), as
+    offline_data.load_dataset returns them. reward: "oracle" (the true rewards, OTR's
+    use_dataset_reward scaling) or a LABELERS name. domain: "mujoco", "adroit" or "antmaze" (the
+    squashing, expert rule and bias depend on it). obs_size: S of OT's squashing (default: the
+    observation size); name: printed in the report.
     """
     if reward not in REWARDS:
         raise ValueError(f"unknown reward {reward!r}; choose one of {REWARDS}")
-    obs, bounds = dataset["observations"], np.asarray(dataset["traj_bounds"])
-    n, lengths = len(obs), np.diff(bounds)
-    if bounds[0] != 0 or bounds[-1] != n or (lengths <= 0).any():
-        raise ValueError(f"traj_bounds must increase strictly from 0 to {n}")
-    antmaze = info.domain == "antmaze"
-    true_returns = _traj_returns(dataset["rewards"], bounds)
+    if domain not in DOMAINS:
+        raise ValueError(f"unknown domain {domain!r}; choose one of {DOMAINS}")
+    obs = np.asarray(dataset["observations"])
+    bounds = _check_bounds(dataset["traj_bounds"], len(obs))
+    lengths, antmaze = np.diff(bounds), domain == "antmaze"
+    true_r = np.asarray(dataset["rewards"], dtype=np.float64)
+    true_returns = _traj_returns(true_r, bounds)
     stats = {"expert_indices": [], "expert_lengths": [], "expert_returns": []}
-    t0 = time.perf_counter()
+    t0, error = time.perf_counter(), 0.0
     if reward == "oracle":
-        # PAPER/OTR use_dataset_reward=True: AntMaze r - 1; others r * 1000 / (max - min return).
-        r = np.asarray(dataset["rewards"], dtype=np.float64)
+        r = true_r
     else:
-        idx = select_experts(dataset, info, n_experts)
+        idx = select_experts(dataset, domain, n_experts)
         stats["expert_indices"] = idx.tolist()
         stats["expert_lengths"] = lengths[idx].tolist()
         stats["expert_returns"] = true_returns[idx].tolist()
         experts = [obs[bounds[k] : bounds[k + 1]] for k in idx]
-        r = _label_all(obs, bounds, experts, reward, metric, antmaze, verbose)
+        if obs_size is not None and obs_size != obs.shape[1]:
+            raise ValueError(f"obs_size {obs_size} != observation size {obs.shape[1]}")
+        r, error = _label_all(obs, bounds, experts, reward, metric, antmaze, verbose)
     seconds = time.perf_counter() - t0
     returns = _traj_returns(r, bounds)
-    spread = returns.max() - returns.min()
-    # PAPER App. A.1: scale 1000 / (max_return - min_return) over the (relabeled) trajectories,
-    # bias -2 for AntMaze, 0 otherwise; OTR's oracle on AntMaze: scale 1, bias -1.
-    scale = 1.0 if (reward == "oracle" and antmaze) or spread <= 0 else 1000.0 / spread
-    bias = (-1.0 if reward == "oracle" else -2.0) if antmaze else 0.0
+    scale, bias = _scale_and_bias(reward, returns, antmaze)
+    final = r * scale + bias
     # How well relabeled returns rank the true ones. Returns grow with length (alive bonuses), so
-    # the rank correlation of per-step means shows whether a labeler ranks beyond length.
+    # the rank correlation of per-step means shows whether a labeler ranks beyond length; a small
+    # per-step spread with a weak correlation to the true reward is a labeler that acts as an
+    # alive bonus (README: the Min-Dist/OT collapse on hopper-medium-replay-local).
     stats.update(
         labeling_seconds=seconds,
         spearman=_spearman(returns, true_returns),
         spearman_per_step=_spearman(returns / lengths, true_returns / lengths),
+        pearson_per_step=_pearson(final, true_r),
+        reward_mean=float(final.mean()),
+        reward_std=float(final.std()),
+        true_reward_mean=float(true_r.mean()),
+        true_reward_std=float(true_r.std()),
+        sinkhorn_error=error,
         scale=scale,
         bias=bias,
-        constant_returns=bool(spread <= 0 and not (reward == "oracle" and antmaze)),
+        constant_returns=bool(
+            returns.max() == returns.min() and not (reward == "oracle" and antmaze)
+        ),
         relabeled_returns=returns,
         true_returns=true_returns,
     )
     if verbose:
-        _print_report(stats, reward, metric, info, lengths)
-    return (r * scale + bias).astype(np.float32), stats
+        _print_report(stats, reward, metric, name, lengths)
+    _warn_unconverged(error)
+    return final.astype(np.float32), stats

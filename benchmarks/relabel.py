@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import offline_data  # noqa: E402
 import otirl_min as om  # noqa: E402
 
 
@@ -63,7 +64,7 @@ def time_load(n_rows=1_000_000, d=17) -> float:
             f["terminals"] = np.zeros(n_rows, dtype=bool)
             f["timeouts"] = timeouts
         t0 = time.perf_counter()
-        data = om.load_dataset("halfcheetah-medium-v2", path=path)
+        data = offline_data.load_dataset("halfcheetah-medium-v2", path=path)
         seconds = time.perf_counter() - t0
     print(
         f"load_dataset: {n_rows} rows -> {len(data['rewards'])} transitions, "
@@ -81,12 +82,11 @@ def main():
     if args.load:
         time_load()
     data = synthetic_dataset()
-    info = om.dataset_info("halfcheetah-medium-v2")
     n_traj = len(data["traj_bounds"]) - 1
     print(f"relabel: {n_traj} trajectories x 1000 steps, obs 17, K = 1, cosine")
     for reward in args.rewards:
         k = min(args.ot_trajectories, n_traj) if reward in ("ot", "temporalOT") else n_traj
-        _, stats = om.relabel(subset(data, k), reward, info, verbose=False)
+        _, stats = om.relabel(subset(data, k), reward, "mujoco", verbose=False)
         s = stats["labeling_seconds"]
         full = f"{s:.2f} s" if k == n_traj else f"~{s * n_traj / k:.0f} s (from {k} trajectories)"
         print(

@@ -1,7 +1,6 @@
-"""Offline data path (otirl_min sections 6-7): D4RL/Minari loading and the relabeling pipeline."""
+"""Offline data path (offline_data.py): the registry, D4RL/Minari loading, local builds, envs."""
 
 import json
-import math
 import os
 
 import h5py
@@ -9,16 +8,16 @@ import numpy as np
 import pytest
 from d4rl_fixtures import reference_qlearning, write_tiny_d4rl
 
-import otirl_min as om
+import offline_data as od
 
-REAL_DOWNLOAD = om._download
+REAL_DOWNLOAD = od._download
 KEYS = ("observations", "actions", "next_observations", "next_actions", "rewards", "terminals")
 
 
 @pytest.fixture(autouse=True)
 def _no_network(monkeypatch, tmp_path):
     """Tests never download: the URL attempt fails at once, and the cache dir is a tmp dir."""
-    monkeypatch.setattr(om, "_download", lambda url, dest, timeout=5.0: "network disabled (test)")
+    monkeypatch.setattr(od, "_download", lambda url, dest, timeout=5.0: "network disabled (test)")
     monkeypatch.setenv("D4RL_DATASET_DIR", str(tmp_path / "d4rl"))
 
 
@@ -47,44 +46,44 @@ def test_registry_knows_the_23_paper_datasets():
     ids = paper_ids()
     assert len(ids) == 23
     for name in ids:
-        info = om.dataset_info(name)
+        info = od.dataset_info(name)
         assert info.name == name and info.url.endswith("/" + info.filename)
         assert info.url.startswith("http://rail.eecs.berkeley.edu/datasets/offline_rl/")
-    hmr = om.dataset_info("hopper-medium-replay-v2")
+    hmr = od.dataset_info("hopper-medium-replay-v2")
     assert hmr.filename == "hopper_medium_replay-v2.hdf5" and hmr.env_name == "Hopper-v5"
     assert (hmr.obs_dim, hmr.act_dim, hmr.max_episode_steps) == (11, 3, 1000)
     assert (hmr.ref_min, hmr.ref_max) == (-20.272305, 3234.3)
-    pen = om.dataset_info("pen-human-v1")
+    pen = od.dataset_info("pen-human-v1")
     assert pen.url.endswith("hand_dapg_v1/pen-human-v1.hdf5") and pen.max_episode_steps == 100
     assert (pen.env_name, pen.obs_dim, pen.act_dim) == ("AdroitHandPen-v1", 45, 24)
-    am = om.dataset_info("antmaze-medium-play-v2")
+    am = od.dataset_info("antmaze-medium-play-v2")
     assert (
         am.filename == "Ant_maze_big-maze_noisy_multistart_True_multigoal_False_sparse_fixed.hdf5"
     )
     assert (am.domain, am.obs_dim, am.act_dim, am.ref_min, am.ref_max) == ("antmaze", 29, 8, 0, 1)
-    assert om.dataset_info("antmaze-umaze-v2").max_episode_steps == 700
-    assert om.dataset_info("hopper-medium") == om.dataset_info("hopper-medium-v2")  # alias
+    assert od.dataset_info("antmaze-umaze-v2").max_episode_steps == 700
+    assert od.dataset_info("hopper-medium") == od.dataset_info("hopper-medium-v2")  # alias
 
 
 def test_registry_local_and_minari_ids_and_unknown():
-    loc = om.dataset_info("walker2d-medium-replay-local")
+    loc = od.dataset_info("walker2d-medium-replay-local")
     assert (loc.filename, loc.url, loc.env_name) == (
         "walker2d-medium-replay-local.hdf5",
         None,
         "Walker2d-v5",
     )
-    assert loc.ref_max == om.dataset_info("walker2d-medium-v2").ref_max
-    assert om.dataset_info("D4RL/antmaze/umaze-v1").env_name == "AntMaze_UMaze-v4"
-    assert om.dataset_info("D4RL/door/cloned-v2").env_name == "AdroitHandDoor-v1"
-    assert om.dataset_info("mujoco/hopper/medium-v0").minari_id == "mujoco/hopper/medium-v0"
+    assert loc.ref_max == od.dataset_info("walker2d-medium-v2").ref_max
+    assert od.dataset_info("D4RL/antmaze/umaze-v1").env_name == "AntMaze_UMaze-v4"
+    assert od.dataset_info("D4RL/door/cloned-v2").env_name == "AdroitHandDoor-v1"
+    assert od.dataset_info("mujoco/hopper/medium-v0").minari_id == "mujoco/hopper/medium-v0"
     with pytest.raises(ValueError, match="unknown dataset id 'hopper-mediun-v2'.*hopper-medium-v2"):
-        om.dataset_info("hopper-mediun-v2")
+        od.dataset_info("hopper-mediun-v2")
 
 
 def test_normalized_score():
-    info = om.dataset_info("hopper-medium-v2")
-    assert om.normalized_score(info, info.ref_max) == pytest.approx(100.0)
-    assert om.normalized_score(info, info.ref_min) == pytest.approx(0.0)
+    info = od.dataset_info("hopper-medium-v2")
+    assert od.normalized_score(info, info.ref_max) == pytest.approx(100.0)
+    assert od.normalized_score(info, info.ref_min) == pytest.approx(0.0)
 
 
 # ----- D4RL HDF5 loading -----
@@ -98,7 +97,7 @@ def _check_equal(d, expected):
 
 def test_tiny_d4rl_exact_transitions_and_bounds(tmp_path):
     exp = write_tiny_d4rl(tmp_path / "tiny.hdf5")
-    d = om.load_dataset("hopper-medium-v2", path=str(tmp_path / "tiny.hdf5"))
+    d = od.load_dataset("hopper-medium-v2", path=str(tmp_path / "tiny.hdf5"))
     # 15 rows: 2 timeout transitions and the last sample dropped; ep 1 keeps its terminal.
     assert exp["n_transitions"] == 12 and len(d["rewards"]) == 12
     np.testing.assert_array_equal(d["traj_bounds"], [0, 4, 7, 11, 12])
@@ -113,11 +112,11 @@ def test_file_in_dataset_dir_and_no_timeouts_key(tmp_path):
     exp = write_tiny_d4rl(tmp_path / "d4rl.hdf5")
     (tmp_path / "d4rl").mkdir()
     os.replace(tmp_path / "d4rl.hdf5", tmp_path / "d4rl" / "hopper_medium-v2.hdf5")
-    _check_equal(om.load_dataset("hopper-medium-v2"), exp)
+    _check_equal(od.load_dataset("hopper-medium-v2"), exp)
     # Without a `timeouts` key, d4rl counts steps: a final step at the horizon (5 here), but after
     # the terminal of episode 1 its count restarts at 1, so episode 2 "times out" one row early.
     raw = {k: v for k, v in exp["raw"].items() if k != "timeouts"}
-    d = om.qlearning_dataset(raw, "mujoco", horizon=5)
+    d = od.qlearning_dataset(raw, "mujoco", horizon=5)
     _check_equal(d, reference_qlearning(raw, horizon=5))
     np.testing.assert_array_equal(d["traj_bounds"], [0, 4, 7, 10, 12])
 
@@ -135,26 +134,26 @@ def test_vectorised_matches_row_by_row_reference(seed):
     }
     for data in (raw, {k: v for k, v in raw.items() if k != "timeouts"}):
         exp = reference_qlearning(data, horizon=7)
-        _check_equal(om.qlearning_dataset(data, "mujoco", horizon=7), exp)
+        _check_equal(od.qlearning_dataset(data, "mujoco", horizon=7), exp)
 
 
 def test_antmaze_goal_change_split(tmp_path):
     exp = write_tiny_d4rl(tmp_path / "maze.hdf5", antmaze=True)
-    d = om.load_dataset("antmaze-umaze-v2", path=str(tmp_path / "maze.hdf5"))
+    d = od.load_dataset("antmaze-umaze-v2", path=str(tmp_path / "maze.hdf5"))
     # Goal changes after rows 4, 7, 12: those transitions are skipped, the episodes split there.
     assert len(d["rewards"]) == exp["n_transitions"] == 11
     np.testing.assert_array_equal(d["traj_bounds"], [0, 4, 6, 10, 11])
     np.testing.assert_array_equal(d["terminals"], np.eye(11)[5])  # the real terminal is kept
     _check_equal(d, exp)
     # timeouts are all False and the ant is not reset, so without the fix they would merge.
-    plain = om.qlearning_dataset(exp["raw"], "mujoco", horizon=1000)
+    plain = od.qlearning_dataset(exp["raw"], "mujoco", horizon=1000)
     assert len(plain["traj_bounds"]) - 1 == 2
 
 
 # ----- clear errors -----
 def test_missing_file_message(tmp_path):
     with pytest.raises(FileNotFoundError) as e:
-        om.load_dataset("hopper-medium-replay-v2")
+        od.load_dataset("hopper-medium-replay-v2")
     msg = str(e.value)
     for part in (
         "hopper_medium_replay-v2.hdf5",
@@ -165,10 +164,10 @@ def test_missing_file_message(tmp_path):
         "--dataset PATH",
     ):
         assert part in msg, part
-    with pytest.raises(FileNotFoundError, match="make_dataset.py --env walker2d-expert-local"):
-        om.load_dataset("walker2d-expert-local")
+    with pytest.raises(FileNotFoundError, match="cannot be built here: no walker2d policies"):
+        od.load_dataset("walker2d-expert-local")  # a local id is built, if a policy is shipped
     with pytest.raises(FileNotFoundError, match="no such file"):
-        om.load_dataset("hopper-medium-v2", path=str(tmp_path / "nope.hdf5"))
+        od.load_dataset("hopper-medium-v2", path=str(tmp_path / "nope.hdf5"))
 
 
 def test_download_fallback_is_used_once(tmp_path, monkeypatch):
@@ -181,9 +180,9 @@ def test_download_fallback_is_used_once(tmp_path, monkeypatch):
         dest.parent.mkdir(parents=True, exist_ok=True)
         dest.write_bytes(src.read_bytes())
 
-    monkeypatch.setattr(om, "_download", fake_download)
-    _check_equal(om.load_dataset("hopper-medium-v2"), exp)
-    assert calls == [(om.dataset_info("hopper-medium-v2").url, 5.0)]
+    monkeypatch.setattr(od, "_download", fake_download)
+    _check_equal(od.load_dataset("hopper-medium-v2"), exp)
+    assert calls == [(od.dataset_info("hopper-medium-v2").url, 5.0)]
 
 
 def test_real_download_helper_reports_failure(tmp_path):
@@ -199,9 +198,9 @@ def test_missing_keys(tmp_path):
             if k != "actions":
                 f.create_dataset(k, data=v)
     with pytest.raises(ValueError, match=r"missing D4RL keys \['actions'\]"):
-        om.load_dataset("hopper-medium-v2", path=str(tmp_path / "b.hdf5"))
+        od.load_dataset("hopper-medium-v2", path=str(tmp_path / "b.hdf5"))
     with pytest.raises(ValueError, match=r"missing D4RL keys \['infos/goal'\]"):
-        om.load_dataset("antmaze-umaze-v2", path=str(write_path(tmp_path, obs_dim=29, act_dim=8)))
+        od.load_dataset("antmaze-umaze-v2", path=str(write_path(tmp_path, obs_dim=29, act_dim=8)))
 
 
 def write_path(tmp_path, **kw):
@@ -214,19 +213,19 @@ def test_truncated_and_corrupt_files(tmp_path):
     data = path.read_bytes()
     path.write_bytes(data[: len(data) // 2])
     with pytest.raises(ValueError, match="truncated or corrupt"):
-        om.load_dataset("hopper-medium-v2", path=str(path))
+        od.load_dataset("hopper-medium-v2", path=str(path))
     path.write_bytes(b"<html>404 Not Found</html>")
     with pytest.raises(ValueError, match="not a readable HDF5 file"):
-        om.load_dataset("hopper-medium-v2", path=str(path))
+        od.load_dataset("hopper-medium-v2", path=str(path))
 
 
 def test_dimension_mismatch(tmp_path):
     path = write_path(tmp_path)  # obs 11, act 3: a hopper file
     with pytest.raises(ValueError, match="observations have 11 dims but halfcheetah-medium-v2"):
-        om.load_dataset("halfcheetah-medium-v2", path=str(path))
+        od.load_dataset("halfcheetah-medium-v2", path=str(path))
     path = write_path(tmp_path, act_dim=4)
     with pytest.raises(ValueError, match=r"actions must be \(15, 3\)"):
-        om.load_dataset("hopper-medium-v2", path=str(path))
+        od.load_dataset("hopper-medium-v2", path=str(path))
 
 
 def test_non_finite_values(tmp_path):
@@ -234,7 +233,7 @@ def test_non_finite_values(tmp_path):
     with h5py.File(tmp_path / "a.hdf5", "r+") as f:
         f["observations"][2, 0] = np.nan
     with pytest.raises(ValueError, match="observations has 1 NaN/inf"):
-        om.load_dataset("hopper-medium-v2", path=str(tmp_path / "a.hdf5"))
+        od.load_dataset("hopper-medium-v2", path=str(tmp_path / "a.hdf5"))
     assert exp["n_transitions"] == 12
 
 
@@ -297,14 +296,14 @@ def test_minari_local_store(tmp_path, monkeypatch):
     except Exception as e:  # noqa: BLE001
         pytest.skip(f"cannot build a local Minari dataset here: {e}")
 
-    d = om.load_dataset("mujoco/hopper/medium-v0")
+    d = od.load_dataset("mujoco/hopper/medium-v0")
     # Truncated episodes lose their last step (d4rl timeout rule), terminal ones keep it.
     np.testing.assert_array_equal(d["traj_bounds"], [0, 4, 7, 10])
     np.testing.assert_array_equal(np.flatnonzero(d["terminals"]), [6])
     ep0 = next(minari.load_dataset("mujoco/hopper/medium-v0").iterate_episodes())
     np.testing.assert_allclose(d["next_observations"][:4], ep0.observations[1:5], rtol=1e-6)
     np.testing.assert_allclose(d["next_actions"][:3], ep0.actions[1:4])
-    maze = om.load_dataset("D4RL/antmaze/umaze-v1")
+    maze = od.load_dataset("D4RL/antmaze/umaze-v1")
     assert maze["observations"].shape == (10, 29)
     ep0 = next(minari.load_dataset("D4RL/antmaze/umaze-v1").iterate_episodes())
     np.testing.assert_allclose(maze["observations"][0, :2], ep0.observations["achieved_goal"][0])
@@ -313,138 +312,41 @@ def test_minari_local_store(tmp_path, monkeypatch):
     meta_file = tmp_path / "minari" / "mujoco" / "hopper" / "medium-v0" / "data" / "metadata.json"
     m = json.loads(meta_file.read_text())
     meta_file.write_text(json.dumps({**m, "ref_min_score": -5.0, "ref_max_score": 3000.0}))
-    info = om.dataset_info("mujoco/hopper/medium-v0")
+    info = od.dataset_info("mujoco/hopper/medium-v0")
     assert (info.ref_min, info.ref_max) == (-5.0, 3000.0)
     with pytest.raises(FileNotFoundError, match="not in the local Minari store"):
-        om.load_dataset("D4RL/pen/human-v2")
+        od.load_dataset("D4RL/pen/human-v2")
 
 
 # ----- evaluation env -----
 def test_make_env_checks_obs_dim():
     pytest.importorskip("mujoco")
-    info = om.dataset_info("hopper-medium-replay-local")
-    env = om.make_env(info, seed=0)
+    info = od.dataset_info("hopper-medium-replay-local")
+    env = od.make_env(info, seed=0)
     assert env.observation_space.shape == (11,)
     env.close()
     import dataclasses
 
     with pytest.raises(ValueError, match="observations have shape"):
-        om.make_env(dataclasses.replace(info, obs_dim=12))
+        od.make_env(dataclasses.replace(info, obs_dim=12))
 
 
-# ----- relabeling pipeline -----
-def tiny_dataset():
-    """Two 2-step trajectories in 2-d: the expert e = (x, y) (true return 2) and one other."""
-    obs = np.array([[1, 0], [0, 1], [1, 1], [1, 1]], dtype=np.float32)
-    return {
-        "observations": obs,
-        "rewards": np.array([1.0, 1.0, 0.0, 0.0], dtype=np.float32),
-        "traj_bounds": np.array([0, 2, 4]),
-    }
+def test_missing_local_dataset_is_built_on_the_spot(tmp_path, capsys):
+    data = od.load_dataset("hopper-medium-replay-local")
+    assert "building it now with make_dataset.py" in capsys.readouterr().out
+    assert (tmp_path / "d4rl" / "hopper-medium-replay-local.hdf5").exists()
+    assert len(data["rewards"]) > 100_000 and data["traj_bounds"][-1] == len(data["rewards"])
+    od.load_dataset("hopper-medium-replay-local")  # now from the file, without building
+    assert "building" not in capsys.readouterr().out
 
 
-C = 1 - 1 / math.sqrt(2)  # cosine distance between (1, 1) and (1, 0) or (0, 1)
-
-
-@pytest.mark.parametrize("reward", ["ot", "temporalOT"])
-def test_relabel_ot_squash_and_scale_by_hand(reward):
-    # The expert against itself: plan = diag(1/2), r = 0 -> 5 exp(0) = 5 per step, return 10.
-    # (1, 1) is at distance C of both expert states: plan uniform 1/4, r_i = -C/2, T r_i = -C,
-    # squashed 5 exp(5 T r / S) = 5 exp(-2.5 C) with S = 2; scale = 1000 / (10 - 10 exp(-2.5 C)).
-    # TemporalOT (k_c = 3, clamped at the end): its context cost is C too; the band covers all.
-    info = om.dataset_info("hopper-medium-v2")
-    r, stats = om.relabel(tiny_dataset(), reward, info, verbose=False)
-    other = 5 * math.exp(-2.5 * C)
-    scale = 1000 / (10 - 2 * other)
-    np.testing.assert_allclose(r, np.array([5, 5, other, other]) * scale, rtol=1e-5)
-    assert stats["scale"] == pytest.approx(scale) and stats["bias"] == 0
-    assert stats["expert_indices"] == [0] and stats["expert_lengths"] == [2]
-    assert stats["expert_returns"] == [2.0] and stats["spearman"] == pytest.approx(1.0)
-    # AntMaze: beta = 1 without /S -> 5 exp(-C); bias -2.
-    r, stats = om.relabel(
-        tiny_dataset(), reward, om.dataset_info("antmaze-umaze-v2"), verbose=False
-    )
-    other = 5 * math.exp(-C)
-    scale = 1000 / (10 - 2 * other)
-    np.testing.assert_allclose(r, np.array([5, 5, other, other]) * scale - 2, rtol=1e-5)
-
-
-@pytest.mark.parametrize("reward", ["segMatch", "minDist"])
-def test_relabel_exp_squash_by_hand(reward):
-    # exp(r): the expert gets exp(0) = 1 per step; (1, 1) gets exp(-C) with either labeler.
-    d = tiny_dataset()
-    r, stats = om.relabel(d, reward, om.dataset_info("hopper-medium-v2"), verbose=False)
-    scale = 1000 / (2 - 2 * math.exp(-C))
-    np.testing.assert_allclose(r, np.array([1, 1, math.exp(-C), math.exp(-C)]) * scale, rtol=1e-5)
-    assert r.dtype == np.float32 and stats["labeling_seconds"] >= 0
-    # Reversed expert states: Seg-match sees distance 1 per step, Min-Dist sees 0.
-    d["observations"] = np.array([[1, 0], [0, 1], [0, 1], [1, 0]], dtype=np.float32)
-    d["rewards"] = np.array([1.0, 1.0, 0.0, 0.1], dtype=np.float32)
-    r, _ = om.relabel(d, reward, om.dataset_info("hopper-medium-v2"), verbose=False)
-    if reward == "segMatch":
-        scale = 1000 / (2 - 2 * math.exp(-1))
-        np.testing.assert_allclose(
-            r, np.array([1, 1, math.exp(-1), math.exp(-1)]) * scale, rtol=1e-5
-        )
-    else:
-        np.testing.assert_allclose(r, np.ones(4), rtol=1e-6)  # equal returns: scale 1
-
-
-def test_oracle_scaling():
-    d = tiny_dataset()
-    d["rewards"] = np.array([3.0, 1.0, 0.5, 0.5], dtype=np.float32)
-    r, stats = om.relabel(d, "oracle", om.dataset_info("walker2d-medium-v2"), verbose=False)
-    np.testing.assert_allclose(r, d["rewards"] * 1000 / (4 - 1), rtol=1e-6)
-    assert stats["spearman"] == pytest.approx(1.0) and stats["expert_indices"] == []
-    assert stats["spearman_per_step"] == pytest.approx(1.0)
-    r, _ = om.relabel(d, "oracle", om.dataset_info("antmaze-large-play-v2"), verbose=False)
-    np.testing.assert_allclose(r, d["rewards"] - 1)  # OTR: AntMaze scale 1, bias -1
-
-
-def test_select_experts_top_k_and_antmaze_rule():
-    # returns 5, 3, 1; first xy at distance 10, 0.1, 1 from the origin.
-    obs = np.zeros((6, 29), dtype=np.float32)
-    obs[[0, 2, 4], :2] = [[10, 0], [0, 0.1], [1, 0]]
-    d = {
-        "observations": obs,
-        "rewards": np.array([2.5, 2.5, 1.5, 1.5, 0.5, 0.5], dtype=np.float32),
-        "traj_bounds": np.array([0, 2, 4, 6]),
-    }
-    assert om.select_experts(d, om.dataset_info("hopper-medium-v2"), 2).tolist() == [0, 1]
-    # AntMaze: return / (1e-4 + |xy|) = 0.5, ~30, ~1 -> trajectory 1, then 2, then 0.
-    assert om.select_experts(d, om.dataset_info("antmaze-umaze-v2"), 3).tolist() == [1, 2, 0]
-    with pytest.raises(ValueError, match="n_experts"):
-        om.select_experts(d, om.dataset_info("hopper-medium-v2"), 4)
-
-
-def test_relabel_multi_expert_matches_best_expert_rewards():
+def test_dataset_hash_sees_any_change():
     rng = np.random.default_rng(0)
-    lengths = [7, 5, 9, 6, 8]
-    obs = rng.normal(size=(sum(lengths), 3)).astype(np.float32)
-    bounds = np.concatenate([[0], np.cumsum(lengths)])
-    d = {"observations": obs, "rewards": rng.uniform(size=len(obs)).astype(np.float32)}
-    d["traj_bounds"] = bounds
-    info = om.dataset_info("hopper-medium-v2")
-    idx = om.select_experts(d, info, 3)
-    experts = [obs[bounds[k] : bounds[k + 1]] for k in idx]
-    for reward in ("minDist", "segMatch"):  # minDist takes the batched path
-        r, stats = om.relabel(d, reward, info, n_experts=3, verbose=False)
-        ref = np.concatenate(
-            [
-                om.best_expert_rewards(obs[lo:hi], experts, om.LABELERS[reward], np.exp)
-                for lo, hi in zip(bounds[:-1], bounds[1:], strict=True)
-            ]
-        )
-        np.testing.assert_allclose(r, ref * stats["scale"], rtol=1e-5)
-
-
-def test_relabel_bad_input_and_printout(capsys):
-    d = tiny_dataset()
-    with pytest.raises(ValueError, match="unknown reward 'OT'"):
-        om.relabel(d, "OT", om.dataset_info("hopper-medium-v2"))
-    om.relabel(d, "segMatch", om.dataset_info("hopper-medium-v2"))
-    out = capsys.readouterr().out
-    assert "labeled in" in out and "length 2, true return 2.0" in out and "Spearman rho" in out
-    d["traj_bounds"] = np.array([0, 3])
-    with pytest.raises(ValueError, match="traj_bounds"):
-        om.relabel(d, "segMatch", om.dataset_info("hopper-medium-v2"))
+    d = {"observations": rng.normal(size=(5, 3)), "rewards": np.ones(5, np.float32)}
+    h = od.dataset_hash(d)
+    assert h == od.dataset_hash({k: v.copy() for k, v in d.items()})
+    d["rewards"][3] = 1.5
+    assert od.dataset_hash(d) != h
+    assert od.dataset_hash({"rewards": np.ones(5, np.float64)}) != od.dataset_hash(
+        {"rewards": np.ones(5, np.float32)}
+    )

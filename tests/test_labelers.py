@@ -304,3 +304,86 @@ def test_sinkhorn_bad_inputs():
         om.sinkhorn(np.full((2, 2), np.inf))
     with pytest.raises(ValueError, match="epsilon"):
         om.ot_reward(np.ones((2, 2)), np.ones((2, 2)), epsilon=-1.0)
+
+
+# ----- review fixes: empty windows, integer and finite checks, Sinkhorn convergence -----
+def _line():  # s_t = t against s^e_j = 10 j (1-D, euclidean): Dist(s_t, s^e_j) = |t - 10 j|
+    return np.arange(1.0, 5.0)[:, None], 10.0 * np.arange(1.0, 5.0)[:, None]
+
+
+@pytest.mark.parametrize(
+    ("a", "b", "c", "expected"),
+    [
+        (0, 0.5, 0, [-9, -8, -7, -16]),  # t = 1: floor(0.5) + 0 = 0 < 1, empty -> s^e_1
+        (2, 0.3, 0, [-9, -8, -7, -6]),  # t = 1..3 empty, t = 4: [1, 1]
+        (0, 0, 0, [-9, -8, -7, -6]),  # every window empty -> s^e_1
+        (0, 0, 4, [-9, -8, -7, -6]),  # Min-Dist
+        (0, 2, 0, [-19, -38, -37, -36]),  # past T_e from t = 3 -> s^e_4
+    ],
+)
+def test_window_reward_empty_windows_by_hand(a, b, c, expected):
+    s, e = _line()
+    np.testing.assert_allclose(om.window_reward(s, e, a, b, c, "euclidean"), expected)
+
+
+@pytest.mark.parametrize(
+    ("a", "b", "c", "match"),
+    [
+        (1.5, 1, 0, "a must be an integer"),
+        (0, 1, 2.0, "c must be an integer"),
+        (True, 1, 0, "a must be an integer"),
+        (-1, 1, 0, "a must be >= 0"),
+        (0, float("nan"), 0, "b must be a finite number"),
+        (0, float("inf"), 0, "b must be a finite number"),
+        (0, -0.5, 0, "b must be a finite number"),
+        (0, "1", 0, "b must be a finite number"),
+    ],
+)
+def test_window_reward_rejects_bad_parameters(a, b, c, match):
+    s, e = _line()
+    with pytest.raises(ValueError, match=match):
+        om.window_reward(s, e, a, b, c, "euclidean")
+
+
+def test_integer_and_nan_checks():
+    with pytest.raises(ValueError, match="T must be an integer"):
+        om.segment_bounds(3.0, 5)
+    assert om.segment_bounds(np.int64(3), 5).dtype.kind == "i"
+    with pytest.raises(ValueError, match="NaN"):
+        om.squash([0.0, np.nan])
+    with pytest.raises(ValueError, match="NaN"):
+        om.gaussian_smooth([1.0, np.inf, 0.0])
+    with pytest.raises(ValueError, match="context"):
+        om.context_cost(np.ones((3, 3)), 2.5)
+    s, e = _line()
+    nan_labeler = lambda x, y: np.full(len(x), np.nan)  # noqa: E731
+    with pytest.raises(ValueError, match="NaN"):
+        om.best_expert_rewards(s, [e, e], nan_labeler, om.squash)
+
+
+def test_best_expert_rewards_per_trajectory_bounds():
+    # Two trajectories of one state each, two experts: each trajectory picks its nearest expert.
+    s = np.array([[1.0], [9.0]])
+    experts = [np.array([[0.0]]), np.array([[10.0]])]
+    label = lambda x, y: om.min_dist_reward(x, y, "euclidean")  # noqa: E731
+    r = om.best_expert_rewards(s, experts, label, om.squash, traj_bounds=np.array([0, 1, 2]))
+    np.testing.assert_allclose(r, np.exp([-1.0, -1.0]))
+    one = om.best_expert_rewards(s, experts, label, om.squash)  # one trajectory: one expert
+    np.testing.assert_allclose(one, np.exp([-1.0, -9.0]))  # ties -> the first expert
+
+
+def test_sinkhorn_error_is_exposed_and_shrinks_with_iterations():
+    x, y = _random(40, 50, seed=3)
+    C = om.cost_matrix(x, y)
+    P = om.sinkhorn(C, 1e-3, 100)
+    assert om.column_error(P) == pytest.approx(np.abs(P.sum(0) - 1 / 50).sum())
+    np.testing.assert_allclose(P.sum(1), 1 / 40, atol=1e-12)  # rows exact after each iteration
+    r, err100 = om.ot_reward(x, y, epsilon=1e-3, return_error=True)
+    _, err5000 = om.ot_reward(x, y, epsilon=1e-3, n_iters=5000, return_error=True)
+    r_tol, err_tol = om.ot_reward(x, y, epsilon=1e-3, n_iters=5000, tol=1e-3, return_error=True)
+    assert err5000 < err_tol < 1e-3 < err100
+    np.testing.assert_allclose(r, om.ot_reward(x, y, epsilon=1e-3))
+    _, e_t = om.temporal_ot_reward(x, y, epsilon=1e-3, return_error=True)
+    assert e_t > 0
+    with pytest.raises(ValueError, match="n_iters must be an integer"):
+        om.sinkhorn(C, n_iters=10.5)

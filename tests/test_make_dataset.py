@@ -97,12 +97,11 @@ def test_medium_replay_and_random(tmp_path):
     assert len(r["rewards"]) == 500 and np.abs(r["actions"]).max() <= 1
 
 
-def test_loads_through_otirl_loader(medium):
-    otirl_min = pytest.importorskip("otirl_min")
-    if not hasattr(otirl_min, "load_dataset"):
-        pytest.skip("otirl_min.load_dataset not written yet")
+def test_loads_through_the_data_module(medium):
+    import offline_data
+
     path, d = medium
-    q = otirl_min.load_dataset("hopper-medium-local", path=str(path))
+    q = offline_data.load_dataset("hopper-medium-local", path=str(path))
     expected = N - 1 - int(d["timeouts"][:-1].sum())  # D4RL: drop timeouts and the last sample
     assert len(q["rewards"]) == len(q["observations"]) == expected
     assert q["traj_bounds"][-1] == expected
