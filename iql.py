@@ -11,16 +11,18 @@ IMPL NOTES
   r + γ·mask·V_new(s') → Polyak on Q_target. CORL (algorithms/offline/iql.py) instead updates V,
   then Q with V(s') from *before* the V step, then the actor with the old advantage; it also uses
   PyTorch default init, log-std in [−20, 2] and per-dataset configs (ALGO_FACTS §1.4).
-- Speed: the twin critics are one ensemble ([2, in, out] weights, one bmm per layer); Adam is fused;
-  the actor and Q steps share one backward and one optimizer call (disjoint parameters and losses,
-  so this equals two separate steps); batches are gathered on-device with a torch.Generator; losses
-  are read back only every --log-every steps. See benchmarks/iql_update.py for measurements.
+- Speed: Adam is fused; the actor and Q steps share one backward and one optimizer call (disjoint
+  parameters and losses, so this equals two separate steps); batches are gathered on-device with a
+  torch.Generator; losses are read back only every --log-every steps. The twin critics are one
+  ensemble ([2, in, out] weights, one batched matmul per layer): as fast as two separate MLPs
+  here (2.0-2.2 ms fwd+bwd either way at batch 256), and it stacks further (e.g. seeds).
+  See benchmarks/iql_update.py for measurements.
 
 Outputs in <out>/<env>__iql__<reward>__<seed>/: TensorBoard events, summary.json (scores per
 evaluation, avg4 = mean of the last four, timings) and checkpoint.pt (overwritten at every
 evaluation; --resume continues from it and ends bitwise equal to an uninterrupted run).
 
-Example: python iql.py --env hopper-medium-replay-v2 --reward segMatch --seed 0
+Example: python iql.py --env hopper-medium-replay-local --reward segMatch --seed 0
 """
 
 from __future__ import annotations
@@ -43,8 +45,10 @@ import tyro
 from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
+import offline_data
 import otirl_min
 
+ALGO = "iql"
 EXP_ADV_MAX = 100.0  # PAPER: advantage weights exp(β·adv) are clipped at 100
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0  # OTR policy (CORL uses -20)
 REWARDS = ("oracle", "ot", "temporalOT", "segMatch", "minDist")
@@ -55,13 +59,11 @@ REWARDS = ("oracle", "ot", "temporalOT", "segMatch", "minDist")
 # Table 3; `--actor-dropout 0.1` gives OTR's Adroit setting.
 # DEVIATION (from OTR, made by the paper itself): state normalization on for MuJoCo and Adroit.
 PRESETS = {
-    "mujoco": dict(temperature=3.0, expectile=0.7, actor_dropout=0.0, normalize_states=True,
-                   eval_every=10_000, eval_episodes=10),
-    "adroit": dict(temperature=0.5, expectile=0.7, actor_dropout=0.0, normalize_states=True,
-                   eval_every=10_000, eval_episodes=10),
-    "antmaze": dict(temperature=10.0, expectile=0.9, actor_dropout=0.0, normalize_states=False,
-                    eval_every=50_000, eval_episodes=100),
-}  # fmt: skip
+    "mujoco": dict(temperature=3.0, expectile=0.7, normalize_states=True, eval_every=10_000),
+    "adroit": dict(temperature=0.5, expectile=0.7, normalize_states=True, eval_every=10_000),
+    "antmaze": dict(temperature=10.0, expectile=0.9, normalize_states=False, eval_every=50_000),
+}
+EVAL_EPISODES = {"mujoco": 10, "adroit": 10, "antmaze": 100}
 
 
 @dataclass
@@ -84,13 +86,13 @@ class Args:
     log_every: int = 1000  # updates between loss logs (each read of a loss is a host sync)
     # Algorithm (PAPER: Table 3 / OTR's IQL); None = the domain preset
     temperature: float | None = None  # inverse temperature β of the AWR weights exp(β·adv)
-    expectile: float | None = None  # expectile τ of the value loss
-    actor_dropout: float | None = None  # dropout after the actor's hidden layers (training only)
+    expectile: float | None = None  # expectile τ of the value loss, in (0, 1)
+    actor_dropout: float = 0.0  # dropout after the actor's hidden layers (training only)
     normalize_states: bool | None = None  # obs ← (obs − mean) / (std + 1e-3), also in evaluation
     batch_size: int = 256  # transitions per update
     hidden_dims: tuple[int, ...] = (256, 256)  # hidden layers of V, Q1, Q2 and the actor
-    gamma: float = 0.99  # discount
-    tau: float = 5e-3  # Polyak rate of the Q target
+    gamma: float = 0.99  # discount, in [0, 1)
+    tau: float = 5e-3  # Polyak rate of the Q target, in (0, 1]
     actor_lr: float = 3e-4  # policy learning rate, cosine-decayed to 0 over --steps
     critic_lr: float = 3e-4  # Q learning rate (constant)
     value_lr: float = 3e-4  # V learning rate (constant)
@@ -100,29 +102,72 @@ class UsageError(Exception):
     """A bad flag or a missing file: printed without a traceback by the command line."""
 
 
+# flag: (what it must be, the test); None (a preset not yet filled) is not checked.
+_AT_LEAST_1 = (">= 1", lambda v: v >= 1)
+_POSITIVE = ("> 0 and finite", lambda v: 0 < v < math.inf)
+CHECKS = {
+    **dict.fromkeys(["steps", "eval_every", "eval_episodes", "eval_max_steps"], _AT_LEAST_1),
+    **dict.fromkeys(["batch_size", "n_experts", "threads", "log_every"], _AT_LEAST_1),
+    **dict.fromkeys(["actor_lr", "critic_lr", "value_lr"], _POSITIVE),
+    "hidden_dims": ("one or more sizes >= 1", lambda v: len(v) > 0 and min(v) >= 1),
+    "expectile": ("in (0, 1)", lambda v: 0 < v < 1),
+    "gamma": ("in [0, 1)", lambda v: 0 <= v < 1),
+    "tau": ("in (0, 1]", lambda v: 0 < v <= 1),
+    "actor_dropout": ("in [0, 1)", lambda v: 0 <= v < 1),
+    "temperature": (">= 0 and finite", lambda v: 0 <= v < math.inf),
+}
+
+
+def check_args(args: Args) -> None:
+    """Refuse values that would crash later or train on nonsense (NaN fails every test)."""
+    for name, (must, ok) in CHECKS.items():
+        value = getattr(args, name)
+        if value is not None and not ok(value):
+            raise UsageError(f"--{name.replace('_', '-')} must be {must}, got {value}")
+
+
 def resolve(args: Args) -> Args:
-    """Fill every None hyperparameter from the preset of the dataset's domain."""
+    """Fill every None hyperparameter from the preset of the dataset's domain, then check all."""
     if args.reward not in REWARDS:
         raise UsageError(f"unknown reward {args.reward!r}; choose from {', '.join(REWARDS)}")
     try:
-        info = otirl_min.dataset_info(args.env)
+        info = offline_data.dataset_info(args.env)
     except ValueError as e:
         raise UsageError(str(e)) from e
-    preset = PRESETS[info.domain]
+    preset = {**PRESETS[info.domain], "eval_episodes": EVAL_EPISODES[info.domain]}
     filled = {k: v for k, v in preset.items() if getattr(args, k) is None}
-    return dataclasses.replace(args, **filled)
+    args = dataclasses.replace(args, **filled)
+    check_args(args)
+    return args
 
 
 # ===== Data =====
-def load_buffer(args: Args, info, rewards: np.ndarray | None = None) -> tuple[torch.Tensor, dict]:
-    """Load and relabel the dataset (unless `rewards` is given, e.g. on resume); pack the rows
-    [obs, act, reward, mask, next_obs] of all transitions into one tensor on the device."""
+@dataclass
+class Buffer:
+    """All transitions as rows [obs, act, reward, mask, next_obs] of one tensor on the device."""
+
+    rows: torch.Tensor
+    obs_mean: torch.Tensor  # state normalization (zeros/ones when off), also used in evaluation
+    obs_std: torch.Tensor
+    rewards: torch.Tensor  # the relabeled rewards (N,), saved in the checkpoint
+    label_info: dict  # relabel()'s statistics
+    data_hash: str  # offline_data.dataset_hash of the loaded dataset
+
+
+def split_batch(batch: torch.Tensor, obs_dim: int, act_dim: int):
+    """Buffer rows -> obs, act, reward, mask, next_obs."""
+    d, a = obs_dim, act_dim
+    return batch[:, :d], batch[:, d : d + a], batch[:, d + a], batch[:, d + a + 1], batch[:, -d:]
+
+
+def load_buffer(args: Args, info, rewards: np.ndarray | None = None) -> Buffer:
+    """Load and relabel the dataset (unless `rewards` is given, e.g. on resume) into a Buffer."""
     label_info: dict = {"labeling_seconds": None}  # on resume: taken from the checkpoint
     try:
-        data = otirl_min.load_dataset(args.env, args.dataset)
+        data = offline_data.load_dataset(args.env, args.dataset)
         if rewards is None:
             rewards, label_info = otirl_min.relabel(
-                data, args.reward, info, n_experts=args.n_experts, metric=args.metric
+                data, args.reward, info.domain, args.n_experts, args.metric, info.obs_dim, info.name
             )
     except (ValueError, FileNotFoundError) as e:
         raise UsageError(str(e)) from e
@@ -137,15 +182,12 @@ def load_buffer(args: Args, info, rewards: np.ndarray | None = None) -> tuple[to
     act = np.clip(data["actions"], -1.0, 1.0)
     mask = 1.0 - data["terminals"]  # PAPER: bootstrap through timeouts, not terminals
     cols = [(obs - mean) / std, act, rewards[:, None], mask[:, None], (next_obs - mean) / std]
-    packed = torch.as_tensor(np.concatenate(cols, 1).astype(np.float32), device=args.device)
-    stats = {"obs_mean": torch.as_tensor(mean, device=args.device),
-             "obs_std": torch.as_tensor(std, device=args.device)}  # fmt: skip
-    return packed, {**stats, "label_info": label_info, "rewards": torch.as_tensor(rewards)}
-
-
-def split_batch(batch: torch.Tensor, obs_dim: int, act_dim: int):
-    d, a = obs_dim, act_dim
-    return batch[:, :d], batch[:, d : d + a], batch[:, d + a], batch[:, d + a + 1], batch[:, -d:]
+    rows = torch.as_tensor(np.concatenate(cols, 1).astype(np.float32), device=args.device)
+    as_tensor = lambda x: torch.as_tensor(x, device=args.device)  # noqa: E731
+    data_hash = offline_data.dataset_hash(data)
+    return Buffer(
+        rows, as_tensor(mean), as_tensor(std), torch.as_tensor(rewards), label_info, data_hash
+    )
 
 
 # ===== Networks =====
@@ -259,9 +301,7 @@ class Agent:
     obs_dim: int
     act_dim: int
 
-    def __post_init__(self):
-        self.target_params = list(self.q_target.parameters())
-        self.online_params = list(self.qf.parameters())
+    STATE = ("vf", "actor", "qf", "q_target", "v_opt", "aq_opt", "scheduler")  # checkpointed
 
 
 def make_agent(obs_dim: int, act_dim: int, args: Args) -> Agent:
@@ -278,8 +318,10 @@ def make_agent(obs_dim: int, act_dim: int, args: Args) -> Agent:
         {"params": list(qf.parameters()), "lr": args.critic_lr},
     ]
     aq_opt = torch.optim.Adam(groups, **fused)
-    # PAPER: cosine decay to 0 on the policy only (optax.cosine_decay_schedule, as OTR).
-    cosine = lambda t: 0.5 * (1 + math.cos(math.pi * min(t, args.steps) / args.steps))  # noqa: E731
+
+    def cosine(t: int) -> float:  # PAPER: cosine decay to 0 on the policy only (as OTR)
+        return 0.5 * (1 + math.cos(math.pi * min(t, args.steps) / args.steps))
+
     scheduler = torch.optim.lr_scheduler.LambdaLR(aq_opt, [cosine, lambda t: 1.0])
     return Agent(vf, actor, qf, q_target, v_opt, aq_opt, scheduler, obs_dim, act_dim)
 
@@ -290,7 +332,14 @@ def optimizer_step(opt: torch.optim.Optimizer, loss: torch.Tensor) -> None:
     opt.step()
 
 
-def update(agent: Agent, batch: torch.Tensor, args: Args) -> dict[str, torch.Tensor]:
+@torch.no_grad()
+def polyak_update(target: nn.Module, online: nn.Module, tau: float) -> None:
+    """θ' ← (1 − τ)·θ' + τ·θ."""
+    for t, p in zip(target.parameters(), online.parameters(), strict=True):
+        t.lerp_(p, tau)
+
+
+def update(agent: Agent, batch: torch.Tensor, args: Args) -> dict:
     """One IQL step in OTR's order (V, actor, Q, Polyak); returns detached losses (no host sync)."""
     obs, act, reward, mask, next_obs = split_batch(batch, agent.obs_dim, agent.act_dim)
     with torch.no_grad():
@@ -305,28 +354,19 @@ def update(agent: Agent, batch: torch.Tensor, args: Args) -> dict[str, torch.Ten
     q_loss = critic_loss(agent.qf(obs, act), target)
     optimizer_step(agent.aq_opt, a_loss + q_loss)  # = separate actor and Q steps (disjoint)
     agent.scheduler.step()
-    torch._foreach_lerp_(agent.target_params, agent.online_params, args.tau)  # Polyak
-    return {"value_loss": v_loss.detach(), "actor_loss": a_loss.detach(),
-            "critic_loss": q_loss.detach(), "advantage": (q - v).mean()}  # fmt: skip
+    polyak_update(agent.q_target, agent.qf, args.tau)
+    losses = {"value_loss": v_loss, "actor_loss": a_loss, "critic_loss": q_loss}
+    return {**{k: v.detach() for k, v in losses.items()}, "advantage": (q - v).mean()}
 
 
 # ===== Evaluation =====
 @torch.no_grad()
-def evaluate(actor: GaussianPolicy, env, data: dict, args: Args, step: int) -> float:
-    """Mean return of the deterministic policy; episode seeds depend on (seed, step, episode) only,
-    so a resumed run sees exactly the same start states."""
+def evaluate(actor: GaussianPolicy, env, buffer: Buffer, args: Args, step: int) -> float:
+    """Mean return of the deterministic policy over --eval-episodes (offline_data's protocol)."""
     actor.eval()
-    returns = []
-    for ep in range(args.eval_episodes):
-        ep_seed = np.random.SeedSequence([args.seed, step, ep]).generate_state(1)[0]
-        obs, _ = env.reset(seed=int(ep_seed))
-        ret, t, done = 0.0, 0, False
-        while not done:
-            action = actor.act(obs, data["obs_mean"], data["obs_std"])
-            obs, r, terminated, truncated, _ = env.step(action)
-            ret, t = ret + float(r), t + 1
-            done = terminated or truncated or t == args.eval_max_steps
-        returns.append(ret)
+    policy = lambda obs: actor.act(obs, buffer.obs_mean, buffer.obs_std)  # noqa: E731
+    key = (args.seed, step)
+    returns = offline_data.evaluate(env, policy, args.eval_episodes, key, args.eval_max_steps)
     actor.train()
     return float(np.mean(returns))
 
@@ -341,37 +381,62 @@ def atomic_write(path: Path, write) -> None:
     os.replace(tmp, path)
 
 
-def save_checkpoint(path: Path, agent: Agent, gen: torch.Generator, data: dict, progress: dict,
-                    args: Args) -> None:  # fmt: skip
-    np_state = np.random.get_state()  # noqa: NPY002
-    state = {name: getattr(agent, name).state_dict() for name in
-             ("vf", "actor", "qf", "q_target", "v_opt", "aq_opt", "scheduler")}  # fmt: skip
-    state["rng"] = {"torch": torch.get_rng_state(), "sampler": gen.get_state(),
-                    "numpy": (np_state[0], torch.as_tensor(np_state[1].astype(np.int64)),
-                              *np_state[2:]), "python": random.getstate()}  # fmt: skip
-    state.update(progress=progress, rewards=data["rewards"], config=dataclasses.asdict(args))
+def rng_state(gen: torch.Generator, device: str) -> dict:
+    np_name, np_keys, *np_rest = np.random.get_state()  # noqa: NPY002
+    state = {
+        "torch": torch.get_rng_state(),
+        "sampler": gen.get_state(),
+        "numpy": (np_name, torch.as_tensor(np_keys.astype(np.int64)), *np_rest),
+        "python": random.getstate(),
+    }
+    if device.startswith("cuda"):  # dropout on the GPU draws from the CUDA generator
+        state["cuda"] = torch.cuda.get_rng_state(device)
+    return state
+
+
+def set_rng_state(gen: torch.Generator, state: dict, device: str) -> None:
+    torch.set_rng_state(state["torch"])
+    gen.set_state(state["sampler"])
+    np_name, np_keys, *np_rest = state["numpy"]
+    np.random.set_state((np_name, np_keys.numpy().astype(np.uint32), *np_rest))  # noqa: NPY002
+    random.setstate(state["python"])
+    if "cuda" in state and device.startswith("cuda"):
+        torch.cuda.set_rng_state(state["cuda"].cpu(), device)
+
+
+def save_checkpoint(path: Path, agent: Agent, gen, buffer: Buffer, progress: dict, args) -> None:
+    state = {name: getattr(agent, name).state_dict() for name in Agent.STATE}
+    state["rng"] = rng_state(gen, args.device)
+    state.update(progress=progress, rewards=buffer.rewards, data_hash=buffer.data_hash)
+    state["config"] = dataclasses.asdict(args)
     atomic_write(path, lambda tmp: torch.save(state, tmp))
 
 
 def load_checkpoint(path: Path, args: Args) -> dict:
-    ckpt = torch.load(path, weights_only=True, map_location=args.device)
+    """The checkpoint of a run to resume, refused (one line) if unreadable or made otherwise."""
+    try:
+        ckpt = torch.load(path, weights_only=True, map_location=args.device)
+        config = ckpt["config"]
+    except Exception as e:  # truncated zip, unpickling error, missing keys: all "unreadable"
+        raise UsageError(
+            f"{path} is not a readable checkpoint ({type(e).__name__}: {str(e)[:120]}); "
+            "delete it to start again, or run without --resume"
+        ) from e
     now = dataclasses.asdict(args)
-    diff = {k: (v, now[k]) for k, v in ckpt["config"].items() if k not in UNCHECKED and now[k] != v
-            and not (isinstance(v, list) and tuple(v) == now[k])}  # fmt: skip
+    diff = {
+        k: (v, now[k])
+        for k, v in config.items()
+        if k not in UNCHECKED and now[k] != v and not (isinstance(v, list) and tuple(v) == now[k])
+    }
     if diff:
         raise UsageError(f"--resume with settings that differ from the checkpoint's: {diff}")
     return ckpt
 
 
-def restore(agent: Agent, gen: torch.Generator, ckpt: dict) -> None:
-    for name in ("vf", "actor", "qf", "q_target", "v_opt", "aq_opt", "scheduler"):
+def restore(agent: Agent, gen: torch.Generator, ckpt: dict, device: str) -> None:
+    for name in Agent.STATE:
         getattr(agent, name).load_state_dict(ckpt[name])
-    rng = ckpt["rng"]
-    torch.set_rng_state(rng["torch"])
-    gen.set_state(rng["sampler"])
-    name, keys, *rest = rng["numpy"]
-    np.random.set_state((name, keys.numpy().astype(np.uint32), *rest))  # noqa: NPY002
-    random.setstate(rng["python"])
+    set_rng_state(gen, ckpt["rng"], device)
 
 
 def summary(args: Args, progress: dict, label_info: dict) -> dict:
@@ -379,16 +444,25 @@ def summary(args: Args, progress: dict, label_info: dict) -> dict:
     last4 = [s["normalized_score"] for s in scores[-4:]]
     train_s = progress["train_seconds"]
     return {
-        "env": args.env, "reward": args.reward, "seed": args.seed, "steps": progress["step"],
-        "total_steps": args.steps, "normalized_scores": scores,
-        "normalized_score_avg4": float(np.mean(last4)) if last4 else None,  # PAPER: avg of last 4
+        "algo": ALGO,
+        "env": args.env,
+        "reward": args.reward,
+        "seed": args.seed,
+        "steps": progress["step"],
+        "total_steps": args.steps,
+        "normalized_scores": scores,
+        "normalized_score_avg4": float(np.mean(last4)) if last4 else None,  # PAPER: last 4
         "normalized_score_last": last4[-1] if last4 else None,
-        "labeling_seconds": progress["labeling_seconds"], "wall_seconds": progress["wall_seconds"],
-        "train_seconds": train_s, "eval_seconds": progress["eval_seconds"],
+        "labeling_seconds": progress["labeling_seconds"],
+        "wall_seconds": progress["wall_seconds"],
+        "train_seconds": train_s,
+        "eval_seconds": progress["eval_seconds"],
         "updates_per_second": progress["step"] / train_s if train_s > 0 else None,
-        "first_losses": progress.get("first_losses"), "label_info": label_info,
-        "config": dataclasses.asdict(args), "torch": torch.__version__,
-    }  # fmt: skip
+        "first_losses": progress.get("first_losses"),
+        "label_info": label_info,
+        "config": dataclasses.asdict(args),
+        "torch": torch.__version__,
+    }
 
 
 def write_summary(path: Path, payload: dict) -> None:
@@ -396,99 +470,151 @@ def write_summary(path: Path, payload: dict) -> None:
     atomic_write(path, lambda tmp: tmp.write_text(text))
 
 
+def _jsonable(x):
+    return x.tolist() if hasattr(x, "tolist") else str(x)
+
+
 # ===== Training =====
+@dataclass
+class Run:
+    """One training run: what it trains, on what, and where it writes."""
+
+    args: Args
+    info: offline_data.DatasetInfo
+    agent: Agent
+    buffer: Buffer
+    gen: torch.Generator  # the batch sampler's RNG
+    env: object  # the gymnasium evaluation env
+    writer: SummaryWriter
+    progress: dict  # step, history, timings: saved in the checkpoint
+    dir: Path
+    started: float  # time.perf_counter() at start, for wall_seconds
+
+    def save(self) -> None:
+        """Checkpoint and summary.json, both written atomically."""
+        p = self.progress
+        p["wall_seconds"] = p["wall_before"] + time.perf_counter() - self.started
+        save_checkpoint(self.dir / "checkpoint.pt", self.agent, self.gen, self.buffer, p, self.args)
+        write_summary(self.dir / "summary.json", self.summary())
+
+    def summary(self) -> dict:
+        return summary(self.args, self.progress, json.loads(self.progress["label_info"]))
+
+
+def new_progress(label_info: dict) -> dict:
+    """What a run has done so far; label_info is kept as JSON text (a checkpoint holds no dicts
+    of arbitrary objects)."""
+    times = dict(train_seconds=0.0, eval_seconds=0.0, wall_seconds=0.0)
+    labeling = label_info["labeling_seconds"]
+    text = json.dumps(label_info, default=_jsonable)
+    return dict(step=0, history=[], **times, labeling_seconds=labeling, label_info=text)
+
+
 def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed)  # noqa: NPY002
     torch.manual_seed(seed)
 
 
-def log_losses(writer: SummaryWriter, losses: dict, agent: Agent, step: int, sps: float) -> None:
+def log_losses(run: Run, losses: dict, step: int, sps: float) -> None:
     for k, v in losses.items():
-        writer.add_scalar(f"losses/{k}", v.item(), step)
-    writer.add_scalar("charts/actor_lr", agent.aq_opt.param_groups[0]["lr"], step)
-    writer.add_scalar("charts/SPS", sps, step)
+        run.writer.add_scalar(f"losses/{k}", v.item(), step)
+    run.writer.add_scalar("charts/actor_lr", run.agent.aq_opt.param_groups[0]["lr"], step)
+    run.writer.add_scalar("charts/SPS", sps, step)
 
 
-def train(args: Args, agent: Agent, packed, gen, env, info, data, writer, progress, save) -> None:
-    bar = tqdm(total=args.steps, initial=progress["step"], desc=f"{args.env} {args.reward}",
-               mininterval=1 if sys.stderr.isatty() else 60)  # fmt: skip
+def evaluate_and_save(run: Run, step: int) -> float:
+    t_eval = time.perf_counter()
+    ret = evaluate(run.agent.actor, run.env, run.buffer, run.args, step)
+    score = offline_data.normalized_score(run.info, ret)
+    run.progress["eval_seconds"] += time.perf_counter() - t_eval
+    run.progress["history"].append({"step": step, "normalized_score": score, "return": ret})
+    run.progress["step"] = step
+    run.writer.add_scalar("charts/normalized_score", score, step)
+    run.writer.add_scalar("charts/episodic_return", ret, step)
+    run.save()
+    return score
+
+
+def train(run: Run) -> None:
+    args, progress, rows = run.args, run.progress, run.buffer.rows
+    interactive = sys.stderr.isatty()
+    desc, every = f"{args.env} {args.reward}", 1 if interactive else 60
+    bar = tqdm(total=args.steps, initial=progress["step"], desc=desc, mininterval=every)
     t0, n0, sps = time.perf_counter(), progress["step"], 0.0
     for step in range(progress["step"] + 1, args.steps + 1):
-        idx = torch.randint(len(packed), (args.batch_size,), generator=gen, device=packed.device)
-        losses = update(agent, packed.index_select(0, idx), args)
+        idx = torch.randint(len(rows), (args.batch_size,), generator=run.gen, device=rows.device)
+        losses = update(run.agent, rows.index_select(0, idx), args)
         if step == 1:  # kept in summary.json: same seed -> same first losses
             progress["first_losses"] = {k: v.item() for k, v in losses.items()}
         if step % args.log_every == 0 or step == args.steps:
             sps = (step - n0) / (time.perf_counter() - t0)
-            log_losses(writer, losses, agent, step, sps)
+            log_losses(run, losses, step, sps)
             bar.update(step - bar.n)
             bar.set_postfix(SPS=f"{sps:.0f}", refresh=False)
         if step % args.eval_every == 0 or step == args.steps:
             progress["train_seconds"] += time.perf_counter() - t0
-            t_eval = time.perf_counter()
-            ret = evaluate(agent.actor, env, data, args, step)
-            score = otirl_min.normalized_score(info, ret)
-            progress["eval_seconds"] += time.perf_counter() - t_eval
-            progress["history"].append({"step": step, "normalized_score": score, "return": ret})
-            progress["step"] = step
-            writer.add_scalar("charts/normalized_score", score, step)
-            writer.add_scalar("charts/episodic_return", ret, step)
+            score = evaluate_and_save(run, step)
             bar.set_postfix(SPS=f"{sps:.0f}", score=f"{score:.1f}")
-            save(step)
             t0, n0 = time.perf_counter(), step
     bar.close()
 
 
-def main(args: Args) -> dict:
-    """Train IQL as configured by `args`; return the summary (also written to summary.json)."""
-    t_start = time.perf_counter()
-    args = resolve(args)
+def setup_device(args: Args) -> None:
     torch.set_num_threads(args.threads)
-    if args.deterministic and args.device != "cpu":  # the CPU kernels used here are already
-        torch.use_deterministic_algorithms(True)  # deterministic (tests check bitwise equality)
-    info = otirl_min.dataset_info(args.env)
-    run_dir = Path(args.out) / f"{args.env}__iql__{args.reward}__{args.seed}"
+    if args.device.startswith("cuda"):
+        # cuBLAS needs this set before CUDA starts for deterministic algorithms; the CPU kernels
+        # used here are deterministic already (tests check bitwise equality).
+        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+        if not torch.cuda.is_available():
+            raise UsageError(f"--device {args.device}: CUDA is not available in this torch build")
+        if args.deterministic:
+            torch.use_deterministic_algorithms(True)
+
+
+def start_run(args: Args) -> Run:
+    """Resolve flags, load (or resume) everything a run needs and open its outputs."""
+    started = time.perf_counter()
+    args = resolve(args)
+    setup_device(args)
+    info = offline_data.dataset_info(args.env)
+    run_dir = Path(args.out) / f"{args.env}__{ALGO}__{args.reward}__{args.seed}"
     ckpt_path = run_dir / "checkpoint.pt"
     ckpt = load_checkpoint(ckpt_path, args) if args.resume and ckpt_path.exists() else None
     if args.resume and ckpt is None:
         print(f"iql.py: no checkpoint in {run_dir}, starting from scratch", file=sys.stderr)
     seed_everything(args.seed)
-    packed, data = load_buffer(args, info, None if ckpt is None else ckpt["rewards"].numpy())
-    progress = {"step": 0, "history": [], "train_seconds": 0.0, "eval_seconds": 0.0,
-                "wall_seconds": 0.0, "labeling_seconds": data["label_info"]["labeling_seconds"],
-                "label_info": json.dumps(data["label_info"], default=_jsonable)}  # fmt: skip
+    buffer = load_buffer(args, info, None if ckpt is None else ckpt["rewards"].numpy())
+    if ckpt is not None and ckpt.get("data_hash") != buffer.data_hash:
+        raise UsageError(
+            f"--resume: the dataset differs from the one {ckpt_path} was trained on (content "
+            "hash); resume with the same file, or start a new run without --resume"
+        )
+    progress = new_progress(buffer.label_info)
     seed_everything(args.seed)
     agent = make_agent(info.obs_dim, info.act_dim, args)
     gen = torch.Generator(device=args.device).manual_seed(args.seed)
     if ckpt is not None:
-        restore(agent, gen, ckpt)
+        restore(agent, gen, ckpt, args.device)
         progress = ckpt["progress"]
-    wall0 = progress["wall_seconds"]
-    env = otirl_min.make_env(info, seed=args.seed)
+    progress["wall_before"] = progress["wall_seconds"]
+    env = offline_data.make_env(info, seed=args.seed)
     run_dir.mkdir(parents=True, exist_ok=True)
     writer = SummaryWriter(str(run_dir), purge_step=progress["step"])
     if progress["step"] == 0:
-        rows = "\n".join(f"|{k}|{v}|" for k, v in dataclasses.asdict(args).items())
-        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + rows)
-    label_info = json.loads(progress["label_info"])
-
-    def save(step: int) -> None:
-        progress["wall_seconds"] = wall0 + time.perf_counter() - t_start
-        save_checkpoint(ckpt_path, agent, gen, data, progress, args)
-        write_summary(run_dir / "summary.json", summary(args, progress, label_info))
-
-    train(args, agent, packed, gen, env, info, data, writer, progress, save)
-    writer.close()
-    env.close()
-    progress["wall_seconds"] = wall0 + time.perf_counter() - t_start
-    result = summary(args, progress, label_info)
-    write_summary(run_dir / "summary.json", result)
-    return result
+        table = "\n".join(f"|{k}|{v}|" for k, v in dataclasses.asdict(args).items())
+        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + table)
+    return Run(args, info, agent, buffer, gen, env, writer, progress, run_dir, started)
 
 
-def _jsonable(x):
-    return x.tolist() if hasattr(x, "tolist") else str(x)
+def main(args: Args) -> dict:
+    """Train IQL as configured by `args`; return the summary (also written to summary.json)."""
+    run = start_run(args)
+    train(run)
+    run.writer.close()
+    run.env.close()
+    run.save()
+    return run.summary()
 
 
 def cli() -> None:
@@ -497,8 +623,8 @@ def cli() -> None:
     except UsageError as e:
         print(f"iql.py: error: {e}", file=sys.stderr)
         sys.exit(2)
-    print(json.dumps({k: result[k] for k in ("env", "reward", "seed", "steps",
-                                             "normalized_score_avg4")}))  # fmt: skip
+    keys = ("env", "reward", "seed", "steps", "normalized_score_avg4")
+    print(json.dumps({k: result[k] for k in keys}))
 
 
 if __name__ == "__main__":

@@ -28,7 +28,10 @@ import torch.nn as nn
 import torch.nn.functional as F
 import tyro
 
-from offline_data import LOCAL_IDS, dataset_dir  # dataset_dir: $D4RL_DATASET_DIR or ~/.d4rl/datasets
+from offline_data import (
+    LOCAL_IDS,
+    dataset_dir,
+)  # dataset_dir: $D4RL_DATASET_DIR or ~/.d4rl/datasets
 
 ENVS = {"hopper": "Hopper-v5", "halfcheetah": "HalfCheetah-v5", "walker2d": "Walker2d-v5"}
 RECIPES = ("random", "medium", "medium-replay", "expert", "medium-expert")

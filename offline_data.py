@@ -426,6 +426,26 @@ def dataset_hash(data: dict[str, np.ndarray]) -> str:
     return h.hexdigest()
 
 
+def evaluate(env, policy, episodes: int, seed_key: tuple, max_steps: int | None = None) -> list:
+    """Returns of `episodes` episodes of `policy` (obs -> action), each episode seeded by
+    (*seed_key, episode) only, so that a resumed run sees exactly the same start states.
+
+    PAPER: deterministic actions, 10 episodes (AntMaze 100), D4RL normalized score of the mean.
+    max_steps caps an episode (smoke tests only).
+    """
+    returns = []
+    for ep in range(episodes):
+        ep_seed = np.random.SeedSequence([*seed_key, ep]).generate_state(1)[0]
+        obs, _ = env.reset(seed=int(ep_seed))
+        ret, t, done = 0.0, 0, False
+        while not done:
+            obs, r, terminated, truncated, _ = env.step(policy(obs))
+            ret, t = ret + float(r), t + 1
+            done = terminated or truncated or t == max_steps
+        returns.append(ret)
+    return returns
+
+
 def make_env(info: DatasetInfo, seed: int | None = None):
     """The gymnasium evaluation env of a dataset; AntMaze obs flattened to achieved_goal ⊕ obs."""
     import gymnasium as gym

@@ -118,10 +118,12 @@ def _finite_1d(r, name: str) -> np.ndarray:
 # ===== 2. Entropic optimal transport: Sinkhorn in the log domain =====
 _TINY = 1e-250  # a kernel sum below this has underflowed (float64 subnormals start at 2e-308)
 _LOG_BOUND = 30.0  # scalings outside [e^-30, e^30] are folded back into the potentials
-# Column-marginal L1 error above which `relabel` warns that Sinkhorn has not converged. The paper's
-# setting (eps = 0.01, 100 iterations) leaves a few 1e-2 on MuJoCo trajectories, which is OTR's own
-# reward; eps = 1e-3 leaves ~0.3, where the reward is tens of percent off the converged one.
-SINKHORN_WARN_ERROR = 0.1
+# Largest column-marginal L1 error (see column_error) above which `relabel` warns that Sinkhorn has
+# not converged. Measured on hopper-medium-replay-local against its 952-step expert: the paper's
+# setting (eps = 0.01, 100 iterations, OTR's own) leaves a median 0.02 and at most 0.15 (OT) /
+# 0.17 (TemporalOT), rewards 1.5% (median) off the converged ones; eps = 1e-3 leaves a median
+# 0.40 and rewards 24% off.
+SINKHORN_WARN_ERROR = 0.2
 
 
 def _uniform(n: int) -> np.ndarray:

@@ -17,7 +17,7 @@ rounds (the machine is shared, so the median over rounds is reported, and the mi
 Example: OMP_NUM_THREADS=1 python benchmarks/iql_update.py --threads 1
 
 Measured 2026-12-12 (Xeon, Sapphire Rapids, 1 thread, the other core busy with a training job;
-median / min over 15 rounds of 50 updates, ms per update):
+median / min over 15 rounds (--rounds 15) of 50 updates, ms per update):
   hopper dims (obs 11, act 3):  ours 9.50 / 7.77, CORL-style 10.81 / 8.89, manual 7.92 / 7.01,
                                 limit 4.45 / 4.25 (126 GFLOP/s)
   obs 17, act 6:                ours 9.93 / 8.45, CORL-style 12.70 / 9.67, manual 8.72 / 7.59,
@@ -222,8 +222,17 @@ def check_manual(args: iql.Args, d: int, a: int, packed: torch.Tensor, indices) 
     for idx in indices[:5]:
         iql.update(agent, packed.index_select(0, idx), args)
         manual.train(packed.index_select(0, idx))
-    ours = [m.weight.T for m in agent.vf if isinstance(m, nn.Linear)] + list(agent.qf.net.weights)
-    for x, y in zip(ours, manual.v[0] + manual.q[0], strict=True):
+
+    def linear(seq):
+        lin = [m for m in seq if isinstance(m, nn.Linear)]
+        return [m.weight.T for m in lin], [m.bias for m in lin]
+
+    (vw, vb), (pw, pb) = linear(agent.vf), linear(agent.actor.net)
+    ours = [*vw, *vb, *pw, *pb, agent.actor.log_std, *agent.qf.net.weights, *agent.qf.net.biases]
+    theirs = [*manual.v[0], *manual.v[1], *manual.pi[0], *manual.pi[1], manual.log_std]
+    theirs += [*manual.q[0], *manual.q[1]]
+    assert len(ours) == len(theirs)
+    for x, y in zip(ours, theirs, strict=True):
         torch.testing.assert_close(x, y, rtol=1e-5, atol=1e-6)
 
 

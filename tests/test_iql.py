@@ -5,6 +5,7 @@ and clear errors for bad input."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -237,3 +238,56 @@ def test_clear_errors(flags, message, monkeypatch, capsys):
 def test_unknown_reward_in_python_api():
     with pytest.raises(iql.UsageError, match="unknown reward"):
         iql.resolve(iql.Args(reward="maxEnt"))  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize(
+    "flags, message",
+    [
+        (["--steps", "0"], "--steps must be >= 1, got 0"),
+        (["--steps", "-5"], "--steps must be >= 1"),
+        (["--batch-size", "-4"], "--batch-size must be >= 1"),
+        (["--batch-size", "0"], "--batch-size must be >= 1"),
+        (["--eval-every", "0"], "--eval-every must be >= 1"),
+        (["--eval-episodes", "0"], "--eval-episodes must be >= 1"),
+        (["--expectile", "1.5"], "--expectile must be in (0, 1), got 1.5"),
+        (["--gamma", "2"], "--gamma must be in [0, 1)"),
+        (["--tau", "nan"], "--tau must be in (0, 1]"),
+        (["--actor-lr", "0"], "--actor-lr must be > 0"),
+        (["--hidden-dims", "0", "4"], "--hidden-dims must be"),
+    ],
+)
+def test_numeric_flags_are_checked(flags, message, monkeypatch, capsys):
+    monkeypatch.setattr(sys, "argv", ["iql.py", "--env", ENV, *flags])
+    with pytest.raises(SystemExit) as exit_info:
+        iql.cli()
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2 and message in err and "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1
+
+
+def test_resume_refuses_a_truncated_checkpoint_and_other_data(tiny, tmp_path, capsys):
+    args = iql.Args(env=ENV, dataset=str(tiny), out=str(tmp_path), steps=40, eval_every=20,
+                    eval_episodes=1, eval_max_steps=5, hidden_dims=(8,), batch_size=8)  # fmt: skip
+    iql.main(args)
+    ckpt = run_dir(tmp_path, "oracle") / "checkpoint.pt"
+    other = tmp_path / "other.hdf5"  # same size, one reward changed
+    write_tiny_d4rl(other, obs_dim=11, act_dim=3)
+    import h5py
+
+    with h5py.File(other, "r+") as f:
+        f["rewards"][3] = f["rewards"][3] + 1.0
+    resume = dataclasses.replace(args, resume=True)
+    with pytest.raises(iql.UsageError, match="dataset differs"):
+        iql.main(dataclasses.replace(resume, dataset=str(other)))
+    ckpt.write_bytes(ckpt.read_bytes()[:1000])  # a run killed while the disk was full
+    with pytest.raises(iql.UsageError, match="not a readable checkpoint"):
+        iql.main(resume)
+
+
+def test_polyak_update_moves_targets_by_tau():
+    torch.manual_seed(0)
+    online, target = iql.TwinQ(3, 1, (4,)), iql.TwinQ(3, 1, (4,)).requires_grad_(False)
+    before = [p.clone() for p in target.parameters()]
+    iql.polyak_update(target, online, 0.25)
+    for b, t, p in zip(before, target.parameters(), online.parameters(), strict=True):
+        torch.testing.assert_close(t, 0.75 * b + 0.25 * p.detach())
