@@ -4,7 +4,7 @@
     python make_dataset.py export --run-dir data/behaviour/hopper       # medium/expert -> policies/
     python make_dataset.py --env hopper-medium-replay-local [--size N] [--seed S]   # one dataset
 
-Files go to otirl_min.dataset_dir() ($D4RL_DATASET_DIR or ~/.d4rl/datasets) as "<id>.hdf5".
+Files go to offline_data.dataset_dir() ($D4RL_DATASET_DIR or ~/.d4rl/datasets) as "<id>.hdf5".
 PAPER: SAC v2 (Haarnoja et al. 2018, "Soft Actor-Critic Algorithms and Applications"); recipes from
 D4RL (Fu et al. 2020, Sec. 5 and scripts/generation/mujoco).
 """
