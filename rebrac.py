@@ -1,0 +1,820 @@
+"""ReBRAC and TD3+BC on D4RL-style datasets relabeled by an IRL reward from otirl_min.
+
+The paper's second offline learner (Dong, Omori & Ross 2025, §5.1, App. A.3, Tables 5-10) is
+ReBRAC (Tarasov et al. 2023) from CORL, whose reference code is JAX; this is a PyTorch port of
+that code (CORL algorithms/offline/rebrac.py, ALGO_FACTS §2):
+- actor 3 x 256 ReLU -> tanh, no LayerNorm; twin critics 3 x [Linear -> ReLU -> LayerNorm] -> 1;
+  EDAC init (hidden weights U(±1/√fan_in), hidden biases 0.1, last layer U(±1e-3) actor and
+  U(±3e-3) critic);
+- critic target  y = r + γ(1 − d)(min_i Q'_i(s', ã') − β_c Σ_dims (ã' − a'_data)²),
+  ã' = clip(π'(s') + clip(N(0, 0.2²), ±0.5), ±1), a'_data the dataset's next action;
+  critic loss MSE_1 + MSE_2, every step;
+- actor loss  mean[β_a Σ_dims (π(s) − a)² − λ min_i Q_i(s, π(s))], λ = 1 / mean|min Q| (detached),
+  with the critic after this step's update, every 2nd step; then Polyak (τ 5e-3) on both targets.
+
+--preset default: CORL's per-dataset configs; --preset tuned: the paper's Tables 9-10 with the
+changes of App. A.3; --td3bc: TD3+BC as Table 8 ran it, ReBRAC with β_c = 0, 2-layer nets, no
+LayerNorm, batch 256 (see TD3BC below); --grid: the tuning grid of App. A.3 for one dataset.
+
+IMPL NOTES
+- Speed: Adam is fused; the actor's loss is backpropagated only into the actor's weights
+  (`backward(inputs=...)`), so the critic weight gradients that a plain port computes and throws
+  away are skipped; batches are gathered on-device from one packed tensor; glibc is told to keep
+  freed memory (`keep_freed_memory`), as a batch-1024 activation is otherwise page-faulted anew on
+  every use. See benchmarks/rebrac_update.py.
+
+Outputs in <out>/<env>__<algo>__<reward>__<seed>/ (algo: rebrac, rebrac-tuned or td3bc), exactly
+as iql.py: TensorBoard events, summary.json, checkpoint.pt (at every evaluation; --resume ends
+bitwise equal to an uninterrupted run).
+
+Example: python rebrac.py --env hopper-medium-replay-local --reward segMatch --preset tuned
+"""
+
+from __future__ import annotations
+
+import csv
+import ctypes
+import dataclasses
+import json
+import math
+import os
+import random
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+import torch.nn as nn
+import tyro
+from torch.utils.tensorboard import SummaryWriter
+from tqdm import tqdm
+
+import offline_data
+import otirl_min
+
+REWARDS = ("oracle", "ot", "temporalOT", "segMatch", "minDist")
+IRL = ("ot", "temporalOT", "segMatch", "minDist")
+
+# ===== Presets (ALGO_FACTS §2.3, CORL configs/offline/rebrac == tinkoff-ai/ReBRAC configs/rebrac)
+# Per domain: batch, actor lr, critic lr, γ, oracle reward scale (CORL's normalize_reward).
+DOMAIN = {
+    "mujoco": dict(batch_size=1024, actor_lr=1e-3, critic_lr=1e-3, gamma=0.99, reward_scale=1.0),
+    "adroit": dict(batch_size=256, actor_lr=3e-4, critic_lr=3e-4, gamma=0.99, reward_scale=1.0),
+    "antmaze": dict(batch_size=256, actor_lr=3e-4, critic_lr=5e-5, gamma=0.999, reward_scale=100.0),
+}
+# (actor_bc, critic_bc) per dataset, CORL's ReBRAC configs.
+# fmt: off
+CORL = {
+    "halfcheetah-random": (0.001, 0.1), "halfcheetah-medium": (0.001, 0.01),
+    "halfcheetah-expert": (0.01, 0.01), "halfcheetah-medium-expert": (0.01, 0.1),
+    "halfcheetah-medium-replay": (0.01, 0.001),
+    "hopper-random": (0.001, 0.01), "hopper-medium": (0.01, 0.01), "hopper-expert": (0.1, 0.1),
+    "hopper-medium-expert": (0.1, 0.01), "hopper-medium-replay": (0.05, 0.5),
+    "walker2d-random": (0.01, 0.0), "walker2d-medium": (0.05, 0.1), "walker2d-expert": (0.01, 0.5),
+    "walker2d-medium-expert": (0.01, 0.01), "walker2d-medium-replay": (0.05, 0.01),
+    "pen-human": (0.1, 0.5), "pen-cloned": (0.05, 0.5), "pen-expert": (0.01, 0.01),
+    "door-human": (0.1, 0.1), "door-cloned": (0.01, 0.1), "door-expert": (0.05, 0.01),
+    "hammer-human": (0.01, 0.5), "hammer-cloned": (0.1, 0.5), "hammer-expert": (0.01, 0.01),
+    "relocate-human": (0.1, 0.01), "relocate-cloned": (0.1, 0.01), "relocate-expert": (0.05, 0.01),
+    "antmaze-umaze": (0.003, 0.002), "antmaze-umaze-diverse": (0.003, 0.001),
+    "antmaze-medium-play": (0.001, 0.0005), "antmaze-medium-diverse": (0.001, 0.0),
+    "antmaze-large-play": (0.002, 0.001), "antmaze-large-diverse": (0.002, 0.002),
+}
+# fmt: on
+# PAPER Table 9 (MuJoCo; OT, TemporalOT, Seg-match, Min-Dist) and Table 10 (pen, AntMaze; OT,
+# Seg-match): (actor_bc, critic_bc) per (dataset, reward). Table 10 calls antmaze-umaze
+# "antmaze-umaze-play".
+T9 = {
+    "hopper-medium-replay": [(0.01, 0.5), (0.01, 0.5), (0.1, 0.001), (0.01, 0.5)],
+    "hopper-medium": [(0.01, 0.1), (0.01, 0), (0.05, 0.5), (0.01, 0.5)],
+    "hopper-medium-expert": [(0.05, 0.1), (0.05, 0.5), (0.5, 0.001), (0.1, 0)],
+    "halfcheetah-medium-replay": [(0.001, 0.5), (0.001, 0.5), (0.01, 0.5), (0.001, 0.1)],
+    "halfcheetah-medium": [(0.001, 0.5), (0.001, 0.5), (0.05, 0.001), (0.001, 0.1)],
+    "halfcheetah-medium-expert": [(0.01, 0.001), (0.01, 0), (0.05, 0.5), (0.01, 0)],
+    "walker2d-medium-replay": [(0.1, 0.5), (0.05, 0.5), (0.05, 0.5), (0.01, 0.1)],
+    "walker2d-medium": [(0.05, 0.5), (0.01, 0.5), (0.05, 0.5), (0.01, 0.1)],
+    "walker2d-medium-expert": [(0.05, 0.1), (0.01, 0.1), (0.01, 0.01), (0.01, 0.001)],
+}
+T10 = {
+    "pen-human": [(0.01, 0.001), (0.1, 0.01)],
+    "pen-cloned": [(0.05, 0.5), (0.1, 0.1)],
+    "antmaze-umaze": [(0.01, 0.001), (0.01, 0.001)],
+    "antmaze-umaze-diverse": [(0.1, 0.01), (0.01, 0.1)],
+    "antmaze-medium-play": [(0.001, 0.001), (0.01, 0.001)],
+    "antmaze-medium-diverse": [(0.002, 0.1), (0.01, 0.1)],
+    "antmaze-large-play": [(0.001, 0), (0.002, 0.1)],
+    "antmaze-large-diverse": [(0.001, 0.001), (0.002, 0.001)],
+}
+TUNED = {
+    **{(d, r): c for d, cs in T9.items() for r, c in zip(IRL, cs, strict=True)},
+    **{(d, r): c for d, cs in T10.items() for r, c in zip(("ot", "segMatch"), cs, strict=True)},
+}
+# PAPER App. A.3 grids (actor_bc x critic_bc) per domain, for --grid.
+GRIDS = {
+    "mujoco": ([0.001, 0.01, 0.05, 0.1, 0.5], [0, 0.001, 0.01, 0.1, 0.5]),
+    "adroit": ([0.001, 0.05, 0.01, 0.1], [0, 0.001, 0.01, 0.1, 0.5]),
+    "antmaze": ([0.001, 0.002, 0.01, 0.02, 0.1, 0.2], [0, 0.001, 0.01, 0.1]),
+}
+# TD3+BC (Table 8). We run the ReBRAC repo's own TD3+BC configs (configs/td3_bc: the ReBRAC
+# script with critic_bc 0, 2 hidden layers, no LayerNorm, batch 256, lr 3e-4; AntMaze critic lr
+# 5e-5, γ 0.99, rewards x100), because that is what the paper describes (p. 24: "ReBRAC with
+# critic coefficient 0 [...] without ReBRAC's larger nets, batch and LayerNorm") and it runs
+# through this same code. Their actor_bc per dataset is below. `--actor-bc 1` is the paper's
+# literal "actor coefficient 1"; CORL's td3_bc.py (α = 2.5, Q1 only, normalized states) is close
+# to `--td3bc --actor-bc 0.133 --normalize-states` on hopper (β_a = 1/(α·act_dim), ALGO_FACTS §3).
+# fmt: off
+TD3BC = {
+    "halfcheetah-random": 0.001, "halfcheetah-medium": 0.01, "halfcheetah-expert": 0.4,
+    "halfcheetah-medium-expert": 0.1, "halfcheetah-medium-replay": 0.05,
+    "hopper-random": 0.4, "hopper-medium": 0.05, "hopper-expert": 0.1,
+    "hopper-medium-expert": 0.4, "hopper-medium-replay": 0.4,
+    "walker2d-random": 0.001, "walker2d-medium": 0.4, "walker2d-expert": 0.05,
+    "walker2d-medium-expert": 0.05, "walker2d-medium-replay": 0.1,
+    "pen-human": 0.1, "pen-cloned": 0.4, "pen-expert": 0.4, "door-human": 0.1,
+    "door-cloned": 0.4, "door-expert": 0.1, "hammer-human": 0.4, "hammer-cloned": 0.4,
+    "hammer-expert": 0.4, "relocate-human": 0.1, "relocate-cloned": 0.1, "relocate-expert": 0.4,
+    "antmaze-umaze": 0.4, "antmaze-umaze-diverse": 0.4, "antmaze-medium-play": 0.003,
+    "antmaze-medium-diverse": 0.003, "antmaze-large-play": 0.003, "antmaze-large-diverse": 0.003,
+}
+# fmt: on
+# PAPER: "evaluation criterion the same as IQL": every 1e4 updates x 10 episodes, AntMaze 5e4 x
+# 100 (CORL's ReBRAC evaluates every 5e3 x 10); avg4 of the last four.
+EVAL = {"mujoco": (10_000, 10), "adroit": (10_000, 10), "antmaze": (50_000, 100)}
+
+
+@dataclass
+class Args:
+    env: str = "hopper-medium-v2"  # dataset id (D4RL, Minari or '<env>-<kind>-local')
+    dataset: str | None = None  # HDF5 path (default: the id's file in the D4RL dataset dir)
+    reward: Literal["oracle", "ot", "temporalOT", "segMatch", "minDist"] = "oracle"  # or true r
+    n_experts: int = 1  # expert trajectories for the labelers (best-matching one per episode)
+    metric: Literal["cosine", "euclidean"] = "cosine"  # state distance used by the labelers
+    seed: int = 0  # seeds torch, numpy, python and the batch sampler
+    steps: int = 1_000_000  # gradient updates
+    eval_every: int | None = None  # updates between evaluations (None: 1e4 / AntMaze 5e4)
+    eval_episodes: int | None = None  # episodes per evaluation (None: 10 / AntMaze 100)
+    eval_max_steps: int | None = None  # cap on evaluation episode length (smoke tests only)
+    out: str = "results"  # results root: the run writes <out>/<env>__<algo>__<reward>__<seed>/
+    device: str = "cpu"  # torch device
+    resume: bool = False  # continue from the run's checkpoint (weights, optimizers, RNGs, step)
+    threads: int = 1  # torch CPU threads (1 is fastest when the other cores are busy)
+    deterministic: bool = True  # torch deterministic algorithms on CUDA (CPU kernels already are)
+    log_every: int = 1000  # updates between loss logs (each read of a loss is a host sync)
+    preset: Literal["default", "tuned"] = "default"  # CORL's configs, or the paper's Tables 9-10
+    td3bc: bool = False  # TD3+BC (Table 8): the ReBRAC repo's td3_bc configs; ignores --preset
+    grid: bool = False  # run App. A.3's actor_bc x critic_bc grid and write its avg4 table
+    grid_seeds: int = 1  # seeds 0..N-1 per grid pair (with --grid)
+    # Algorithm; None = the preset's value
+    actor_bc: float | None = None  # β_a: weight of Σ_dims (π(s) − a)² in the actor loss
+    critic_bc: float | None = None  # β_c: weight of Σ_dims (ã' − a'_data)² in the critic target
+    batch_size: int | None = None  # transitions per update
+    actor_lr: float | None = None  # Adam learning rate of the actor
+    critic_lr: float | None = None  # Adam learning rate of the critics
+    gamma: float | None = None  # discount, in [0, 1)
+    reward_scale: float | None = None  # oracle rewards x this (CORL: AntMaze 100, else 1)
+    hidden_dim: int = 256  # width of every hidden layer
+    n_layers: int | None = None  # hidden layers of actor and critics (ReBRAC 3, TD3+BC 2)
+    critic_ln: bool | None = None  # LayerNorm after each critic ReLU (ReBRAC yes, TD3+BC no)
+    normalize_states: bool = False  # obs ← (obs − mean) / (std + 1e-3), as CORL's TD3+BC
+    tau: float = 5e-3  # Polyak rate of both targets (moved on actor steps only)
+    policy_noise: float = 0.2  # std of the target policy's smoothing noise
+    noise_clip: float = 0.5  # clip of that noise
+    policy_freq: int = 2  # actor and target updates every this many critic updates
+    precision: Literal["fp32", "bf16"] = "fp32"  # bf16: autocast matmuls (see README evidence)
+
+
+class UsageError(Exception):
+    """A bad flag or a missing file: printed without a traceback by the command line."""
+
+
+def algo_name(args: Args) -> str:
+    return "td3bc" if args.td3bc else ("rebrac-tuned" if args.preset == "tuned" else "rebrac")
+
+
+def preset_key(info: offline_data.DatasetInfo) -> str:
+    """The config name of a dataset id: hopper-medium-replay-v2 / -local / Minari -> D4RL's."""
+    if info.minari_id is not None:  # mujoco/hopper/medium-v0, D4RL/pen/human-v2, D4RL/antmaze/..
+        env, kind = info.name.split("/")[1:]
+        return f"{env}-{kind.rsplit('-v', 1)[0]}"
+    if info.name.endswith("-local"):
+        return info.name.removesuffix("-local")
+    return info.name.rsplit("-", 1)[0]  # drop D4RL's -v2 / -v1 / -v0
+
+
+def coefficients(args: Args, info, key: str) -> tuple[float, float]:
+    """(actor_bc, critic_bc) of the chosen preset for this dataset and reward."""
+    if args.td3bc:
+        found = (TD3BC[key], 0.0) if key in TD3BC else None
+    elif args.preset == "tuned" and (key, args.reward) in TUNED:
+        found = TUNED[(key, args.reward)]
+    else:
+        # PAPER: Tables 9-10 have no oracle entry (the paper's oracle column is ReBRAC's own tuned
+        # config), no door/hammer/relocate and no TemporalOT/Min-Dist outside MuJoCo; there we use
+        # CORL's coefficients, which is what "untuned" meant for Table 5.
+        found = CORL.get(key)
+    if found is None:
+        raise UsageError(
+            f"no {algo_name(args)} coefficients for {info.name} (config {key!r}); "
+            "pass --actor-bc and --critic-bc"
+        )
+    return found
+
+
+def resolve(args: Args) -> Args:
+    """Fill every None hyperparameter from the preset, then check all values."""
+    if args.reward not in REWARDS:
+        raise UsageError(f"unknown reward {args.reward!r}; choose from {', '.join(REWARDS)}")
+    try:
+        info = offline_data.dataset_info(args.env)
+    except ValueError as e:
+        raise UsageError(str(e)) from e
+    preset = dict(DOMAIN[info.domain], n_layers=3, critic_ln=True)
+    preset["eval_every"], preset["eval_episodes"] = EVAL[info.domain]
+    if args.td3bc:
+        preset.update(batch_size=256, actor_lr=3e-4, n_layers=2, critic_ln=False)
+        preset.update(critic_lr=5e-5 if info.domain == "antmaze" else 3e-4, gamma=0.99)
+    elif args.preset == "tuned" and args.reward != "oracle":
+        # PAPER App. A.3: MuJoCo batch 256; AntMaze γ 0.99 and lr 3e-4 for actor and critic
+        # (γ 0.999 "is incompatible" with the dense IRL rewards).
+        if info.domain == "mujoco":
+            preset["batch_size"] = 256
+        if info.domain == "antmaze":
+            preset.update(gamma=0.99, actor_lr=3e-4, critic_lr=3e-4)
+    if args.actor_bc is None or args.critic_bc is None:
+        preset["actor_bc"], preset["critic_bc"] = coefficients(args, info, preset_key(info))
+    filled = {k: v for k, v in preset.items() if getattr(args, k) is None}
+    args = dataclasses.replace(args, **filled)
+    check_args(args)
+    return args
+
+
+# flag: (what it must be, the test)
+_AT_LEAST_1 = (">= 1", lambda v: v >= 1)
+_POSITIVE = ("> 0 and finite", lambda v: 0 < v < math.inf)
+_NON_NEGATIVE = (">= 0 and finite", lambda v: 0 <= v < math.inf)
+CHECKS = {
+    **dict.fromkeys(["steps", "eval_every", "eval_episodes", "eval_max_steps"], _AT_LEAST_1),
+    **dict.fromkeys(["batch_size", "n_experts", "threads", "log_every", "hidden_dim"], _AT_LEAST_1),
+    **dict.fromkeys(["n_layers", "policy_freq", "grid_seeds"], _AT_LEAST_1),
+    **dict.fromkeys(["actor_lr", "critic_lr", "reward_scale"], _POSITIVE),
+    **dict.fromkeys(["actor_bc", "critic_bc", "policy_noise", "noise_clip"], _NON_NEGATIVE),
+    "gamma": ("in [0, 1)", lambda v: 0 <= v < 1),
+    "tau": ("in (0, 1]", lambda v: 0 < v <= 1),
+}
+
+
+def check_args(args: Args) -> None:
+    """Refuse values that would crash later or train on nonsense (NaN fails every test)."""
+    for name, (must, ok) in CHECKS.items():
+        value = getattr(args, name)
+        if value is not None and not ok(value):
+            raise UsageError(f"--{name.replace('_', '-')} must be {must}, got {value}")
+
+
+# ===== Data =====
+@dataclass
+class Buffer:
+    """All transitions as rows [obs, act, reward, mask, next_obs, next_act] of one tensor."""
+
+    rows: torch.Tensor
+    obs_mean: torch.Tensor  # state normalization (zeros/ones when off), also used in evaluation
+    obs_std: torch.Tensor
+    rewards: torch.Tensor  # the rewards trained on (N,), saved in the checkpoint
+    label_info: dict  # relabel()'s statistics
+    data_hash: str  # offline_data.dataset_hash of the loaded dataset
+
+
+def split_batch(batch: torch.Tensor, obs_dim: int, act_dim: int):
+    """Buffer rows -> obs, act, reward, mask, next_obs, next_act."""
+    d, a = obs_dim, act_dim
+    r = d + a
+    obs, act, reward, mask = batch[:, :d], batch[:, d:r], batch[:, r], batch[:, r + 1]
+    return obs, act, reward, mask, batch[:, r + 2 : r + 2 + d], batch[:, r + 2 + d :]
+
+
+def load_buffer(args: Args, info, rewards: np.ndarray | None = None) -> Buffer:
+    """Load and relabel the dataset (unless `rewards` is given, e.g. on resume) into a Buffer."""
+    label_info: dict = {"labeling_seconds": None}  # on resume: taken from the checkpoint
+    try:
+        data = offline_data.load_dataset(args.env, args.dataset)
+        if rewards is None:
+            rewards, label_info = otirl_min.relabel(
+                data, args.reward, info.domain, args.n_experts, args.metric, info.obs_dim, info.name
+            )
+            if args.reward == "oracle":
+                # PAPER: the ReBRAC oracle is ReBRAC's own setup (CORL): the dataset's rewards,
+                # AntMaze x100 (normalize_reward), not IQL's 1000 / (max - min return) scaling.
+                rewards = (data["rewards"] * args.reward_scale).astype(np.float32)
+                label_info.update(scale=args.reward_scale, bias=0.0)
+    except (ValueError, FileNotFoundError) as e:
+        raise UsageError(str(e)) from e
+    if len(rewards) != len(data["rewards"]):
+        raise UsageError(f"{len(rewards)} saved rewards for {len(data['rewards'])} transitions")
+    obs, next_obs = data["observations"], data["next_observations"]
+    mean, std = np.zeros(obs.shape[1], np.float32), np.ones(obs.shape[1], np.float32)
+    if args.normalize_states:
+        mean, std = obs.mean(0), obs.std(0) + 1e-3
+    act, next_act = data["actions"], data["next_actions"]
+    mask = 1.0 - data["terminals"]  # bootstrap through timeouts, not terminals
+    cols = [(obs - mean) / std, act, rewards[:, None], mask[:, None], (next_obs - mean) / std]
+    rows = np.concatenate([*cols, next_act], 1).astype(np.float32)
+    as_tensor = lambda x: torch.as_tensor(x, device=args.device)  # noqa: E731
+    data_hash = offline_data.dataset_hash(data)
+    tensors = as_tensor(rows), as_tensor(mean), as_tensor(std), torch.as_tensor(rewards)
+    return Buffer(*tensors, label_info, data_hash)
+
+
+# ===== Networks =====
+@torch.no_grad()
+def edac_init_(weight, bias, fan_in: int, last_scale: float | None = None) -> None:
+    """ALGO_FACTS §2.1: hidden U(±1/√fan_in) weights and 0.1 biases; last layer U(±last_scale)."""
+    if last_scale is None:
+        weight.uniform_(-1.0 / math.sqrt(fan_in), 1.0 / math.sqrt(fan_in))
+        bias.fill_(0.1)
+    else:
+        weight.uniform_(-last_scale, last_scale)
+        bias.uniform_(-last_scale, last_scale)
+
+
+class Actor(nn.Module):
+    """Deterministic policy tanh(MLP(s)): n_layers x [Linear -> ReLU], no LayerNorm."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int, n_layers: int):
+        super().__init__()
+        dims = [obs_dim] + [hidden] * n_layers + [act_dim]
+        self.layers = nn.ModuleList(
+            nn.Linear(i, o) for i, o in zip(dims[:-1], dims[1:], strict=True)
+        )
+        for k, layer in enumerate(self.layers):
+            last = k == len(self.layers) - 1
+            edac_init_(layer.weight, layer.bias, layer.in_features, 1e-3 if last else None)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        x = obs
+        for layer in self.layers[:-1]:
+            x = torch.relu(layer(x))
+        return torch.tanh(self.layers[-1](x)).float()  # float32 also under bf16 autocast
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, mean: torch.Tensor, std: torch.Tensor) -> np.ndarray:
+        x = (torch.as_tensor(obs, dtype=torch.float32, device=mean.device) - mean) / std
+        return self(x[None])[0].cpu().numpy()
+
+
+def critic_mlp(in_dim: int, hidden: int, n_layers: int, layer_norm: bool) -> nn.Sequential:
+    """n_layers x [Linear -> ReLU -> LayerNorm] -> Linear(1); LayerNorm eps 1e-6 as Flax's."""
+    layers, d = [], in_dim
+    for _ in range(n_layers):
+        layers += [nn.Linear(d, hidden), nn.ReLU(inplace=True)]
+        layers += [nn.LayerNorm(hidden, eps=1e-6)] if layer_norm else []
+        d = hidden
+    net = nn.Sequential(*layers, nn.Linear(d, 1))
+    linears = [m for m in net if isinstance(m, nn.Linear)]
+    for k, lin in enumerate(linears):
+        edac_init_(lin.weight, lin.bias, lin.in_features, 3e-3 if k == n_layers else None)
+    return net
+
+
+class TwinCritic(nn.Module):
+    """Two critics on [s, a]: (obs, act) -> (2, B), as Flax's vmapped pair.
+
+    Two modules, not one batched-matmul ensemble as iql.py: at batch 1024 a stacked (2, B, 256)
+    activation (2 MB) no longer fits this CPU's L2 cache and the ReLU/LayerNorm passes over it
+    ran 3-4x slower (benchmarks/rebrac_update.py).
+    """
+
+    def __init__(self, in_dim: int, hidden: int, n_layers: int, layer_norm: bool):
+        super().__init__()
+        self.qs = nn.ModuleList(critic_mlp(in_dim, hidden, n_layers, layer_norm) for _ in range(2))
+
+    def forward(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        x = torch.cat([obs, act], -1)
+        return torch.stack([q(x).squeeze(-1) for q in self.qs]).float()  # as Actor.forward
+
+
+# ===== Losses (pure) =====
+def bc_penalty(action: torch.Tensor, data_action: torch.Tensor) -> torch.Tensor:
+    """PAPER/ReBRAC: Σ over action dimensions of the squared difference (not a mean)."""
+    return (action - data_action).square().sum(-1)
+
+
+def critic_target(reward, mask, next_q, next_pi, next_act, gamma: float, critic_bc: float):
+    """y = r + γ·mask·(min Q'(s', ã') − β_c Σ (ã' − a'_data)²); next_q is already the min."""
+    return reward + gamma * mask * (next_q - critic_bc * bc_penalty(next_pi, next_act))
+
+
+def critic_loss(q: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Σ over the critics of their MSE (q: (n, B))."""
+    return (q - target).square().mean(-1).sum()
+
+
+def actor_loss(pi, act, q_min, actor_bc: float, normalize_q: bool = True) -> torch.Tensor:
+    """mean[β_a Σ (π(s) − a)² − λ min Q(s, π(s))], λ = 1 / mean|min Q| detached."""
+    lam = 1.0 / q_min.abs().mean().detach() if normalize_q else 1.0
+    return (actor_bc * bc_penalty(pi, act) - lam * q_min).mean()
+
+
+# ===== Agent and update =====
+@dataclass
+class Agent:
+    actor: Actor
+    actor_target: Actor
+    critic: TwinCritic
+    critic_target: TwinCritic
+    actor_opt: torch.optim.Optimizer
+    critic_opt: torch.optim.Optimizer
+    obs_dim: int
+    act_dim: int
+
+    STATE = ("actor", "actor_target", "critic", "critic_target", "actor_opt", "critic_opt")
+
+
+def make_agent(obs_dim: int, act_dim: int, args: Args) -> Agent:
+    h, n, dev = args.hidden_dim, args.n_layers, args.device
+    actor = Actor(obs_dim, act_dim, h, n).to(dev)
+    critic = TwinCritic(obs_dim + act_dim, h, n, args.critic_ln).to(dev)
+    actor_target = Actor(obs_dim, act_dim, h, n).to(dev).requires_grad_(False)
+    critic_target = TwinCritic(obs_dim + act_dim, h, n, args.critic_ln).to(dev)
+    actor_target.load_state_dict(actor.state_dict())
+    critic_target.requires_grad_(False).load_state_dict(critic.state_dict())
+    fused = {"fused": True} if dev.split(":")[0] in ("cpu", "cuda") else {}
+    actor_opt = torch.optim.Adam(actor.parameters(), lr=args.actor_lr, **fused)
+    critic_opt = torch.optim.Adam(critic.parameters(), lr=args.critic_lr, **fused)
+    return Agent(
+        actor, actor_target, critic, critic_target, actor_opt, critic_opt, obs_dim, act_dim
+    )
+
+
+@torch.no_grad()
+def polyak_update(target: nn.Module, online: nn.Module, tau: float) -> None:
+    """θ' ← (1 − τ)·θ' + τ·θ."""
+    for t, p in zip(target.parameters(), online.parameters(), strict=True):
+        t.lerp_(p, tau)
+
+
+def autocast(args: Args):
+    """--precision bf16: the networks' matmuls in bfloat16 (AMX on this CPU), with float32 master
+    weights, outputs, losses and optimizer; float32: a no-op context."""
+    device = args.device.split(":")[0]
+    return torch.autocast(device, dtype=torch.bfloat16, enabled=args.precision == "bf16")
+
+
+def critic_step(agent: Agent, obs, act, reward, mask, next_obs, next_act, args) -> torch.Tensor:
+    with torch.no_grad():
+        noise = (torch.randn_like(act) * args.policy_noise).clamp(-args.noise_clip, args.noise_clip)
+        with autocast(args):
+            next_pi = (agent.actor_target(next_obs) + noise).clamp(-1.0, 1.0)
+            next_q = agent.critic_target(next_obs, next_pi).min(0).values
+        y = critic_target(reward, mask, next_q, next_pi, next_act, args.gamma, args.critic_bc)
+    with autocast(args):
+        q = agent.critic(obs, act)
+    loss = critic_loss(q, y)
+    agent.critic_opt.zero_grad(set_to_none=True)
+    loss.backward()
+    agent.critic_opt.step()
+    return loss.detach()
+
+
+def actor_step(agent: Agent, obs, act, args) -> torch.Tensor:
+    """Actor step on the critic after this step's update, then Polyak on both targets."""
+    with autocast(args):
+        pi = agent.actor(obs)
+        q_min = agent.critic(obs, pi).min(0).values
+    loss = actor_loss(pi, act, q_min, args.actor_bc)
+    agent.actor_opt.zero_grad(set_to_none=True)
+    loss.backward(inputs=list(agent.actor.parameters()))  # no critic weight gradients
+    agent.actor_opt.step()
+    polyak_update(agent.actor_target, agent.actor, args.tau)
+    polyak_update(agent.critic_target, agent.critic, args.tau)
+    return loss.detach()
+
+
+def update(agent: Agent, batch: torch.Tensor, args: Args, step: int) -> dict:
+    """One ReBRAC step (1-based `step`): the critic, then on steps 1, 1 + policy_freq, ... (CORL's
+    delayed_updates) the actor and both targets. Returns detached losses (no host sync)."""
+    obs, act, reward, mask, next_obs, next_act = split_batch(batch, agent.obs_dim, agent.act_dim)
+    losses = {"critic_loss": critic_step(agent, obs, act, reward, mask, next_obs, next_act, args)}
+    if (step - 1) % args.policy_freq == 0:
+        losses["actor_loss"] = actor_step(agent, obs, act, args)
+    return losses
+
+
+# ===== Evaluation =====
+@torch.no_grad()
+def evaluate(actor: Actor, env, buffer: Buffer, args: Args, step: int) -> float:
+    """Mean return of the deterministic policy over --eval-episodes (offline_data's protocol)."""
+    policy = lambda obs: actor.act(obs, buffer.obs_mean, buffer.obs_std)  # noqa: E731
+    key = (args.seed, step)
+    returns = offline_data.evaluate(env, policy, args.eval_episodes, key, args.eval_max_steps)
+    return float(np.mean(returns))
+
+
+# ===== Checkpoints and summary (the same as iql.py's: each learner stays one readable file) =====
+UNCHECKED = {"out", "dataset", "device", "resume", "threads", "log_every", "grid", "grid_seeds"}
+
+
+def atomic_write(path: Path, write) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    write(tmp)
+    os.replace(tmp, path)
+
+
+def rng_state(gen: torch.Generator, device: str) -> dict:
+    np_name, np_keys, *np_rest = np.random.get_state()  # noqa: NPY002
+    state = {
+        "torch": torch.get_rng_state(),
+        "sampler": gen.get_state(),
+        "numpy": (np_name, torch.as_tensor(np_keys.astype(np.int64)), *np_rest),
+        "python": random.getstate(),
+    }
+    if device.startswith("cuda"):  # the target-policy noise draws from the CUDA generator
+        state["cuda"] = torch.cuda.get_rng_state(device)
+    return state
+
+
+def set_rng_state(gen: torch.Generator, state: dict, device: str) -> None:
+    torch.set_rng_state(state["torch"])
+    gen.set_state(state["sampler"])
+    np_name, np_keys, *np_rest = state["numpy"]
+    np.random.set_state((np_name, np_keys.numpy().astype(np.uint32), *np_rest))  # noqa: NPY002
+    random.setstate(state["python"])
+    if "cuda" in state and device.startswith("cuda"):
+        torch.cuda.set_rng_state(state["cuda"].cpu(), device)
+
+
+def save_checkpoint(path: Path, agent: Agent, gen, buffer: Buffer, progress: dict, args) -> None:
+    state = {name: getattr(agent, name).state_dict() for name in Agent.STATE}
+    state["rng"] = rng_state(gen, args.device)
+    state.update(progress=progress, rewards=buffer.rewards, data_hash=buffer.data_hash)
+    state["config"] = dataclasses.asdict(args)
+    atomic_write(path, lambda tmp: torch.save(state, tmp))
+
+
+def load_checkpoint(path: Path, args: Args) -> dict:
+    """The checkpoint of a run to resume, refused (one line) if unreadable or made otherwise."""
+    try:
+        ckpt = torch.load(path, weights_only=True, map_location=args.device)
+        config = ckpt["config"]
+    except Exception as e:  # truncated zip, unpickling error, missing keys: all "unreadable"
+        raise UsageError(
+            f"{path} is not a readable checkpoint ({type(e).__name__}: {str(e)[:120]}); "
+            "delete it to start again, or run without --resume"
+        ) from e
+    now = dataclasses.asdict(args)
+    diff = {k: (v, now[k]) for k, v in config.items() if k not in UNCHECKED and now[k] != v}
+    if diff:
+        raise UsageError(f"--resume with settings that differ from the checkpoint's: {diff}")
+    return ckpt
+
+
+def summary(args: Args, progress: dict, label_info: dict) -> dict:
+    scores = progress["history"]
+    last4 = [s["normalized_score"] for s in scores[-4:]]
+    train_s = progress["train_seconds"]
+    return {
+        "algo": algo_name(args),
+        "env": args.env,
+        "reward": args.reward,
+        "seed": args.seed,
+        "steps": progress["step"],
+        "total_steps": args.steps,
+        "normalized_scores": scores,
+        "normalized_score_avg4": float(np.mean(last4)) if last4 else None,  # PAPER: last 4
+        "normalized_score_last": last4[-1] if last4 else None,
+        "labeling_seconds": progress["labeling_seconds"],
+        "wall_seconds": progress["wall_seconds"],
+        "train_seconds": train_s,
+        "eval_seconds": progress["eval_seconds"],
+        "updates_per_second": progress["step"] / train_s if train_s > 0 else None,
+        "first_losses": progress.get("first_losses"),
+        "label_info": label_info,
+        "config": dataclasses.asdict(args),
+        "torch": torch.__version__,
+    }
+
+
+def write_summary(path: Path, payload: dict) -> None:
+    text = json.dumps(payload, indent=2, default=_jsonable)
+    atomic_write(path, lambda tmp: tmp.write_text(text))
+
+
+def _jsonable(x):
+    return x.tolist() if hasattr(x, "tolist") else str(x)
+
+
+# ===== Training =====
+@dataclass
+class Run:
+    """One training run: what it trains, on what, and where it writes."""
+
+    args: Args
+    info: offline_data.DatasetInfo
+    agent: Agent
+    buffer: Buffer
+    gen: torch.Generator  # the batch sampler's RNG
+    env: object  # the gymnasium evaluation env
+    writer: SummaryWriter
+    progress: dict  # step, history, timings: saved in the checkpoint
+    dir: Path
+    started: float  # time.perf_counter() at start, for wall_seconds
+
+    def save(self) -> None:
+        """Checkpoint and summary.json, both written atomically."""
+        p = self.progress
+        p["wall_seconds"] = p["wall_before"] + time.perf_counter() - self.started
+        save_checkpoint(self.dir / "checkpoint.pt", self.agent, self.gen, self.buffer, p, self.args)
+        write_summary(self.dir / "summary.json", self.summary())
+
+    def summary(self) -> dict:
+        return summary(self.args, self.progress, json.loads(self.progress["label_info"]))
+
+
+def new_progress(label_info: dict) -> dict:
+    times = dict(train_seconds=0.0, eval_seconds=0.0, wall_seconds=0.0)
+    labeling = label_info["labeling_seconds"]
+    text = json.dumps(label_info, default=_jsonable)
+    return dict(step=0, history=[], **times, labeling_seconds=labeling, label_info=text)
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)  # noqa: NPY002
+    torch.manual_seed(seed)
+
+
+def evaluate_and_save(run: Run, step: int) -> float:
+    t_eval = time.perf_counter()
+    ret = evaluate(run.agent.actor, run.env, run.buffer, run.args, step)
+    score = offline_data.normalized_score(run.info, ret)
+    run.progress["eval_seconds"] += time.perf_counter() - t_eval
+    run.progress["history"].append({"step": step, "normalized_score": score, "return": ret})
+    run.progress["step"] = step
+    run.writer.add_scalar("charts/normalized_score", score, step)
+    run.writer.add_scalar("charts/episodic_return", ret, step)
+    run.save()
+    return score
+
+
+def train(run: Run) -> None:
+    args, progress, rows = run.args, run.progress, run.buffer.rows
+    desc, every = f"{args.env} {algo_name(args)} {args.reward}", 1 if sys.stderr.isatty() else 60
+    bar = tqdm(total=args.steps, initial=progress["step"], desc=desc, mininterval=every)
+    t0, n0, sps, losses = time.perf_counter(), progress["step"], 0.0, {}
+    for step in range(progress["step"] + 1, args.steps + 1):
+        idx = torch.randint(len(rows), (args.batch_size,), generator=run.gen, device=rows.device)
+        losses.update(update(run.agent, rows.index_select(0, idx), args, step))
+        if step == 1:  # kept in summary.json: same seed -> same first losses
+            progress["first_losses"] = {k: v.item() for k, v in losses.items()}
+        if step % args.log_every == 0 or step == args.steps:
+            sps = (step - n0) / (time.perf_counter() - t0)
+            for k, v in losses.items():
+                run.writer.add_scalar(f"losses/{k}", v.item(), step)
+            run.writer.add_scalar("charts/SPS", sps, step)
+            bar.update(step - bar.n)
+            bar.set_postfix(SPS=f"{sps:.0f}", refresh=False)
+        if step % args.eval_every == 0 or step == args.steps:
+            progress["train_seconds"] += time.perf_counter() - t0
+            score = evaluate_and_save(run, step)
+            bar.set_postfix(SPS=f"{sps:.0f}", score=f"{score:.1f}")
+            t0, n0 = time.perf_counter(), step
+    bar.close()
+
+
+def keep_freed_memory() -> None:
+    """Ask glibc to keep freed blocks instead of returning them to the OS: otherwise each batch-1024
+    activation (1 MB) is a fresh mmap that page-faults on first touch. Measured: 80 -> 66 ms per
+    update at batch 1024 (benchmarks/rebrac_update.py). No effect where libc is not glibc."""
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:
+        return
+    for option in (-1, -2, -3):  # M_TRIM_THRESHOLD, M_TOP_PAD, M_MMAP_THRESHOLD
+        libc.mallopt(option, 1 << 28)
+
+
+def setup_device(args: Args) -> None:
+    torch.set_num_threads(args.threads)
+    keep_freed_memory()
+    if args.device.startswith("cuda"):
+        # cuBLAS needs this set before CUDA starts for deterministic algorithms.
+        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+        if not torch.cuda.is_available():
+            raise UsageError(f"--device {args.device}: CUDA is not available in this torch build")
+        if args.deterministic:
+            torch.use_deterministic_algorithms(True)
+
+
+def start_run(args: Args) -> Run:
+    """Resolve flags, load (or resume) everything a run needs and open its outputs."""
+    started = time.perf_counter()
+    args = resolve(args)
+    setup_device(args)
+    info = offline_data.dataset_info(args.env)
+    run_dir = Path(args.out) / f"{args.env}__{algo_name(args)}__{args.reward}__{args.seed}"
+    ckpt_path = run_dir / "checkpoint.pt"
+    ckpt = load_checkpoint(ckpt_path, args) if args.resume and ckpt_path.exists() else None
+    if args.resume and ckpt is None:
+        print(f"rebrac.py: no checkpoint in {run_dir}, starting from scratch", file=sys.stderr)
+    seed_everything(args.seed)
+    buffer = load_buffer(args, info, None if ckpt is None else ckpt["rewards"].numpy())
+    if ckpt is not None and ckpt.get("data_hash") != buffer.data_hash:
+        raise UsageError(
+            f"--resume: the dataset differs from the one {ckpt_path} was trained on (content "
+            "hash); resume with the same file, or start a new run without --resume"
+        )
+    progress = new_progress(buffer.label_info)
+    seed_everything(args.seed)
+    agent = make_agent(info.obs_dim, info.act_dim, args)
+    gen = torch.Generator(device=args.device).manual_seed(args.seed)
+    if ckpt is not None:
+        for name in Agent.STATE:
+            getattr(agent, name).load_state_dict(ckpt[name])
+        set_rng_state(gen, ckpt["rng"], args.device)
+        progress = ckpt["progress"]
+    progress["wall_before"] = progress["wall_seconds"]
+    env = offline_data.make_env(info, seed=args.seed)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    writer = SummaryWriter(str(run_dir), purge_step=progress["step"])
+    if progress["step"] == 0:
+        table = "\n".join(f"|{k}|{v}|" for k, v in dataclasses.asdict(args).items())
+        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + table)
+    return Run(args, info, agent, buffer, gen, env, writer, progress, run_dir, started)
+
+
+def main(args: Args) -> dict:
+    """Train as configured by `args`; return the summary (also written to summary.json)."""
+    run = start_run(args)
+    train(run)
+    run.writer.close()
+    run.env.close()
+    run.save()
+    return run.summary()
+
+
+# ===== The tuning grid of App. A.3 =====
+def grid(args: Args) -> dict:
+    """Every (actor_bc, critic_bc) pair of the domain's grid x --grid-seeds seeds, with the tuned
+    preset (App. A.3's batch, γ and learning rates); finished runs are skipped, unfinished ones
+    resumed. Writes grid.csv and grid.md (avg4 mean ± std per pair); returns the chosen pair."""
+    args = dataclasses.replace(args, grid=False, preset="tuned")
+    resolve(dataclasses.replace(args, actor_bc=0.0, critic_bc=0.0))  # check the flags first
+    actors, critics = GRIDS[offline_data.dataset_info(args.env).domain]
+    root = Path(args.out) / f"grid__{args.env}__{algo_name(args)}__{args.reward}"
+    rows = []
+    for a in actors:
+        for c in critics:
+            pair = dataclasses.replace(args, actor_bc=a, critic_bc=c)
+            scores = [
+                grid_run(pair, root / f"actor{a:g}_critic{c:g}", seed)
+                for seed in range(args.grid_seeds)
+            ]
+            mean, std = float(np.mean(scores)), float(np.std(scores))
+            rows.append(dict(actor_bc=a, critic_bc=c, avg4_mean=mean, avg4_std=std))
+    best = max(rows, key=lambda r: r["avg4_mean"])
+    write_grid_tables(root, rows, best, args)
+    return best
+
+
+def grid_run(args: Args, folder: Path, seed: int) -> float:
+    """avg4 of one grid run: read from its finished summary, or trained (resumed if started)."""
+    run_dir = folder / f"{args.env}__{algo_name(args)}__{args.reward}__{seed}"
+    done = run_dir / "summary.json"
+    if done.exists() and json.loads(done.read_text())["steps"] == args.steps:
+        return json.loads(done.read_text())["normalized_score_avg4"]
+    resume = (run_dir / "checkpoint.pt").exists()
+    result = main(dataclasses.replace(args, out=str(folder), seed=seed, resume=resume))
+    return result["normalized_score_avg4"]
+
+
+def write_grid_tables(root: Path, rows: list, best: dict, args: Args) -> None:
+    root.mkdir(parents=True, exist_ok=True)
+    with open(root / "grid.csv.tmp", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    os.replace(root / "grid.csv.tmp", root / "grid.csv")
+    title = f"# {args.env} {args.reward}: avg4 over {args.grid_seeds} seed(s), {args.steps} steps"
+    lines = [title, "", "| actor_bc | critic_bc | avg4 |", "|---|---|---|"]
+    for r in rows:
+        cell = f"{r['avg4_mean']:.1f} ± {r['avg4_std']:.1f}" + (" (chosen)" if r is best else "")
+        lines.append(f"| {r['actor_bc']:g} | {r['critic_bc']:g} | {cell} |")
+    atomic_write(root / "grid.md", lambda tmp: tmp.write_text("\n".join(lines) + "\n"))
+    print(f"rebrac.py: grid table in {root / 'grid.md'}; chosen {best}")
+
+
+def cli() -> None:
+    try:
+        args = tyro.cli(Args)
+        result = grid(args) if args.grid else main(args)
+    except UsageError as e:
+        print(f"rebrac.py: error: {e}", file=sys.stderr)
+        sys.exit(2)
+    keys = ("algo", "env", "reward", "seed", "steps", "normalized_score_avg4")
+    print(json.dumps(result if args.grid else {k: result[k] for k in keys}))
+
+
+if __name__ == "__main__":
+    cli()

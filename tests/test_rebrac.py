@@ -1,0 +1,354 @@
+"""Tests of rebrac.py: losses on hand-computed values, the update order, presets against the
+paper's Tables 9-10 and CORL's configs, networks and init, smoke runs of ReBRAC default, tuned and
+TD3+BC, exact resume after a kill, the tuning grid, and clear errors for bad flags."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+import iql
+import rebrac
+from tests.d4rl_fixtures import write_tiny_d4rl
+
+ROOT = Path(__file__).resolve().parents[1]
+ENV = "hopper-medium-v2"  # hopper dims (obs 11, act 3): evaluation runs in Hopper-v5
+SMALL = ["--hidden-dim", "32", "--batch-size", "32", "--eval-episodes", "1"]
+SMALL += ["--eval-max-steps", "20", "--log-every", "50"]
+
+
+def small_args(tiny: Path, out: Path, **kw) -> rebrac.Args:
+    base = dict(env=ENV, dataset=str(tiny), out=str(out), hidden_dim=32, batch_size=32,
+                eval_episodes=1, eval_max_steps=20, log_every=50)  # fmt: skip
+    return rebrac.Args(**{**base, **kw})
+
+
+# ----- losses -----
+def test_bc_penalty_sums_over_action_dims():
+    a, b = torch.tensor([[1.0, 2.0, -1.0]]), torch.tensor([[0.0, 0.0, 1.0]])
+    assert rebrac.bc_penalty(a, b).tolist() == [1.0 + 4.0 + 4.0]  # a sum, not a mean
+
+
+def test_critic_target_subtracts_the_next_action_penalty():
+    # y = r + γ mask (min Q' − β_c Σ (ã' − a'_data)²) = 1 + 0.9 (5 − 0.5·(0.25 + 1))
+    r, mask, next_q = torch.tensor([1.0, 1.0]), torch.tensor([1.0, 0.0]), torch.tensor([5.0, 5.0])
+    pi, data = torch.tensor([[0.5, 1.0], [0.5, 1.0]]), torch.tensor([[0.0, 0.0], [0.0, 0.0]])
+    y = rebrac.critic_target(r, mask, next_q, pi, data, gamma=0.9, critic_bc=0.5)
+    assert y.tolist() == pytest.approx([1 + 0.9 * (5 - 0.5 * 1.25), 1.0])
+
+
+def test_critic_loss_is_the_sum_of_the_two_mses():
+    q, y = torch.tensor([[1.0, 2.0], [3.0, 4.0]]), torch.tensor([1.0, 1.0])
+    assert rebrac.critic_loss(q, y).item() == pytest.approx(0.5 + 6.5)
+
+
+def test_actor_loss_by_hand_with_detached_lambda():
+    pi = torch.tensor([[0.5, -0.5], [0.0, 1.0]], requires_grad=True)
+    act = torch.zeros(2, 2)
+    q = torch.tensor([2.0, -4.0], requires_grad=True)
+    loss = rebrac.actor_loss(pi, act, q, actor_bc=0.1)
+    lam = 1 / 3.0  # 1 / mean|Q|
+    expected = ((0.1 * 0.5 - lam * 2.0) + (0.1 * 1.0 + lam * 4.0)) / 2
+    assert loss.item() == pytest.approx(expected)
+    loss.backward()
+    assert q.grad.tolist() == pytest.approx([-lam / 2, -lam / 2])  # λ carries no gradient
+    assert pi.grad.flatten().tolist() == pytest.approx(
+        [0.05, -0.05, 0.0, 0.1]
+    )  # d/dπ of β Σ(π-a)²/B
+
+
+def test_actor_uses_the_min_over_critics_and_leaves_critic_grads_alone():
+    args = rebrac.resolve(rebrac.Args(env=ENV, hidden_dim=8, actor_bc=0.0, critic_bc=0.0))
+    torch.manual_seed(0)
+    agent = rebrac.make_agent(11, 3, args)
+    obs, act = torch.randn(16, 11), torch.randn(16, 3).clamp(-1, 1)
+    pi = agent.actor(obs)
+    q_min = agent.critic(obs, pi).min(0).values
+    expected = rebrac.actor_loss(pi, act, q_min, 0.0)
+    assert torch.equal(q_min, torch.minimum(*agent.critic(obs, pi)))
+    before = [p.clone() for p in agent.critic.parameters()]
+    loss = rebrac.actor_step(agent, obs, act, args)
+    assert loss.item() == pytest.approx(expected.item())
+    assert all(p.grad is None for p in agent.critic.parameters())
+    for b, p in zip(before, agent.critic.parameters(), strict=True):
+        assert torch.equal(b, p)  # the actor step never moves the critic
+
+
+def test_update_order_critic_every_step_actor_and_targets_every_second():
+    args = rebrac.resolve(rebrac.Args(env=ENV, hidden_dim=8))
+    torch.manual_seed(0)
+    agent = rebrac.make_agent(11, 3, args)
+    batch = torch.randn(32, 2 * 11 + 2 * 3 + 2).clamp(-1, 1)
+    snap = lambda m: [p.clone() for p in m.parameters()]  # noqa: E731
+    moved = lambda old, m: any(not torch.equal(o, p) for o, p in zip(old, m.parameters()))  # noqa: E731, B905
+    log = []
+    for step in range(1, 5):
+        nets = {n: snap(getattr(agent, n)) for n in rebrac.Agent.STATE[:4]}
+        losses = rebrac.update(agent, batch, args, step)
+        log.append({n: moved(old, getattr(agent, n)) for n, old in nets.items()})
+        assert ("actor_loss" in losses) == (step % 2 == 1)
+    assert [e["critic"] for e in log] == [True] * 4
+    for name in ("actor", "actor_target", "critic_target"):
+        assert [e[name] for e in log] == [True, False, True, False], name
+
+
+# ----- networks -----
+def test_networks_and_edac_init():
+    torch.manual_seed(0)
+    actor, critic = rebrac.Actor(11, 3, 64, 3), rebrac.TwinCritic(14, 64, 3, layer_norm=True)
+    assert len(actor.layers) == 4
+    assert not any(isinstance(m, torch.nn.LayerNorm) for m in actor.modules())
+    for layer in actor.layers[:-1]:
+        assert torch.all(layer.bias == 0.1)
+        assert layer.weight.abs().max() <= 1 / math.sqrt(layer.in_features)
+    last = actor.layers[-1]
+    assert last.weight.abs().max() <= 1e-3 and last.bias.abs().max() <= 1e-3
+    assert actor(torch.randn(5, 11)).abs().max() < 1  # tanh
+    for q in critic.qs:  # Linear -> ReLU -> LayerNorm (eps 1e-6), three times, then Linear(1)
+        kinds = [type(m).__name__ for m in q]
+        assert kinds == ["Linear", "ReLU", "LayerNorm"] * 3 + ["Linear"]
+        assert all(m.eps == 1e-6 for m in q if isinstance(m, torch.nn.LayerNorm))
+        assert torch.all(q[0].bias == 0.1) and q[-1].weight.abs().max() <= 3e-3
+    w0, w1 = (q[0].weight for q in critic.qs)
+    assert not torch.equal(w0, w1)  # two independent critics
+    obs, act = torch.randn(7, 11), torch.randn(7, 3)
+    expected = torch.stack([q(torch.cat([obs, act], -1)).squeeze(-1) for q in critic.qs])
+    torch.testing.assert_close(critic(obs, act), expected)
+    no_ln = rebrac.TwinCritic(14, 8, 2, layer_norm=False)
+    assert not any(isinstance(m, torch.nn.LayerNorm) for m in no_ln.modules())
+
+
+def test_bf16_autocast_keeps_float32_weights_and_losses():
+    args = rebrac.resolve(rebrac.Args(env=ENV, hidden_dim=16, precision="bf16"))
+    torch.manual_seed(0)
+    agent = rebrac.make_agent(11, 3, args)
+    batch = torch.randn(32, 2 * 11 + 2 * 3 + 2).clamp(-1, 1)
+    losses = rebrac.update(agent, batch, args, 1)
+    assert all(v.dtype == torch.float32 and torch.isfinite(v) for v in losses.values())
+    assert all(p.dtype == torch.float32 for p in agent.critic.parameters())
+    torch.manual_seed(0)
+    ref = rebrac.make_agent(11, 3, dataclasses.replace(args, precision="fp32"))
+    ref_losses = rebrac.update(ref, batch, dataclasses.replace(args, precision="fp32"), 1)
+    assert losses["critic_loss"].item() == pytest.approx(ref_losses["critic_loss"].item(), rel=0.05)
+
+
+# ----- presets -----
+def test_tuned_presets_are_the_papers_tables_9_and_10():
+    r = rebrac.resolve(
+        rebrac.Args(env="hopper-medium-replay-v2", reward="segMatch", preset="tuned")
+    )
+    assert (r.actor_bc, r.critic_bc, r.batch_size, r.actor_lr, r.gamma) == (
+        0.1,
+        0.001,
+        256,
+        1e-3,
+        0.99,
+    )
+    r = rebrac.resolve(rebrac.Args(env="walker2d-medium-expert", reward="minDist", preset="tuned"))
+    assert (r.actor_bc, r.critic_bc) == (0.01, 0.001)
+    r = rebrac.resolve(rebrac.Args(env="antmaze-large-play-v2", reward="ot", preset="tuned"))
+    assert (r.actor_bc, r.critic_bc, r.gamma, r.actor_lr, r.critic_lr) == (
+        0.001,
+        0,
+        0.99,
+        3e-4,
+        3e-4,
+    )
+    r = rebrac.resolve(rebrac.Args(env="pen-cloned-v1", reward="segMatch", preset="tuned"))
+    assert (r.actor_bc, r.critic_bc, r.batch_size) == (0.1, 0.1, 256)
+    # no Table 9/10 entry: CORL's coefficients (TemporalOT on AntMaze, door, the oracle)
+    r = rebrac.resolve(rebrac.Args(env="antmaze-umaze-v2", reward="temporalOT", preset="tuned"))
+    assert (r.actor_bc, r.critic_bc, r.gamma) == (0.003, 0.002, 0.99)
+    r = rebrac.resolve(
+        rebrac.Args(env="hopper-medium-replay-local", reward="oracle", preset="tuned")
+    )
+    assert (r.actor_bc, r.critic_bc, r.batch_size) == (0.05, 0.5, 1024)
+    assert rebrac.algo_name(r) == "rebrac-tuned"
+
+
+def test_default_presets_are_corls_configs():
+    r = rebrac.resolve(rebrac.Args(env="hopper-medium-replay-v2", reward="ot"))
+    assert (r.actor_bc, r.critic_bc, r.batch_size, r.actor_lr, r.critic_lr) == (
+        0.05,
+        0.5,
+        1024,
+        1e-3,
+        1e-3,
+    )
+    assert (r.n_layers, r.critic_ln, r.hidden_dim, r.tau, r.policy_freq) == (3, True, 256, 5e-3, 2)
+    assert (r.eval_every, r.eval_episodes, r.reward_scale) == (10_000, 10, 1.0)
+    r = rebrac.resolve(rebrac.Args(env="antmaze-medium-play-v2"))
+    assert (r.actor_bc, r.critic_bc, r.gamma, r.critic_lr, r.reward_scale) == (
+        0.001,
+        0.0005,
+        0.999,
+        5e-5,
+        100.0,
+    )
+    assert (r.eval_every, r.eval_episodes) == (50_000, 100)
+    r = rebrac.resolve(rebrac.Args(env="relocate-human-v1", reward="segMatch"))
+    assert (r.actor_bc, r.critic_bc, r.batch_size, r.actor_lr) == (0.1, 0.01, 256, 3e-4)
+    r = rebrac.resolve(rebrac.Args(env="D4RL/pen/human-v2"))
+    assert (r.actor_bc, r.critic_bc) == (0.1, 0.5)
+    r = rebrac.resolve(rebrac.Args(env="hopper-medium-v2", actor_bc=0.7))  # one override
+    assert (r.actor_bc, r.critic_bc) == (0.7, 0.01)
+    assert rebrac.algo_name(r) == "rebrac"
+    with pytest.raises(rebrac.UsageError, match="pass --actor-bc and --critic-bc"):
+        rebrac.resolve(rebrac.Args(env="mujoco/hopper/simple-v0"))
+
+
+def test_td3bc_preset():
+    r = rebrac.resolve(rebrac.Args(env="hopper-medium-v2", td3bc=True, preset="tuned"))
+    assert (r.actor_bc, r.critic_bc, r.n_layers, r.critic_ln) == (0.05, 0.0, 2, False)
+    assert (r.batch_size, r.actor_lr, r.critic_lr, r.gamma) == (256, 3e-4, 3e-4, 0.99)
+    assert rebrac.algo_name(r) == "td3bc"
+    r = rebrac.resolve(rebrac.Args(env="antmaze-umaze-v2", td3bc=True))
+    assert (r.actor_bc, r.critic_lr, r.gamma, r.reward_scale) == (0.4, 5e-5, 0.99, 100.0)
+
+
+# ----- end to end -----
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("data") / "tiny-hopper.hdf5"
+    write_tiny_d4rl(path, obs_dim=11, act_dim=3)
+    return path
+
+
+def cli(tiny: Path, out: Path, *extra: str) -> list[str]:
+    base = [sys.executable, str(ROOT / "rebrac.py"), "--env", ENV, "--dataset", str(tiny)]
+    return base + ["--out", str(out), *SMALL, *extra]
+
+
+def check_summary(d: Path, reward: str, steps: int, every: int, algo: str) -> dict:
+    summary = json.loads((d / "summary.json").read_text())
+    assert summary["steps"] == steps and summary["reward"] == reward and summary["algo"] == algo
+    assert [s["step"] for s in summary["normalized_scores"]] == list(range(every, steps + 1, every))
+    assert all(math.isfinite(s["normalized_score"]) for s in summary["normalized_scores"])
+    assert math.isfinite(summary["normalized_score_avg4"]) and summary["updates_per_second"] > 0
+    for k in ("actor_bc", "critic_bc", "batch_size", "gamma", "actor_lr", "critic_lr"):
+        assert summary["config"][k] is not None, k
+    assert (d / "checkpoint.pt").exists() and list(d.glob("events.out.tfevents.*"))
+    return summary
+
+
+@pytest.mark.parametrize(
+    "kw, algo",
+    [({"reward": "minDist"}, "rebrac"), ({"reward": "ot", "preset": "tuned"}, "rebrac-tuned"),
+     ({"reward": "oracle", "td3bc": True}, "td3bc")],
+)  # fmt: skip
+def test_smoke_runs_in_process(tiny, tmp_path, kw, algo):
+    result = rebrac.main(small_args(tiny, tmp_path, steps=100, eval_every=50, **kw))
+    d = tmp_path / f"{ENV}__{algo}__{kw['reward']}__0"
+    summary = check_summary(d, kw["reward"], 100, 50, algo)
+    assert result["normalized_scores"] == summary["normalized_scores"]
+    assert set(summary) == set(iql.summary(iql.resolve(iql.Args()), _progress(), {}))
+
+
+def _progress() -> dict:
+    return {"step": 0, "history": [], "train_seconds": 0, "eval_seconds": 0, "wall_seconds": 0,
+            "labeling_seconds": 0}  # fmt: skip
+
+
+def test_oracle_rewards_are_the_datasets_own(tiny, tmp_path):
+    """The ReBRAC oracle is ReBRAC's setup: raw rewards (AntMaze x100), not IQL's scaling."""
+    args = rebrac.resolve(small_args(tiny, tmp_path))
+    buffer = rebrac.load_buffer(args, rebrac.offline_data.dataset_info(ENV))
+    data = rebrac.offline_data.load_dataset(ENV, str(tiny))
+    torch.testing.assert_close(buffer.rewards, torch.as_tensor(data["rewards"]))
+    _, _, reward, _, _, next_act = rebrac.split_batch(buffer.rows, 11, 3)
+    torch.testing.assert_close(reward, torch.as_tensor(data["rewards"]))
+    torch.testing.assert_close(next_act, torch.as_tensor(data["next_actions"]))
+
+
+def test_cli_smoke_and_resume_after_kill(tiny, tmp_path):
+    """Command-line run (segMatch, tuned) = the uninterrupted reference; a second run of the same
+    seed is SIGKILLed after its first checkpoint and resumed: both must end bitwise equal."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    args = ["--reward", "segMatch", "--preset", "tuned", "--steps", "300", "--eval-every", "100"]
+    full = subprocess.Popen(cli(tiny, tmp_path / "full", *args), env=env, text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)  # fmt: skip
+    d = lambda name: tmp_path / name / f"{ENV}__rebrac-tuned__segMatch__0"  # noqa: E731
+    proc = subprocess.Popen(cli(tiny, tmp_path / "cut", *args), env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+    while not (d("cut") / "checkpoint.pt").exists() and proc.poll() is None:
+        time.sleep(0.002)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    cut = torch.load(d("cut") / "checkpoint.pt", weights_only=True)["progress"]["step"]
+    assert cut < 300, "the run finished before it could be killed"
+    resumed = subprocess.run(cli(tiny, tmp_path / "cut", *args, "--resume"), env=env,
+                             capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert resumed.returncode == 0, resumed.stderr
+    out, err = full.communicate(timeout=120)
+    assert full.returncode == 0, err
+    assert json.loads(out.strip().splitlines()[-1])["algo"] == "rebrac-tuned"
+    s_full = check_summary(d("full"), "segMatch", 300, 100, "rebrac-tuned")
+    s_cut = check_summary(d("cut"), "segMatch", 300, 100, "rebrac-tuned")
+    assert s_cut["first_losses"] == s_full["first_losses"]
+    assert s_cut["normalized_scores"] == s_full["normalized_scores"]
+    c_full, c_cut = (torch.load(d(n) / "checkpoint.pt", weights_only=True) for n in ("full", "cut"))
+    for name in ("actor", "actor_target", "critic", "critic_target"):
+        for k, v in c_full[name].items():
+            assert torch.equal(v, c_cut[name][k]), f"{name}.{k}"
+    for name in ("actor_opt", "critic_opt"):
+        for i, st in c_full[name]["state"].items():
+            for k, v in st.items():
+                assert torch.equal(v, c_cut[name]["state"][i][k]), f"{name}.{i}.{k}"
+
+
+def test_grid_runs_every_pair_writes_the_table_and_skips_finished_runs(tiny, tmp_path, monkeypatch):
+    monkeypatch.setitem(rebrac.GRIDS, "mujoco", ([0.01, 0.1], [0.0]))
+    args = small_args(tiny, tmp_path, reward="segMatch", steps=40, eval_every=20, grid=True)
+    best = rebrac.grid(args)
+    root = tmp_path / f"grid__{ENV}__rebrac-tuned__segMatch"
+    table = (root / "grid.md").read_text()
+    assert table.count("\n| 0.") == 2 and "(chosen)" in table and (root / "grid.csv").exists()
+    assert best["actor_bc"] in (0.01, 0.1) and best["critic_bc"] == 0.0
+    summary = root / "actor0.01_critic0" / f"{ENV}__rebrac-tuned__segMatch__0" / "summary.json"
+    stamp = summary.stat().st_mtime_ns
+    assert rebrac.grid(args) == best and summary.stat().st_mtime_ns == stamp  # skipped
+
+
+# ----- errors -----
+@pytest.mark.parametrize(
+    "flags, message",
+    [
+        (["--steps", "0"], "--steps must be >= 1, got 0"),
+        (["--batch-size", "-4"], "--batch-size must be >= 1"),
+        (["--eval-every", "0"], "--eval-every must be >= 1"),
+        (["--gamma", "1.5"], "--gamma must be in [0, 1)"),
+        (["--actor-bc", "-1"], "--actor-bc must be >= 0"),
+        (["--critic-bc", "nan"], "--critic-bc must be >= 0"),
+        (["--tau", "0"], "--tau must be in (0, 1]"),
+        (["--env", "hopper-nonsense-v9"], "unknown dataset id"),
+        (["--env", "mujoco/hopper/simple-v0"], "pass --actor-bc and --critic-bc"),
+    ],
+)
+def test_clear_errors(flags, message, monkeypatch, capsys):
+    monkeypatch.setattr(sys, "argv", ["rebrac.py", "--env", ENV, *flags])
+    with pytest.raises(SystemExit) as exit_info:
+        rebrac.cli()
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2 and message in err and "Traceback" not in err
+
+
+def test_resume_refuses_other_settings(tiny, tmp_path):
+    rebrac.main(small_args(tiny, tmp_path, steps=20, eval_every=10))
+    with pytest.raises(rebrac.UsageError, match="critic_bc"):
+        rebrac.main(small_args(tiny, tmp_path, steps=20, eval_every=10, critic_bc=0.3, resume=True))
+    path = tmp_path / f"{ENV}__rebrac__oracle__0" / "checkpoint.pt"
+    path.write_bytes(path.read_bytes()[:500])
+    with pytest.raises(rebrac.UsageError, match="not a readable checkpoint"):
+        rebrac.main(
+            dataclasses.replace(small_args(tiny, tmp_path, steps=20, eval_every=10), resume=True)
+        )
