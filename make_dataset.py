@@ -259,7 +259,9 @@ def train(args: TrainArgs) -> None:
         step, episode = int(state["step"]), int(state["episode"])
         log = json.loads((out_dir / "log.json").read_text())
         print(f"resumed at step {step}")
-        # DEVIATION: a resumed run starts a fresh episode (the simulator state is not saved).
+        # DEVIATION: a resumed run starts a fresh episode (the simulator state is not saved), so
+        # the interrupted one ends here, as a timeout (else the loader would merge the two).
+        close_interrupted_episode(buf, step)
     else:
         step, episode = 0, 0
         log = {"env": args.env, "args": dataclasses.asdict(args), "checkpoints": []}
@@ -304,6 +306,12 @@ def train(args: TrainArgs) -> None:
             )
             if out_of_time:
                 break
+
+
+def close_interrupted_episode(buf: dict, step: int) -> None:
+    """Flag row step - 1 as a timeout unless the episode there already ended."""
+    if step > 0 and not (buf["terminals"][step - 1] or buf["timeouts"][step - 1]):
+        buf["timeouts"][step - 1] = 1.0
 
 
 def save_checkpoint(out_dir, sac, buf, log, step, episode, returns, metrics, stats) -> None:
@@ -427,9 +435,13 @@ def load_actor(path: Path, expected_sha256: str | None = None) -> Actor:
 
 
 def rollout(env_name: str, actor: Actor | None, size: int, seed: int, num_envs: int) -> dict:
-    """`size` transitions of whole episodes (the last one cut), episodes stored contiguously.
+    """`size` transitions from `num_envs` sub-envs that each run ceil(size / num_envs) steps.
 
     actor=None: uniform random actions. Otherwise the stochastic policy is sampled, as D4RL did.
+    PAPER/D4RL: one env ran until the dataset was full and its last, partial episode was kept;
+    here each sub-env's stream is such a run (its partial last episode kept and flagged as a
+    timeout), and the streams are stored one after another, cut to `size`. Stopping on a step
+    count, not on finished episodes, keeps long episodes as likely as short ones.
     """
     envs = gym.vector.SyncVectorEnv(
         [lambda: gym.make(env_name) for _ in range(num_envs)],
@@ -437,9 +449,8 @@ def rollout(env_name: str, actor: Actor | None, size: int, seed: int, num_envs: 
     )
     gen = torch.Generator().manual_seed(seed)
     obs, _ = envs.reset(seed=seed)  # sub-env i gets seed + i, later resets use its own RNG
-    steps, episodes, start = [], [], np.zeros(num_envs, int)  # episodes: (env, first t, last t)
-    n_done, t = 0, 0
-    while n_done < size:
+    steps = []
+    for _ in range(math.ceil(size / num_envs)):
         sims = [e.unwrapped.data for e in envs.envs]
         qpos, qvel = np.stack([d.qpos for d in sims]), np.stack([d.qvel for d in sims])
         with torch.no_grad():
@@ -450,24 +461,22 @@ def rollout(env_name: str, actor: Actor | None, size: int, seed: int, num_envs: 
                 act = actor.sample(torch.as_tensor(obs, dtype=torch.float32), generator=gen)[0]
         act = act.numpy()
         next_obs, rew, term, trunc, info = envs.step(act)
-        done = term | trunc
         final = next_obs.copy()
-        for i in np.flatnonzero(done):  # SAME_STEP autoreset: next_obs is already the reset obs
+        for i in np.flatnonzero(term | trunc):  # SAME_STEP autoreset: next_obs is the reset obs
             final[i] = info["final_obs"][i]
-            episodes.append((i, start[i], t))
-            n_done += t - start[i] + 1
-            start[i] = t + 1
         steps.append((obs, act, rew, term, trunc & ~term, final, qpos, qvel))
-        obs, t = next_obs, t + 1
+        obs = next_obs
     envs.close()
-    env_idx = np.concatenate([np.full(b - a + 1, i) for i, a, b in episodes])[:size]
-    t_idx = np.concatenate([np.arange(a, b + 1) for i, a, b in episodes])[:size]
+    # (T, num_envs, ...) -> sub-env streams one after another, cut to size
     data = {
-        k: np.stack([s[j] for s in steps])[t_idx, env_idx].astype(np.float32)
+        k: np.stack([s[j] for s in steps]).swapaxes(0, 1).reshape(-1, *steps[0][j].shape[1:])
         for j, k in enumerate(BUFFER_KEYS)
     }
-    # DEVIATION: D4RL leaves the cut last episode unflagged; a timeout there marks its end too.
-    data["timeouts"][-1] = data["terminals"][-1] == 0
+    data = {k: v[:size].astype(np.float32) for k, v in data.items()}
+    stream_end = np.zeros(len(steps) * num_envs, dtype=bool)
+    stream_end[len(steps) - 1 :: len(steps)] = True
+    stream_end[size - 1] = True  # where the last stream is cut
+    data["timeouts"][stream_end[:size] & (data["terminals"] == 0)] = 1.0
     return data
 
 
@@ -494,6 +503,8 @@ def write_hdf5(path: Path, data: dict, metadata: dict) -> None:
 def build(args: BuildArgs) -> Path:
     short, recipe = parse_id(args.env)
     env_name, t0 = ENVS[short], time.monotonic()
+    if args.size is not None and args.size < 1:
+        raise ValueError(f"--size must be >= 1 transitions, got {args.size}")
     size = args.size or 1_000_000  # PAPER: D4RL MuJoCo sets hold 1M transitions
     meta = dict(
         env_id=args.env, gym_env=env_name, recipe=recipe, seed=args.seed, num_envs=args.num_envs

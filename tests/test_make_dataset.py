@@ -55,9 +55,10 @@ def test_flags_and_continuity(medium):
     assert ends[-1] == N - 1  # the cut last episode is closed by a timeout
     lengths = np.diff(np.r_[-1, ends])
     assert lengths.max() <= 1000
-    # a timeout exactly at the 1000th step of an episode, unless it terminated (or the file ends)
-    full = lengths[:-1] == 1000
-    np.testing.assert_array_equal(tout[ends[:-1]], full)
+    # a timeout exactly at the 1000th step of an episode, unless it terminated, or where a
+    # sub-env's stream ends (4 streams of N / 4 steps: their partial last episodes are kept)
+    stream_end = np.isin(ends, np.arange(N // 4 - 1, N, N // 4))
+    np.testing.assert_array_equal(tout[ends], (lengths == 1000) | stream_end & ~term[ends])
     inside = np.ones(N, bool)
     inside[ends] = False
     np.testing.assert_array_equal(
@@ -125,3 +126,40 @@ def test_clear_errors(tmp_path):
         md.load_actor(bad, MANIFEST["medium"]["sha256"])
     with pytest.raises(FileNotFoundError, match="train"):
         md.load_manifest(tmp_path, "hopper")
+
+
+def test_rollout_keeps_every_stream_step_and_partial_episodes():
+    """Each sub-env runs ceil(size / num_envs) steps and all of them are kept (no bias towards
+    short episodes from dropping the ones still running); partial ends are timeouts."""
+    actor = md.load_actor(md.POLICY_DIR / MANIFEST["expert"]["file"])
+    d = md.rollout("Hopper-v5", actor, size=1000, seed=0, num_envs=3)  # 334 steps per stream
+    assert len(d["rewards"]) == 1000
+    for end in (333, 667, 999):  # expert episodes last ~1000 steps: all three streams are cut
+        assert d["timeouts"][end] == 1 and d["terminals"][end] == 0
+    assert d["timeouts"].sum() == 3 and d["terminals"].sum() == 0
+    first = md.rollout("Hopper-v5", None, size=10, seed=0, num_envs=1)
+    np.testing.assert_array_equal(first["observations"][1:], first["next_observations"][:-1])
+
+
+@pytest.mark.parametrize("size", [0, -5])
+def test_sizes_below_one_are_refused(tmp_path, size):
+    for env in ("hopper-random-local", "hopper-medium-replay-local"):
+        with pytest.raises(ValueError, match="--size must be >= 1"):
+            build(tmp_path, env, size=size)
+    with pytest.raises(ValueError, match="medium-replay buffer holds"):
+        build(tmp_path, "hopper-medium-replay-local", size=10**9)
+
+
+def test_resumed_training_closes_the_interrupted_episode(tmp_path):
+    """A run cut mid-episode and resumed: the cut row is a timeout, so the loader splits there."""
+    common = dict(env="Hopper-v5", total_steps=120, learning_starts=10_000, eval_every=10_000,
+                  eval_episodes=1, hidden=16, out_dir=str(tmp_path))  # fmt: skip
+    md.train(md.TrainArgs(**common, time_budget_min=1e-9))  # stops after its first step
+    buf = {k: np.load(tmp_path / f"buffer_{k}.npy") for k in ("terminals", "timeouts")}
+    assert buf["terminals"][0] == 0 and buf["timeouts"][0] == 0  # the episode was running
+    md.train(md.TrainArgs(**common))  # resumes at step 1 and runs to 120
+    buf = {k: np.load(tmp_path / f"buffer_{k}.npy") for k in ("terminals", "timeouts")}
+    assert buf["timeouts"][0] == 1
+    ended = {"terminals": np.array([0.0, 1.0]), "timeouts": np.zeros(2)}
+    md.close_interrupted_episode(ended, 2)  # the episode had terminated: nothing to flag
+    assert ended["timeouts"].tolist() == [0.0, 0.0]
