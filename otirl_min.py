@@ -454,16 +454,27 @@ def _check_bounds(bounds, n: int) -> np.ndarray:
     return bounds
 
 
-def select_experts(dataset: dict, domain: str, n_experts: int = 1) -> np.ndarray:
+def _start_xy(start_xy) -> np.ndarray:
+    xy = np.zeros(2) if start_xy is None else np.asarray(start_xy, dtype=np.float64)
+    if xy.shape != (2,) or not np.isfinite(xy).all():
+        raise ValueError(f"start_xy must be two finite numbers (x, y), got {start_xy!r}")
+    return xy
+
+
+def select_experts(dataset: dict, domain: str, n_experts: int = 1, start_xy=None) -> np.ndarray:
     """Indices of the top-K trajectories by true return, best first.
 
     PAPER/OTR: AntMaze ranks by return / (1e-4 + |xy of the first observation|): trajectories that
-    succeed and start near the origin. (OTR uses np.argpartition, i.e. the same set, unordered.)
+    succeed and start near the origin, D4RL's start cell. (OTR uses np.argpartition, i.e. the same
+    set, unordered.) We rank by return / (1e-4 + |first xy - start_xy|), where start_xy is the
+    evaluation start in the dataset's own frame (None: (0, 0), OTR's rule), so that the rule picks
+    the same experts in D4RL's and in gymnasium-robotics' (Minari's) frame.
     """
     bounds = dataset["traj_bounds"]
     score = _traj_returns(dataset["rewards"], bounds)
     if domain == "antmaze":
-        score = score / (1e-4 + np.linalg.norm(dataset["observations"][bounds[:-1], :2], axis=1))
+        first_xy = np.asarray(dataset["observations"])[bounds[:-1], :2]
+        score = score / (1e-4 + np.linalg.norm(first_xy - _start_xy(start_xy), axis=1))
     n_experts = _as_int(n_experts, "n_experts", 1)
     if n_experts > len(score):
         raise ValueError(f"n_experts must be in [1, {len(score)}] (trajectories), got {n_experts}")
@@ -590,6 +601,7 @@ def relabel(
     obs_size: int | None = None,
     name: str = "dataset",
     verbose: bool = True,
+    start_xy=None,
 ) -> tuple[np.ndarray, dict]:
     """Per-transition rewards (N,) float32 for `dataset` after squash, scale and bias, and stats.
 
@@ -597,7 +609,8 @@ def relabel(
     offline_data.load_dataset returns them. reward: "oracle" (the true rewards, OTR's
     use_dataset_reward scaling) or a LABELERS name. domain: "mujoco", "adroit" or "antmaze" (the
     squashing, expert rule and bias depend on it). obs_size: S of OT's squashing (default: the
-    observation size); name: printed in the report.
+    observation size); name: printed in the report. start_xy: AntMaze's evaluation start in the
+    dataset's frame, for select_experts (None: (0, 0), D4RL's frame).
     """
     if reward not in REWARDS:
         raise ValueError(f"unknown reward {reward!r}; choose one of {REWARDS}")
@@ -613,7 +626,7 @@ def relabel(
     if reward == "oracle":
         r = true_r
     else:
-        idx = select_experts(dataset, domain, n_experts)
+        idx = select_experts(dataset, domain, n_experts, start_xy)
         stats["expert_indices"] = idx.tolist()
         stats["expert_lengths"] = lengths[idx].tolist()
         stats["expert_returns"] = true_returns[idx].tolist()

@@ -302,7 +302,14 @@ def load_buffer(args: Args, info, rewards: np.ndarray | None = None) -> Buffer:
         data = offline_data.load_dataset(args.env, args.dataset)
         if rewards is None:
             rewards, label_info = otirl_min.relabel(
-                data, args.reward, info.domain, args.n_experts, args.metric, info.obs_dim, info.name
+                data,
+                args.reward,
+                info.domain,
+                args.n_experts,
+                args.metric,
+                info.obs_dim,
+                info.name,
+                start_xy=info.start_xy,
             )
             if args.reward == "oracle":
                 # PAPER: the ReBRAC oracle is ReBRAC's own setup (CORL): the dataset's rewards,
