@@ -27,6 +27,7 @@ Example: python iql.py --env hopper-medium-replay-local --reward segMatch --seed
 
 from __future__ import annotations
 
+import ctypes
 import dataclasses
 import json
 import math
@@ -41,6 +42,7 @@ from typing import Literal
 import numpy as np
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 import tyro
 from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
@@ -74,6 +76,7 @@ class Args:
     n_experts: int = 1  # expert trajectories for the labelers (best-matching one per episode)
     metric: Literal["cosine", "euclidean"] = "cosine"  # state distance used by the labelers
     seed: int = 0  # seeds torch, numpy, python and the batch sampler
+    seeds: tuple[int, ...] | None = None  # train these seeds stacked in one process (not --seed)
     steps: int = 1_000_000  # gradient updates
     eval_every: int | None = None  # updates between evaluations (None: preset, 1e4 / AntMaze 5e4)
     eval_episodes: int | None = None  # episodes per evaluation (None: preset, 10 / AntMaze 100)
@@ -96,6 +99,7 @@ class Args:
     actor_lr: float = 3e-4  # policy learning rate, cosine-decayed to 0 over --steps
     critic_lr: float = 3e-4  # Q learning rate (constant)
     value_lr: float = 3e-4  # V learning rate (constant)
+    precision: Literal["fp32", "bf16"] = "fp32"  # bf16: autocast matmuls (see README evidence)
 
 
 class UsageError(Exception):
@@ -157,7 +161,13 @@ class Buffer:
 def split_batch(batch: torch.Tensor, obs_dim: int, act_dim: int):
     """Buffer rows -> obs, act, reward, mask, next_obs."""
     d, a = obs_dim, act_dim
-    return batch[:, :d], batch[:, d : d + a], batch[:, d + a], batch[:, d + a + 1], batch[:, -d:]
+    obs, act, reward, mask = (
+        batch[..., :d],
+        batch[..., d : d + a],
+        batch[..., d + a],
+        batch[..., d + a + 1],
+    )
+    return obs, act, reward, mask, batch[..., -d:]
 
 
 def load_buffer(args: Args, info, rewards: np.ndarray | None = None) -> Buffer:
@@ -167,7 +177,14 @@ def load_buffer(args: Args, info, rewards: np.ndarray | None = None) -> Buffer:
         data = offline_data.load_dataset(args.env, args.dataset)
         if rewards is None:
             rewards, label_info = otirl_min.relabel(
-                data, args.reward, info.domain, args.n_experts, args.metric, info.obs_dim, info.name
+                data,
+                args.reward,
+                info.domain,
+                args.n_experts,
+                args.metric,
+                info.obs_dim,
+                info.name,
+                start_xy=info.start_xy,
             )
     except (ValueError, FileNotFoundError) as e:
         raise UsageError(str(e)) from e
@@ -191,6 +208,10 @@ def load_buffer(args: Args, info, rewards: np.ndarray | None = None) -> Buffer:
 
 
 # ===== Networks =====
+# Every network is an ensemble with a leading member axis: the twin critics are 2 members, V and
+# the actor 1. `--seeds s_1 .. s_S` stacks S independent runs on that same axis (S members, 2S for
+# the critics, seed-major): one batched matmul per layer serves every seed, and Adam, being
+# elementwise, keeps the seeds independent. A single seed is S = 1.
 def orthogonal_(layer: nn.Linear, gain: float = math.sqrt(2)) -> nn.Linear:
     # PAPER: orthogonal init; OTR uses gain √2 on every layer, output layers included, zero bias.
     nn.init.orthogonal_(layer.weight, gain)
@@ -198,22 +219,22 @@ def orthogonal_(layer: nn.Linear, gain: float = math.sqrt(2)) -> nn.Linear:
     return layer
 
 
-def mlp(in_dim: int, out_dim: int, hidden: tuple[int, ...], dropout: float = 0.0) -> nn.Sequential:
+def mlp(in_dim: int, out_dim: int, hidden: tuple[int, ...]) -> nn.Sequential:
     layers, d = [], in_dim
     for h in hidden:
         layers += [orthogonal_(nn.Linear(d, h)), nn.ReLU()]
-        layers += [nn.Dropout(dropout)] if dropout > 0 else []
         d = h
     return nn.Sequential(*layers, orthogonal_(nn.Linear(d, out_dim)))
 
 
 class EnsembleMLP(nn.Module):
-    """`n` independent MLPs evaluated with one batched matmul per layer: x (B, in) -> (n, B, out).
+    """`n` independent MLPs evaluated with one batched matmul per layer:
+    x (B, in) or (n, B, in) -> (n, B, out); dropout after each hidden ReLU (training only).
 
     Member k is initialized exactly as `mlp(...)` would be (same weights for the same RNG state).
     """
 
-    def __init__(self, in_dim: int, out_dim: int, hidden: tuple[int, ...], n: int = 2):
+    def __init__(self, in_dim: int, out_dim: int, hidden: tuple[int, ...], n: int, dropout=0.0):
         super().__init__()
         nets = [mlp(in_dim, out_dim, hidden) for _ in range(n)]
         linears = [[m for m in net if isinstance(m, nn.Linear)] for net in nets]
@@ -223,47 +244,55 @@ class EnsembleMLP(nn.Module):
         self.biases = nn.ParameterList(
             [torch.stack([ls[i].bias[None] for ls in linears]) for i in range(len(linears[0]))]
         )  # (n, 1, out) per layer
+        self.dropout = dropout
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = x.expand(len(self.weights[0]), *x.shape)
-        for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
+    def forward(self, x: torch.Tensor, members: slice = slice(None)) -> torch.Tensor:
+        weights, biases = [w[members] for w in self.weights], [b[members] for b in self.biases]
+        x = x.expand(len(weights[0]), *x.shape) if x.dim() == 2 else x
+        for i, (w, b) in enumerate(zip(weights, biases, strict=True)):
             x = torch.baddbmm(b, x, w)
-            x = torch.relu(x) if i < len(self.weights) - 1 else x
-        return x
+            if i < len(weights) - 1:
+                x = F.dropout(torch.relu(x), self.dropout, self.training)
+        return x.float()  # float32 also under --precision bf16
 
 
 class TwinQ(nn.Module):
-    def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...]):
+    """Twin Q per seed: (obs, act) of shape (S, B, ·) -> (S, 2, B)."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...], n_seeds: int = 1):
         super().__init__()
-        self.net = EnsembleMLP(obs_dim + act_dim, 1, hidden, n=2)
+        self.net = EnsembleMLP(obs_dim + act_dim, 1, hidden, n=2 * n_seeds)
 
     def forward(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
-        return self.net(torch.cat([obs, act], -1)).squeeze(-1)  # (2, B)
+        x = torch.cat([obs, act], -1).repeat_interleave(2, dim=0)  # seed-major: s1q1, s1q2, ..
+        return self.net(x).squeeze(-1).unflatten(0, (-1, 2))
 
 
 class GaussianPolicy(nn.Module):
     """PAPER/OTR: N(tanh(MLP(s)), exp(log_std)²) with a state-independent log-std (init 0)."""
 
-    def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...], dropout: float):
+    def __init__(self, obs_dim, act_dim, hidden: tuple[int, ...], dropout: float, n_seeds=1):
         super().__init__()
-        self.net = mlp(obs_dim, act_dim, hidden, dropout)
-        self.log_std = nn.Parameter(torch.zeros(act_dim))
+        self.net = EnsembleMLP(obs_dim, act_dim, hidden, n=n_seeds, dropout=dropout)
+        self.log_std = nn.Parameter(torch.zeros(n_seeds, 1, act_dim))
 
-    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        return torch.tanh(self.net(obs)), self.log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
+    def forward(self, obs: torch.Tensor, members: slice = slice(None)):
+        """obs (S, B, d) -> mean (S, B, a), log-std (S, 1, a)."""
+        log_std = self.log_std[members].clamp(LOG_STD_MIN, LOG_STD_MAX)
+        return torch.tanh(self.net(obs, members)), log_std
 
     @torch.no_grad()
-    def act(self, obs: np.ndarray, mean: torch.Tensor, std: torch.Tensor) -> np.ndarray:
-        """Deterministic (mode) action for evaluation, on normalized observations."""
+    def act(self, obs: np.ndarray, mean: torch.Tensor, std: torch.Tensor, k: int = 0) -> np.ndarray:
+        """Deterministic (mode) action of seed k for evaluation, on normalized observations."""
         x = (torch.as_tensor(obs, dtype=torch.float32, device=mean.device) - mean) / std
-        return self(x[None])[0][0].clamp(-1.0, 1.0).cpu().numpy()
+        return self(x[None, None], slice(k, k + 1))[0][0, 0].clamp(-1.0, 1.0).cpu().numpy()
 
 
-# ===== Losses (pure) =====
+# ===== Losses (pure; one value per seed: means over the batch, the last axis) =====
 def expectile_loss(diff: torch.Tensor, expectile: float) -> torch.Tensor:
     """PAPER: mean of |τ − 1(u ≤ 0)|·u², u = Q − V (weight τ if u > 0, else 1 − τ, as OTR)."""
     weight = torch.where(diff > 0, expectile, 1.0 - expectile)
-    return (weight * diff.square()).mean()
+    return (weight * diff.square()).mean(-1)
 
 
 def awr_weights(adv: torch.Tensor, temperature: float) -> torch.Tensor:
@@ -280,18 +309,18 @@ def gaussian_log_prob(act, mean, log_std) -> torch.Tensor:
 
 
 def actor_loss(weights: torch.Tensor, log_prob: torch.Tensor) -> torch.Tensor:
-    return -(weights * log_prob).mean()
+    return -(weights * log_prob).mean(-1)
 
 
 def critic_loss(q: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """OTR: sum of the two critics' MSEs (CORL averages them)."""
-    return (q - target).square().mean(-1).sum()
+    """OTR: sum of the two critics' MSEs (CORL averages them); q (..., 2, B), target (..., B)."""
+    return (q - target.unsqueeze(-2)).square().mean(-1).sum(-1)
 
 
 # ===== Agent and update =====
 @dataclass
 class Agent:
-    vf: nn.Module
+    vf: EnsembleMLP
     actor: GaussianPolicy
     qf: TwinQ
     q_target: TwinQ
@@ -300,17 +329,35 @@ class Agent:
     scheduler: torch.optim.lr_scheduler.LambdaLR
     obs_dim: int
     act_dim: int
+    n_seeds: int
 
     STATE = ("vf", "actor", "qf", "q_target", "v_opt", "aq_opt", "scheduler")  # checkpointed
 
 
-def make_agent(obs_dim: int, act_dim: int, args: Args) -> Agent:
-    h, dev = args.hidden_dims, args.device
-    vf = mlp(obs_dim, 1, h).to(dev)
-    actor = GaussianPolicy(obs_dim, act_dim, h, args.actor_dropout).to(dev)
-    qf = TwinQ(obs_dim, act_dim, h).to(dev)
-    q_target = TwinQ(obs_dim, act_dim, h).to(dev).requires_grad_(False)
+def stack_(stacked: nn.Module, per_seed: list[nn.Module]) -> nn.Module:
+    """Copy S single-seed networks into the seed axis of `stacked` (seed-major members)."""
+    with torch.no_grad():
+        for name, p in stacked.named_parameters():
+            p.copy_(torch.cat([net.get_parameter(name) for net in per_seed]))
+    return stacked
+
+
+def make_agent(obs_dim: int, act_dim: int, args: Args, seeds: tuple[int, ...] = (0,)) -> Agent:
+    """Networks and optimizers for S = len(seeds) stacked seeds; seed k's networks start exactly as
+    a single-seed run with that seed would (each is initialized under torch.manual_seed(seed))."""
+    h, dev, S = args.hidden_dims, args.device, len(seeds)
+    nets = {"vf": [], "actor": [], "qf": []}
+    for seed in seeds:
+        torch.manual_seed(seed)
+        nets["vf"].append(EnsembleMLP(obs_dim, 1, h, n=1))
+        nets["actor"].append(GaussianPolicy(obs_dim, act_dim, h, args.actor_dropout))
+        nets["qf"].append(TwinQ(obs_dim, act_dim, h))
+    vf = stack_(EnsembleMLP(obs_dim, 1, h, n=S), nets["vf"]).to(dev)
+    actor = stack_(GaussianPolicy(obs_dim, act_dim, h, args.actor_dropout, S), nets["actor"])
+    qf = stack_(TwinQ(obs_dim, act_dim, h, S), nets["qf"]).to(dev)
+    q_target = TwinQ(obs_dim, act_dim, h, S).to(dev).requires_grad_(False)
     q_target.load_state_dict(qf.state_dict())
+    actor = actor.to(dev)
     fused = {"fused": True} if dev.split(":")[0] in ("cpu", "cuda") else {}
     v_opt = torch.optim.Adam(vf.parameters(), lr=args.value_lr, **fused)
     groups = [
@@ -323,7 +370,7 @@ def make_agent(obs_dim: int, act_dim: int, args: Args) -> Agent:
         return 0.5 * (1 + math.cos(math.pi * min(t, args.steps) / args.steps))
 
     scheduler = torch.optim.lr_scheduler.LambdaLR(aq_opt, [cosine, lambda t: 1.0])
-    return Agent(vf, actor, qf, q_target, v_opt, aq_opt, scheduler, obs_dim, act_dim)
+    return Agent(vf, actor, qf, q_target, v_opt, aq_opt, scheduler, obs_dim, act_dim, S)
 
 
 def optimizer_step(opt: torch.optim.Optimizer, loss: torch.Tensor) -> None:
@@ -339,46 +386,81 @@ def polyak_update(target: nn.Module, online: nn.Module, tau: float) -> None:
         t.lerp_(p, tau)
 
 
+def autocast(args: Args):
+    """--precision bf16: the networks' matmuls in bfloat16 (AMX on this CPU), with float32 master
+    weights, outputs, losses and optimizer; fp32: a no-op context."""
+    device = args.device.split(":")[0]
+    return torch.autocast(device, dtype=torch.bfloat16, enabled=args.precision == "bf16")
+
+
 def update(agent: Agent, batch: torch.Tensor, args: Args) -> dict:
-    """One IQL step in OTR's order (V, actor, Q, Polyak); returns detached losses (no host sync)."""
+    """One IQL step in OTR's order (V, actor, Q, Polyak) on a batch (S, B, row) holding each
+    seed's own transitions; returns detached per-seed losses (S,) (no host sync). Summing the
+    per-seed losses leaves each seed's gradients its own: the seeds share no parameter."""
     obs, act, reward, mask, next_obs = split_batch(batch, agent.obs_dim, agent.act_dim)
-    with torch.no_grad():
-        q = agent.q_target(obs, act).min(0).values
-    v_loss = expectile_loss(q - agent.vf(obs).squeeze(-1), args.expectile)
-    optimizer_step(agent.v_opt, v_loss)
-    with torch.no_grad():  # the freshly updated V, on s and s' in one pass
-        v, next_v = agent.vf(torch.cat([obs, next_obs])).squeeze(-1).chunk(2)
-        weights = awr_weights(q - v, args.temperature)
-        target = td_target(reward, mask, next_v, args.gamma)
-    a_loss = actor_loss(weights, gaussian_log_prob(act, *agent.actor(obs)))
-    q_loss = critic_loss(agent.qf(obs, act), target)
-    optimizer_step(agent.aq_opt, a_loss + q_loss)  # = separate actor and Q steps (disjoint)
+    with torch.no_grad(), autocast(args):
+        q = agent.q_target(obs, act).min(-2).values  # (S, B)
+    with autocast(args):
+        v_pred = agent.vf(obs).squeeze(-1)
+    v_loss = expectile_loss(q - v_pred, args.expectile)
+    optimizer_step(agent.v_opt, v_loss.sum())
+    with torch.no_grad(), autocast(args):  # the freshly updated V, on s and s' in one pass
+        v, next_v = agent.vf(torch.cat([obs, next_obs], -2)).squeeze(-1).chunk(2, dim=-1)
+    weights = awr_weights(q - v, args.temperature)
+    target = td_target(reward, mask, next_v, args.gamma)
+    with autocast(args):
+        policy, q_pred = agent.actor(obs), agent.qf(obs, act)
+    a_loss = actor_loss(weights, gaussian_log_prob(act, *policy))
+    q_loss = critic_loss(q_pred, target)
+    optimizer_step(agent.aq_opt, (a_loss + q_loss).sum())  # = separate actor and Q steps
     agent.scheduler.step()
     polyak_update(agent.q_target, agent.qf, args.tau)
     losses = {"value_loss": v_loss, "actor_loss": a_loss, "critic_loss": q_loss}
-    return {**{k: v.detach() for k, v in losses.items()}, "advantage": (q - v).mean()}
+    return {**{k: v.detach() for k, v in losses.items()}, "advantage": (q - v).mean(-1)}
 
 
 # ===== Evaluation =====
 @torch.no_grad()
-def evaluate(actor: GaussianPolicy, env, buffer: Buffer, args: Args, step: int) -> float:
-    """Mean return of the deterministic policy over --eval-episodes (offline_data's protocol)."""
+def evaluate(actor: GaussianPolicy, env, buffer: Buffer, args: Args, step: int, k: int = 0):
+    """Mean return of seed k's deterministic policy over --eval-episodes (offline_data's
+    protocol); `args.seed` is that seed's."""
     actor.eval()
-    policy = lambda obs: actor.act(obs, buffer.obs_mean, buffer.obs_std)  # noqa: E731
+    policy = lambda obs: actor.act(obs, buffer.obs_mean, buffer.obs_std, k)  # noqa: E731
     key = (args.seed, step)
     returns = offline_data.evaluate(env, policy, args.eval_episodes, key, args.eval_max_steps)
     actor.train()
     return float(np.mean(returns))
 
 
-# ===== Checkpoints and summary =====
-UNCHECKED = {"out", "dataset", "device", "resume", "threads", "log_every"}  # may change on resume
+# ===== Checkpoints and summary (one checkpoint per seed, as a single-seed run writes it) =====
+UNCHECKED = {"out", "dataset", "device", "resume", "threads", "log_every", "seeds"}
 
 
 def atomic_write(path: Path, write) -> None:
     tmp = path.with_name(path.name + ".tmp")
     write(tmp)
     os.replace(tmp, path)
+
+
+def seed_slice(state, k: int, n_seeds: int):
+    """Seed k's part of a state_dict (modules, Adam, scheduler): every tensor with a member axis
+    of n_seeds·m rows keeps its m rows of seed k; scalars (Adam's step) and non-tensors stay."""
+    if isinstance(state, dict):
+        return {key: seed_slice(v, k, n_seeds) for key, v in state.items()}
+    if isinstance(state, torch.Tensor) and state.dim() > 0:
+        m = state.shape[0] // n_seeds
+        return state[k * m : (k + 1) * m].clone()
+    return state
+
+
+def seed_stack(states: list):
+    """The inverse of seed_slice: per-seed state_dicts -> one stacked state_dict."""
+    first = states[0]
+    if isinstance(first, dict):
+        return {key: seed_stack([s[key] for s in states]) for key in first}
+    if isinstance(first, torch.Tensor) and first.dim() > 0:
+        return torch.cat(states)
+    return first
 
 
 def rng_state(gen: torch.Generator, device: str) -> dict:
@@ -404,8 +486,9 @@ def set_rng_state(gen: torch.Generator, state: dict, device: str) -> None:
         torch.cuda.set_rng_state(state["cuda"].cpu(), device)
 
 
-def save_checkpoint(path: Path, agent: Agent, gen, buffer: Buffer, progress: dict, args) -> None:
-    state = {name: getattr(agent, name).state_dict() for name in Agent.STATE}
+def save_checkpoint(path: Path, agent: Agent, k: int, gen, buffer: Buffer, progress, args) -> None:
+    """Seed k's checkpoint (`args` with that seed): the same file a single-seed run writes."""
+    state = {n: seed_slice(getattr(agent, n).state_dict(), k, agent.n_seeds) for n in Agent.STATE}
     state["rng"] = rng_state(gen, args.device)
     state.update(progress=progress, rewards=buffer.rewards, data_hash=buffer.data_hash)
     state["config"] = dataclasses.asdict(args)
@@ -433,10 +516,12 @@ def load_checkpoint(path: Path, args: Args) -> dict:
     return ckpt
 
 
-def restore(agent: Agent, gen: torch.Generator, ckpt: dict, device: str) -> None:
+def restore(agent: Agent, gens: list, ckpts: list[dict], device: str) -> None:
+    """Stack the seeds' checkpoints back into the agent; each sampler gets its own RNG state."""
     for name in Agent.STATE:
-        getattr(agent, name).load_state_dict(ckpt[name])
-    set_rng_state(gen, ckpt["rng"], device)
+        getattr(agent, name).load_state_dict(seed_stack([c[name] for c in ckpts]))
+    for gen, ckpt in zip(gens, ckpts, strict=True):
+        set_rng_state(gen, ckpt["rng"], device)
 
 
 def summary(args: Args, progress: dict, label_info: dict) -> dict:
@@ -476,29 +561,39 @@ def _jsonable(x):
 
 # ===== Training =====
 @dataclass
+class SeedRun:
+    """What one seed writes: its run folder, TensorBoard log, evaluation env and progress."""
+
+    args: Args  # the run's flags with this seed
+    dir: Path
+    gen: torch.Generator  # this seed's batch sampler
+    env: object  # this seed's gymnasium evaluation env
+    writer: SummaryWriter
+    progress: dict  # step, history, timings: saved in the checkpoint
+
+
+@dataclass
 class Run:
-    """One training run: what it trains, on what, and where it writes."""
+    """One training run of S >= 1 stacked seeds: the agent, the data and each seed's outputs."""
 
     args: Args
     info: offline_data.DatasetInfo
     agent: Agent
     buffer: Buffer
-    gen: torch.Generator  # the batch sampler's RNG
-    env: object  # the gymnasium evaluation env
-    writer: SummaryWriter
-    progress: dict  # step, history, timings: saved in the checkpoint
-    dir: Path
+    seeds: list[SeedRun]
     started: float  # time.perf_counter() at start, for wall_seconds
 
     def save(self) -> None:
-        """Checkpoint and summary.json, both written atomically."""
-        p = self.progress
-        p["wall_seconds"] = p["wall_before"] + time.perf_counter() - self.started
-        save_checkpoint(self.dir / "checkpoint.pt", self.agent, self.gen, self.buffer, p, self.args)
-        write_summary(self.dir / "summary.json", self.summary())
+        """Each seed's checkpoint and summary.json, written atomically."""
+        for k, s in enumerate(self.seeds):
+            p = s.progress
+            p["wall_seconds"] = p["wall_before"] + time.perf_counter() - self.started
+            save_checkpoint(s.dir / "checkpoint.pt", self.agent, k, s.gen, self.buffer, p, s.args)
+            write_summary(s.dir / "summary.json", self.summary(k))
 
-    def summary(self) -> dict:
-        return summary(self.args, self.progress, json.loads(self.progress["label_info"]))
+    def summary(self, k: int = 0) -> dict:
+        s = self.seeds[k]
+        return summary(s.args, s.progress, json.loads(s.progress["label_info"]))
 
 
 def new_progress(label_info: dict) -> dict:
@@ -517,51 +612,78 @@ def seed_everything(seed: int) -> None:
 
 
 def log_losses(run: Run, losses: dict, step: int, sps: float) -> None:
-    for k, v in losses.items():
-        run.writer.add_scalar(f"losses/{k}", v.item(), step)
-    run.writer.add_scalar("charts/actor_lr", run.agent.aq_opt.param_groups[0]["lr"], step)
-    run.writer.add_scalar("charts/SPS", sps, step)
+    for k, s in enumerate(run.seeds):
+        for name, v in losses.items():
+            s.writer.add_scalar(f"losses/{name}", v[k].item(), step)
+        s.writer.add_scalar("charts/actor_lr", run.agent.aq_opt.param_groups[0]["lr"], step)
+        s.writer.add_scalar("charts/SPS", sps, step)
 
 
-def evaluate_and_save(run: Run, step: int) -> float:
-    t_eval = time.perf_counter()
-    ret = evaluate(run.agent.actor, run.env, run.buffer, run.args, step)
-    score = offline_data.normalized_score(run.info, ret)
-    run.progress["eval_seconds"] += time.perf_counter() - t_eval
-    run.progress["history"].append({"step": step, "normalized_score": score, "return": ret})
-    run.progress["step"] = step
-    run.writer.add_scalar("charts/normalized_score", score, step)
-    run.writer.add_scalar("charts/episodic_return", ret, step)
+def evaluate_and_save(run: Run, step: int, train_seconds: float) -> list[float]:
+    """Evaluate every seed, record it in its progress, then checkpoint all seeds."""
+    t_eval, scores = time.perf_counter(), []
+    for k, s in enumerate(run.seeds):
+        ret = evaluate(run.agent.actor, s.env, run.buffer, s.args, step, k)
+        score = offline_data.normalized_score(run.info, ret)
+        s.progress["history"].append({"step": step, "normalized_score": score, "return": ret})
+        s.writer.add_scalar("charts/normalized_score", score, step)
+        s.writer.add_scalar("charts/episodic_return", ret, step)
+        scores.append(score)
+    for s in run.seeds:
+        s.progress["step"] = step
+        s.progress["train_seconds"] += train_seconds
+        s.progress["eval_seconds"] += time.perf_counter() - t_eval
     run.save()
-    return score
+    return scores
+
+
+def sample_batch(run: Run) -> torch.Tensor:
+    """(S, B, row): each seed's own batch, drawn with its own sampler."""
+    rows, b = run.buffer.rows, run.args.batch_size
+    idx = [torch.randint(len(rows), (b,), generator=s.gen, device=rows.device) for s in run.seeds]
+    return rows[torch.stack(idx)]
 
 
 def train(run: Run) -> None:
-    args, progress, rows = run.args, run.progress, run.buffer.rows
+    args, start = run.args, run.seeds[0].progress["step"]
     interactive = sys.stderr.isatty()
-    desc, every = f"{args.env} {args.reward}", 1 if interactive else 60
-    bar = tqdm(total=args.steps, initial=progress["step"], desc=desc, mininterval=every)
-    t0, n0, sps = time.perf_counter(), progress["step"], 0.0
-    for step in range(progress["step"] + 1, args.steps + 1):
-        idx = torch.randint(len(rows), (args.batch_size,), generator=run.gen, device=rows.device)
-        losses = update(run.agent, rows.index_select(0, idx), args)
+    seeds = ",".join(str(s.args.seed) for s in run.seeds)
+    desc, every = f"{args.env} {args.reward} seed {seeds}", 1 if interactive else 60
+    bar = tqdm(total=args.steps, initial=start, desc=desc, mininterval=every)
+    t0, n0, sps = time.perf_counter(), start, 0.0
+    for step in range(start + 1, args.steps + 1):
+        losses = update(run.agent, sample_batch(run), args)
         if step == 1:  # kept in summary.json: same seed -> same first losses
-            progress["first_losses"] = {k: v.item() for k, v in losses.items()}
+            for k, s in enumerate(run.seeds):
+                s.progress["first_losses"] = {name: v[k].item() for name, v in losses.items()}
         if step % args.log_every == 0 or step == args.steps:
             sps = (step - n0) / (time.perf_counter() - t0)
             log_losses(run, losses, step, sps)
             bar.update(step - bar.n)
             bar.set_postfix(SPS=f"{sps:.0f}", refresh=False)
         if step % args.eval_every == 0 or step == args.steps:
-            progress["train_seconds"] += time.perf_counter() - t0
-            score = evaluate_and_save(run, step)
-            bar.set_postfix(SPS=f"{sps:.0f}", score=f"{score:.1f}")
+            scores = evaluate_and_save(run, step, time.perf_counter() - t0)
+            bar.set_postfix(SPS=f"{sps:.0f}", score=" ".join(f"{x:.1f}" for x in scores))
             t0, n0 = time.perf_counter(), step
     bar.close()
 
 
+def keep_freed_memory() -> None:
+    """Ask glibc to keep freed blocks instead of returning them to the OS: otherwise stacked-seed
+    activations (S x 256 x 256 floats, > 1 MB at S = 5) are fresh mmaps that page-fault on first
+    touch. Measured: 8.1 -> 7.6 ms per seed-update at S = 5 (benchmarks/iql_update.py). No effect
+    where libc is not glibc."""
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:
+        return
+    for option in (-1, -2, -3):  # M_TRIM_THRESHOLD, M_TOP_PAD, M_MMAP_THRESHOLD
+        libc.mallopt(option, 1 << 28)
+
+
 def setup_device(args: Args) -> None:
     torch.set_num_threads(args.threads)
+    keep_freed_memory()
     if args.device.startswith("cuda"):
         # cuBLAS needs this set before CUDA starts for deterministic algorithms; the CPU kernels
         # used here are deterministic already (tests check bitwise equality).
@@ -572,59 +694,96 @@ def setup_device(args: Args) -> None:
             torch.use_deterministic_algorithms(True)
 
 
+def run_seeds(args: Args) -> list[Args]:
+    """The flags of each seed: --seeds s_1 .. s_S, else --seed."""
+    seeds = args.seeds if args.seeds else (args.seed,)
+    if len(set(seeds)) != len(seeds):
+        raise UsageError(f"--seeds must be distinct, got {list(seeds)}")
+    return [dataclasses.replace(args, seed=s, seeds=None) for s in seeds]
+
+
+def resume_checkpoints(per_seed: list[Args], dirs: list[Path]) -> list[dict] | None:
+    """Every seed's checkpoint at one common step, or None for a fresh start."""
+    paths = [d / "checkpoint.pt" for d in dirs]
+    found = [p.exists() for p in paths]
+    if not per_seed[0].resume or not any(found):
+        if per_seed[0].resume:
+            print(
+                f"iql.py: no checkpoint in {', '.join(map(str, dirs))}: starting afresh",
+                file=sys.stderr,
+            )
+        return None
+    if not all(found):
+        missing = [str(d) for d, f in zip(dirs, found, strict=True) if not f]
+        raise UsageError(f"--resume: no checkpoint in {missing}; resume those seeds on their own")
+    ckpts = [load_checkpoint(p, a) for p, a in zip(paths, per_seed, strict=True)]
+    steps = {c["progress"]["step"] for c in ckpts}
+    if len(steps) > 1:
+        raise UsageError(f"--resume: the seeds' checkpoints are at different steps {sorted(steps)}")
+    return ckpts
+
+
 def start_run(args: Args) -> Run:
-    """Resolve flags, load (or resume) everything a run needs and open its outputs."""
+    """Resolve flags, load (or resume) everything a run needs and open each seed's outputs."""
     started = time.perf_counter()
     args = resolve(args)
     setup_device(args)
     info = offline_data.dataset_info(args.env)
-    run_dir = Path(args.out) / f"{args.env}__{ALGO}__{args.reward}__{args.seed}"
-    ckpt_path = run_dir / "checkpoint.pt"
-    ckpt = load_checkpoint(ckpt_path, args) if args.resume and ckpt_path.exists() else None
-    if args.resume and ckpt is None:
-        print(f"iql.py: no checkpoint in {run_dir}, starting from scratch", file=sys.stderr)
-    seed_everything(args.seed)
-    buffer = load_buffer(args, info, None if ckpt is None else ckpt["rewards"].numpy())
-    if ckpt is not None and ckpt.get("data_hash") != buffer.data_hash:
+    per_seed = run_seeds(args)
+    dirs = [Path(args.out) / f"{args.env}__{ALGO}__{args.reward}__{a.seed}" for a in per_seed]
+    ckpts = resume_checkpoints(per_seed, dirs)
+    seed_everything(per_seed[0].seed)
+    buffer = load_buffer(args, info, None if ckpts is None else ckpts[0]["rewards"].numpy())
+    if ckpts is not None and any(c.get("data_hash") != buffer.data_hash for c in ckpts):
         raise UsageError(
-            f"--resume: the dataset differs from the one {ckpt_path} was trained on (content "
+            f"--resume: the dataset differs from the one in {dirs[0]} was trained on (content "
             "hash); resume with the same file, or start a new run without --resume"
         )
-    progress = new_progress(buffer.label_info)
-    seed_everything(args.seed)
-    agent = make_agent(info.obs_dim, info.act_dim, args)
-    gen = torch.Generator(device=args.device).manual_seed(args.seed)
-    if ckpt is not None:
-        restore(agent, gen, ckpt, args.device)
-        progress = ckpt["progress"]
-    progress["wall_before"] = progress["wall_seconds"]
-    env = offline_data.make_env(info, seed=args.seed)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    writer = SummaryWriter(str(run_dir), purge_step=progress["step"])
-    if progress["step"] == 0:
-        table = "\n".join(f"|{k}|{v}|" for k, v in dataclasses.asdict(args).items())
-        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + table)
-    return Run(args, info, agent, buffer, gen, env, writer, progress, run_dir, started)
+    seeds = tuple(a.seed for a in per_seed)
+    agent = make_agent(info.obs_dim, info.act_dim, args, seeds)
+    gens = [torch.Generator(device=args.device).manual_seed(s) for s in seeds]
+    progress = [new_progress(buffer.label_info) for _ in seeds]
+    if ckpts is not None:
+        restore(agent, gens, ckpts, args.device)
+        progress = [c["progress"] for c in ckpts]
+    else:
+        seed_everything(seeds[0])  # dropout draws from here, as in a single-seed run
+    outputs = []
+    for a, d, gen, p in zip(per_seed, dirs, gens, progress, strict=True):
+        p["wall_before"] = p["wall_seconds"]
+        d.mkdir(parents=True, exist_ok=True)
+        writer = SummaryWriter(str(d), purge_step=p["step"])
+        if p["step"] == 0:
+            table = "\n".join(f"|{k}|{v}|" for k, v in dataclasses.asdict(a).items())
+            writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + table)
+        env = offline_data.make_env(info, seed=a.seed)
+        outputs.append(SeedRun(a, d, gen, env, writer, p))
+    return Run(args, info, agent, buffer, outputs, started)
 
 
-def main(args: Args) -> dict:
-    """Train IQL as configured by `args`; return the summary (also written to summary.json)."""
+def main(args: Args) -> dict | list[dict]:
+    """Train IQL as configured by `args`; return the summary (with --seeds: one per seed), also
+    written to each seed's summary.json."""
     run = start_run(args)
     train(run)
-    run.writer.close()
-    run.env.close()
+    for s in run.seeds:
+        s.writer.close()
+        s.env.close()
     run.save()
-    return run.summary()
+    summaries = [run.summary(k) for k in range(len(run.seeds))]
+    return summaries if args.seeds else summaries[0]
 
 
 def cli() -> None:
     try:
         result = main(tyro.cli(Args))
+        result = result if isinstance(result, list) else [result]
     except UsageError as e:
         print(f"iql.py: error: {e}", file=sys.stderr)
         sys.exit(2)
     keys = ("env", "reward", "seed", "steps", "normalized_score_avg4")
-    print(json.dumps({k: result[k] for k in keys}))
+    for summary_k in result:
+        print(json.dumps({k: summary_k[k] for k in keys}))
 
 
 if __name__ == "__main__":

@@ -32,6 +32,7 @@ exp(3·adv) amplify, and no learning-curve evidence was collected.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 import statistics
 import sys
@@ -58,6 +59,8 @@ class Config:
     n_transitions: int = 200_000
     """synthetic buffer size"""
     rounds: int = 10
+    seeds: int = 5
+    """S of the stacked-seeds measurement (iql.py --seeds)"""
     updates_per_round: int = 50
     threads: int = 1
 
@@ -86,21 +89,24 @@ class CorlPolicy(nn.Module):
         return Normal(mean, torch.exp(self.log_std.clamp(iql.LOG_STD_MIN, iql.LOG_STD_MAX)))
 
 
+def member(ens: iql.EnsembleMLP, k: int) -> nn.Sequential:
+    """Member k of an ensemble rebuilt as a plain nn.Sequential MLP (same weights)."""
+    sizes = [w.shape[1] for w in ens.weights]
+    net = iql.mlp(sizes[0], ens.weights[-1].shape[2], tuple(sizes[1:]))
+    lin = [m for m in net if isinstance(m, nn.Linear)]
+    for layer, w, b in zip(lin, ens.weights, ens.biases, strict=True):
+        layer.weight.data.copy_(w[k].T)
+        layer.bias.data.copy_(b[k, 0])
+    return net
+
+
 class CorlIQL:
     def __init__(self, agent: iql.Agent, steps: int):
         # the same networks and initial weights as ours, as separate modules
-        def member(k):  # rebuild critic k of the ensemble as an nn.Sequential
-            net = iql.mlp(agent.obs_dim + agent.act_dim, 1, (256, 256))
-            lin = [m for m in net if isinstance(m, nn.Linear)]
-            for layer, w, b in zip(lin, agent.qf.net.weights, agent.qf.net.biases, strict=True):
-                layer.weight.data.copy_(w[k].T)
-                layer.bias.data.copy_(b[k, 0])
-            return net
-
-        self.qf = CorlTwinQ(member(0), member(1))
+        self.qf = CorlTwinQ(member(agent.qf.net, 0), member(agent.qf.net, 1))
         self.q_target = copy.deepcopy(self.qf).requires_grad_(False)
-        self.vf = copy.deepcopy(agent.vf)
-        self.actor = CorlPolicy(copy.deepcopy(agent.actor.net), agent.actor.log_std.data)
+        self.vf = member(agent.vf, 0)
+        self.actor = CorlPolicy(member(agent.actor.net, 0), agent.actor.log_std.data[0, 0])
         self.v_opt = torch.optim.Adam(self.vf.parameters(), lr=3e-4)
         self.q_opt = torch.optim.Adam(self.qf.parameters(), lr=3e-4)
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=3e-4)
@@ -151,9 +157,9 @@ class ManualIQL:
             return ws, [m.bias.detach().clone() for m in lin]
 
         self.d, self.a = agent.obs_dim, agent.act_dim
-        self.v = mlp_params(agent.vf)
-        self.pi = mlp_params(agent.actor.net)
-        self.log_std = agent.actor.log_std.detach().clone()
+        self.v = mlp_params(member(agent.vf, 0))
+        self.pi = mlp_params(member(agent.actor.net, 0))
+        self.log_std = agent.actor.log_std.detach()[0, 0].clone()
         self.q = ([w.detach().clone() for w in agent.qf.net.weights],
                   [b.detach().clone() for b in agent.qf.net.biases])  # fmt: skip
         self.qt = ([w.clone() for w in self.q[0]], [b.clone() for b in self.q[1]])
@@ -220,15 +226,15 @@ def check_manual(args: iql.Args, d: int, a: int, packed: torch.Tensor, indices) 
     agent = iql.make_agent(d, a, args)
     manual = ManualIQL(agent)
     for idx in indices[:5]:
-        iql.update(agent, packed.index_select(0, idx), args)
+        iql.update(agent, packed[idx][None], args)
         manual.train(packed.index_select(0, idx))
 
-    def linear(seq):
-        lin = [m for m in seq if isinstance(m, nn.Linear)]
-        return [m.weight.T for m in lin], [m.bias for m in lin]
+    def linear(ens):  # member 0 of a single-seed ensemble, as (in, out) weights and biases
+        return [w[0] for w in ens.weights], [b[0, 0] for b in ens.biases]
 
     (vw, vb), (pw, pb) = linear(agent.vf), linear(agent.actor.net)
-    ours = [*vw, *vb, *pw, *pb, agent.actor.log_std, *agent.qf.net.weights, *agent.qf.net.biases]
+    log_std = agent.actor.log_std[0, 0]
+    ours = [*vw, *vb, *pw, *pb, log_std, *agent.qf.net.weights, *agent.qf.net.biases]
     theirs = [*manual.v[0], *manual.v[1], *manual.pi[0], *manual.pi[1], manual.log_std]
     theirs += [*manual.q[0], *manual.q[1]]
     assert len(ours) == len(theirs)
@@ -278,7 +284,18 @@ def main(cfg: Config) -> dict:
 
     def ours():
         for idx in indices:
-            iql.update(agent, packed.index_select(0, idx), args)
+            iql.update(agent, packed[idx][None], args)
+
+    stacked = iql.make_agent(d, a, args, tuple(range(cfg.seeds)))
+    bf16 = dataclasses.replace(args, precision="bf16")
+    seed_indices = [torch.stack([idx.roll(k) for k in range(cfg.seeds)]) for idx in indices]
+
+    def ours_stacked(run_args):
+        def run():
+            for idx in seed_indices:
+                iql.update(stacked, packed[idx], run_args)
+
+        return run
 
     def corl_style():
         for idx in indices:
@@ -295,6 +312,11 @@ def main(cfg: Config) -> dict:
 
     check_manual(args, d, a, packed, indices)
     fns = {"ours": ours, "corl_style": corl_style, "manual": manual_update, "limit": limit}
+    fns |= {
+        f"stacked_S{cfg.seeds}": ours_stacked(args),
+        f"stacked_S{cfg.seeds}_bf16": ours_stacked(bf16),
+    }
+    per = {k: cfg.seeds if k.startswith("stacked") else 1 for k in fns}  # seed-updates per call
     times = {k: [] for k in fns}
     for fn in fns.values():  # warm-up
         fn()
@@ -302,19 +324,22 @@ def main(cfg: Config) -> dict:
         for name, fn in fns.items():
             t0 = time.perf_counter()
             fn()
-            times[name].append((time.perf_counter() - t0) / n_idx * 1e3)
+            times[name].append((time.perf_counter() - t0) / n_idx / per[name] * 1e3)
     flops = sum(2 * m * k * n for m, k, n in gemms)
     med = {k: statistics.median(v) for k, v in times.items()}
     best = {k: min(v) for k, v in times.items()}
     print(f"shapes: batch {b}, obs {d}, act {a}, hidden {cfg.hidden}; threads {cfg.threads}; "
           f"{len(gemms)} GEMMs, {flops / 1e9:.3f} GFLOP per update")  # fmt: skip
     for k in fns:
-        print(f"{k:>11}: median {med[k]:6.2f} ms/update (min {best[k]:6.2f})")
+        print(f"{k:>17}: median {med[k]:6.2f} ms per seed-update (min {best[k]:6.2f})")
     print(f"limit throughput: {flops / med['limit'] / 1e6:.0f} GFLOP/s (median)")
     for stat, s in (("median", med), ("min", best)):
         print(f"{stat:>6}: corl_style/ours = {s['corl_style'] / s['ours']:.2f}x, "
               f"ours/limit = {s['ours'] / s['limit']:.2f}x, "
               f"manual/limit = {s['manual'] / s['limit']:.2f}x")  # fmt: skip
+        for k in fns:
+            if k.startswith("stacked"):
+                print(f"{'':>6}  corl_style/{k} = {s['corl_style'] / s[k]:.2f}x")
     return {"median_ms": med, "min_ms": best, "gflop": flops / 1e9}
 
 

@@ -101,32 +101,62 @@ def test_update_equals_sequential_otr_steps():
     """The fused update (one backward/Adam call for actor + Q) equals OTR's plain sequence:
     V step, actor step with the new V, Q step onto r + γ·mask·V_new(s'), Polyak."""
     args = iql.resolve(iql.Args(steps=4, hidden_dims=(16, 16), temperature=3.0))
-    torch.manual_seed(0)
-    ours = iql.make_agent(11, 3, args)
-    torch.manual_seed(0)
-    ref = iql.make_agent(11, 3, args)
+    ours, ref = iql.make_agent(11, 3, args), iql.make_agent(11, 3, args)  # both seed 0
     opt = {k: torch.optim.Adam(m.parameters(), lr=3e-4, foreach=False)
            for k, m in (("v", ref.vf), ("pi", ref.actor), ("q", ref.qf))}  # fmt: skip
-    batches = torch.randn(4, 64, 2 * 11 + 3 + 2)
-    batches[:, :, 11 + 3 + 1] = (batches[:, :, 11 + 3 + 1] > -1).float()  # mask in {0, 1}
+    batches = torch.randn(4, 1, 64, 2 * 11 + 3 + 2)  # (steps, seeds, batch, row)
+    batches[..., 11 + 3 + 1] = (batches[..., 11 + 3 + 1] > -1).float()  # mask in {0, 1}
     for t, batch in enumerate(batches):
         iql.update(ours, batch, args)
         obs, act, rew, mask, nxt = iql.split_batch(batch, 11, 3)
-        q = ref.q_target(obs, act).min(0).values.detach()
-        iql.optimizer_step(opt["v"], iql.expectile_loss(q - ref.vf(obs).squeeze(-1), 0.7))
+        q = ref.q_target(obs, act).min(1).values.detach()
+        iql.optimizer_step(opt["v"], iql.expectile_loss(q - ref.vf(obs).squeeze(-1), 0.7).sum())
         w = iql.awr_weights(q - ref.vf(obs).squeeze(-1).detach(), 3.0)
         opt["pi"].param_groups[0]["lr"] = 3e-4 * 0.5 * (1 + math.cos(math.pi * t / 4))
-        iql.optimizer_step(
-            opt["pi"], iql.actor_loss(w, iql.gaussian_log_prob(act, *ref.actor(obs)))
-        )
+        log_prob = iql.gaussian_log_prob(act, *ref.actor(obs))
+        iql.optimizer_step(opt["pi"], iql.actor_loss(w, log_prob).sum())
         y = iql.td_target(rew, mask, ref.vf(nxt).squeeze(-1).detach(), 0.99)
-        iql.optimizer_step(opt["q"], iql.critic_loss(ref.qf(obs, act), y))
+        iql.optimizer_step(opt["q"], iql.critic_loss(ref.qf(obs, act), y).sum())
         for p_t, p in zip(ref.q_target.parameters(), ref.qf.parameters(), strict=True):
             p_t.data.mul_(1 - 5e-3).add_(5e-3 * p.data)
     for name in ("vf", "actor", "qf", "q_target"):
         for (k, a), b in zip(getattr(ours, name).state_dict().items(),
                              getattr(ref, name).state_dict().values(), strict=True):  # fmt: skip
             torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6, msg=f"{name}.{k}")
+
+
+def test_stacked_seeds_start_and_update_as_their_single_seed_runs():
+    """Seeds stacked on the member axis: seed k starts with the weights of its own single-seed
+    run and, on the same batches, takes the same first updates (to rounding)."""
+    args = iql.resolve(iql.Args(steps=10, hidden_dims=(32, 32)))
+    seeds = (3, 1, 4)
+    stacked = iql.make_agent(11, 3, args, seeds)
+    singles = [iql.make_agent(11, 3, args, (s,)) for s in seeds]
+    for name in ("vf", "actor", "qf", "q_target"):
+        for k, single in enumerate(singles):
+            part = iql.seed_slice(getattr(stacked, name).state_dict(), k, 3)
+            for key, v in getattr(single, name).state_dict().items():
+                assert torch.equal(part[key], v), (name, key, k)
+    batches = torch.randn(5, 3, 64, 2 * 11 + 3 + 2)
+    batches[..., 11 + 3 + 1] = (batches[..., 11 + 3 + 1] > -1).float()
+    for batch in batches:
+        losses = iql.update(stacked, batch, args)
+        for k, single in enumerate(singles):
+            single_losses = iql.update(single, batch[k : k + 1], args)
+            for name, v in single_losses.items():
+                torch.testing.assert_close(losses[name][k : k + 1], v, rtol=1e-4, atol=1e-6)
+    for k, single in enumerate(singles):
+        part = iql.seed_slice(stacked.actor.state_dict(), k, 3)
+        for key, v in single.actor.state_dict().items():
+            torch.testing.assert_close(part[key], v, rtol=1e-4, atol=1e-6)
+    opt_part = iql.seed_slice(stacked.aq_opt.state_dict(), 1, 3)
+    restacked = iql.seed_stack(
+        [iql.seed_slice(stacked.aq_opt.state_dict(), k, 3) for k in range(3)]
+    )
+    assert torch.equal(
+        restacked["state"][0]["exp_avg"], stacked.aq_opt.state_dict()["state"][0]["exp_avg"]
+    )
+    assert opt_part["state"][0]["step"] == 5
 
 
 # ----- end to end -----
@@ -291,3 +321,38 @@ def test_polyak_update_moves_targets_by_tau():
     iql.polyak_update(target, online, 0.25)
     for b, t, p in zip(before, target.parameters(), online.parameters(), strict=True):
         torch.testing.assert_close(t, 0.75 * b + 0.25 * p.detach())
+
+
+def test_stacked_seeds_write_single_seed_folders_and_resume_exactly(tiny, tmp_path, monkeypatch):
+    args = iql.Args(env=ENV, dataset=str(tiny), out=str(tmp_path / "full"), seeds=(0, 1),
+                    steps=200, eval_every=100, eval_episodes=1, eval_max_steps=20,
+                    hidden_dims=(32, 32), batch_size=32, log_every=50)  # fmt: skip
+    full = iql.main(args)
+    assert [s["seed"] for s in full] == [0, 1] and full[0]["first_losses"] != full[1][
+        "first_losses"
+    ]
+    for seed in (0, 1):
+        summary = check_summary(run_dir(tmp_path / "full", "oracle", seed), "oracle", 200, 100)
+        assert summary["config"]["seed"] == seed
+    real = iql.evaluate_and_save
+
+    def stop_after_first_evaluation(run, step, train_seconds):
+        real(run, step, train_seconds)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(iql, "evaluate_and_save", stop_after_first_evaluation)
+    with pytest.raises(KeyboardInterrupt):
+        iql.main(dataclasses.replace(args, out=str(tmp_path / "cut")))
+    monkeypatch.setattr(iql, "evaluate_and_save", real)
+    iql.main(dataclasses.replace(args, out=str(tmp_path / "cut"), resume=True))
+    for seed in (0, 1):
+        c_full, c_cut = (torch.load(run_dir(tmp_path / n, "oracle", seed) / "checkpoint.pt",
+                                    weights_only=True) for n in ("full", "cut"))  # fmt: skip
+        assert_same_state(c_full, c_cut)
+        assert c_cut["progress"]["history"] == c_full["progress"]["history"]
+    # a stacked seed's folder is a single-seed run's: it resumes (here: is done) on its own
+    alone = iql.main(dataclasses.replace(args, out=str(tmp_path / "cut"), seeds=None, seed=1,
+                                         resume=True))  # fmt: skip
+    assert alone["normalized_scores"] == full[1]["normalized_scores"]
+    with pytest.raises(iql.UsageError, match="distinct"):
+        iql.main(dataclasses.replace(args, seeds=(2, 2)))
