@@ -15,6 +15,7 @@ import dataclasses
 import hashlib
 import json
 import math
+import os
 import re
 import sys
 import time
@@ -488,7 +489,7 @@ def episode_returns(data: dict) -> np.ndarray:
 def write_hdf5(path: Path, data: dict, metadata: dict) -> None:
     """D4RL layout; no timestamps so that equal inputs give byte-identical files."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")  # concurrent builders never share it
     with h5py.File(tmp, "w", track_order=False) as f:
         for k in BUFFER_KEYS:
             name = f"infos/{k}" if k in ("qpos", "qvel") else k

@@ -1,0 +1,343 @@
+"""run_all.sh and results.py: job lists of the dry run, skip and resume, failures reported without
+stopping the others, Ctrl-C, aggregation into tables and figures, and --quick end to end."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+import results
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def run_all(*flags: str, env: dict | None = None, timeout: float = 600):
+    cmd = ["bash", str(ROOT / "run_all.sh"), *flags]
+    full_env = {**os.environ, "PYTHON": sys.executable, **(env or {})}
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=full_env)
+
+
+def fake_python(tmp_path: Path, body: str) -> str:
+    """A stand-in for `python` in the job lines: results.py goes to the real interpreter, a
+    learner's command line runs `body` (bash, with the learner's flags in $@)."""
+    stub = tmp_path / "fake_python"
+    real = f'if [ "$1" = results.py ]; then exec {sys.executable} "$@"; fi'
+    stub.write_text(f"#!/usr/bin/env bash\n{real}\n{body}\n")
+    stub.chmod(0o755)
+    return str(stub)
+
+
+# ----- dry run -----
+def test_dry_run_job_lists(tmp_path):
+    out = tmp_path / "r"
+    res = run_all("--dry-run", "--out", str(out))
+    assert res.returncode == 0, res.stderr
+    lines = res.stdout.splitlines()
+    assert len(lines) == 23 * 5 * 10  # Table 2: 23 datasets x 5 rewards x 10 seeds
+    first = "iql.py --env hopper-medium-replay-v2 --reward oracle --seed 0"
+    assert lines[0] == f"{sys.executable} {first} --out {out} --threads 1"
+    assert (
+        len(run_all("--dry-run", "--suite", "experts", "--out", str(out)).stdout.splitlines())
+        == 23 * 4 * 4 * 5
+    )
+    res = run_all(
+        "--dry-run",
+        "--envs",
+        "local,pen-human-v1",
+        "--algo",
+        "rebrac-tuned,td3bc",
+        "--rewards",
+        "segMatch",
+        "--seeds",
+        "2",
+        "--steps",
+        "500",
+        "--out",
+        str(out),
+    )
+    lines = res.stdout.splitlines()
+    assert len(lines) == 4 * 2 * 2
+    assert lines[0].endswith(
+        "rebrac.py --env hopper-medium-replay-local --reward segMatch --seed 0 "
+        f"--out {out} --threads 1 --preset tuned --steps 500"
+    )
+    assert lines[-1].endswith(
+        f"--env pen-human-v1 --reward segMatch --seed 1 --out {out} --threads 1 --td3bc --steps 500"
+    )
+    res = run_all(
+        "--dry-run",
+        "--suite",
+        "experts",
+        "--envs",
+        "hopper-medium-v2",
+        "--rewards",
+        "ot",
+        "--experts",
+        "1,5",
+        "--seeds",
+        "1",
+        "--out",
+        str(out),
+    )
+    assert res.stdout.splitlines()[1].endswith(f"--out {out}/K5 --threads 1 --n-experts 5")
+
+
+def test_dry_run_slurm_shows_the_array_script(tmp_path):
+    res = run_all(
+        "--dry-run",
+        "--launcher",
+        "slurm",
+        "--envs",
+        "hopper-medium-v2",
+        "--rewards",
+        "oracle",
+        "--seeds",
+        "3",
+        "--partition",
+        "gpu",
+        "--time",
+        "02:00:00",
+        "--mem",
+        "8G",
+        "--gres",
+        "gpu:1",
+        "--cpus-per-task",
+        "2",
+        "--out",
+        str(tmp_path),
+    )
+    assert res.returncode == 0, res.stderr
+    script = res.stdout
+    for line in (
+        "#SBATCH --array=0-2",
+        "#SBATCH --partition=gpu",
+        "#SBATCH --time=02:00:00",
+        "#SBATCH --mem=8G",
+        "#SBATCH --gres=gpu:1",
+        "#SBATCH --cpus-per-task=2",
+    ):
+        assert line in script, line
+    assert (
+        "SLURM_ARRAY_TASK_ID" in script
+        and (tmp_path / "logs" / "jobs.txt").read_text().count("\n") == 3
+    )
+
+
+@pytest.mark.parametrize(
+    "flags, message",
+    [
+        (["--seeds", "0"], "--seeds must be an integer >= 1"),
+        (["--suite", "nope"], "--suite must be"),
+        (["--bogus"], "unknown flag"),
+        (["--steps"], "--steps needs a value"),
+        (["--suite", "online"], "drqv2.py is not in this checkout"),
+    ],
+)
+def test_bad_flags(flags, message, tmp_path):
+    res = run_all("--dry-run", "--out", str(tmp_path), *flags)
+    assert res.returncode == 2 and message in res.stderr and res.stdout == ""
+
+
+def test_finished_runs_are_skipped_and_unfinished_ones_resumed(tmp_path):
+    out = tmp_path / "r"
+    done = out / "hopper-medium-v2__iql__oracle__0"
+    done.mkdir(parents=True)
+    (done / "summary.json").write_text(json.dumps({"steps": 10, "total_steps": 10}))
+    half = out / "hopper-medium-v2__iql__oracle__1"
+    half.mkdir()
+    (half / "summary.json").write_text(json.dumps({"steps": 5, "total_steps": 10}))
+    (half / "checkpoint.pt").write_bytes(b"")
+    res = run_all(
+        "--dry-run",
+        "--envs",
+        "hopper-medium-v2",
+        "--rewards",
+        "oracle",
+        "--seeds",
+        "3",
+        "--out",
+        str(out),
+    )
+    lines = res.stdout.splitlines()
+    assert len(lines) == 2 and "skip (finished)" in res.stderr
+    assert lines[0].endswith("--seed 1 --out " + str(out) + " --threads 1 --resume")
+    assert "--seed 2" in lines[1] and "--resume" not in lines[1]
+
+
+# ----- running -----
+def test_a_failing_run_does_not_stop_the_others(tmp_path):
+    marks = tmp_path / "ran"
+    marks.mkdir()
+    body = f'seed=$(echo "$@" | sed "s/.*--seed \\([0-9]*\\).*/\\1/")\ntouch {marks}/$seed\n'
+    body += 'if [ "$seed" = 1 ]; then echo "boom: a broken run" >&2; exit 3; fi'
+    stub = fake_python(tmp_path, body)
+    res = run_all(
+        "--envs",
+        "hopper-medium-v2",
+        "--rewards",
+        "oracle",
+        "--seeds",
+        "3",
+        "--jobs",
+        "2",
+        "--out",
+        str(tmp_path / "r"),
+        env={"PYTHON": stub},
+    )
+    assert res.returncode == 1
+    assert sorted(p.name for p in marks.iterdir()) == ["0", "1", "2"]  # all three ran
+    assert (
+        "1 run(s) failed" in res.stderr
+        and "exit 3" in res.stderr
+        and "boom: a broken run" in res.stderr
+    )
+
+
+def test_ctrl_c_stops_the_runs_it_started(tmp_path):
+    pids = tmp_path / "pids"
+    pids.mkdir()
+    stub = fake_python(tmp_path, f"echo $$ > {pids}/$$\nexec sleep 300")
+    cmd = [
+        "bash",
+        str(ROOT / "run_all.sh"),
+        "--envs",
+        "hopper-medium-v2",
+        "--rewards",
+        "oracle",
+        "--seeds",
+        "2",
+        "--jobs",
+        "2",
+        "--out",
+        str(tmp_path / "r"),
+    ]
+    proc = subprocess.Popen(
+        cmd, env={**os.environ, "PYTHON": stub}, stderr=subprocess.PIPE, text=True
+    )
+    deadline = time.time() + 30
+    while len(list(pids.iterdir())) < 2 and time.time() < deadline:
+        time.sleep(0.05)
+    children = [int(p.name) for p in pids.iterdir()]
+    assert len(children) == 2
+    proc.send_signal(signal.SIGINT)
+    assert proc.wait(timeout=30) == 130
+    time.sleep(0.2)
+    assert not any(alive(pid) for pid in children)
+
+
+def alive(pid: int) -> bool:
+    """Running (a zombie, dead but not yet reaped by init, does not count)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+# ----- aggregation -----
+def fixture_summary(folder: Path, algo, env, reward, seed, scores, k=1, metric="cosine"):
+    d = folder / f"{env}__{algo}__{reward}__{seed}"
+    d.mkdir(parents=True)
+    hist = [{"step": 1000 * (i + 1), "normalized_score": s} for i, s in enumerate(scores)]
+    s = {
+        "algo": algo,
+        "env": env,
+        "reward": reward,
+        "seed": seed,
+        "steps": 1000 * len(scores),
+        "total_steps": 1000 * len(scores),
+        "normalized_scores": hist,
+        "normalized_score_avg4": sum(scores[-4:]) / len(scores[-4:]),
+        "config": {"n_experts": k, "metric": metric},
+    }
+    (d / "summary.json").write_text(json.dumps(s))
+
+
+def test_aggregation_tables_and_figures(tmp_path):
+    out = tmp_path / "r"
+    for seed, (a, b) in enumerate([(50, 70), (60, 80)]):
+        fixture_summary(out, "iql", "hopper-medium-replay-v2", "segMatch", seed, [a] * 4)
+        fixture_summary(out, "iql", "hopper-medium-replay-v2", "ot", seed, [b] * 4)
+        fixture_summary(out, "iql", "hopper-medium-replay-v2", "oracle", seed, [90] * 4)
+        fixture_summary(out / "K5", "iql", "hopper-medium-replay-v2", "ot", seed, [b - 10] * 4, k=5)
+    fixture_summary(out, "iql", "antmaze-umaze-v2", "minDist", 0, [10, 20, 30, 40, 50])
+    unfinished = out / "hopper-medium-v2__iql__ot__0"
+    fixture_summary(out, "iql", "hopper-medium-v2", "ot", 0, [1.0])
+    s = json.loads((unfinished / "summary.json").read_text())
+    (unfinished / "summary.json").write_text(json.dumps(s | {"total_steps": 10**6}))
+    written = results.main(["--out", str(out)])
+    table = (out / "tables" / "iql.md").read_text()
+    row = next(line for line in table.splitlines() if line.startswith("| hopper-medium-replay |"))
+    cells = [c.strip() for c in row.split("|")[2:-1]]
+    assert cells[0:2] == ["90.0 ± 0.0 (2)", "94.66"]  # oracle: ours (seeds) | the paper's Table 2
+    assert cells[2:4] == ["**75.0 ± 5.0 (2)**", "65.59"]  # OT, the row's best: bold
+    assert cells[6:8] == ["55.0 ± 5.0 (2)", "87.69"]  # Seg-match, < 95% of 75: not bold
+    assert "| antmaze-umaze-play |" in table and "35.0 ± 0.0 (1)" in table  # avg4 of the last 4
+    assert "hopper-medium |" not in table  # unfinished runs are left out
+    assert "| MuJoCo-total (1 rows) | 90.0 | 94.66 | 75.0 | 65.59 |" in table
+    with open(out / "tables" / "iql.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert rows[0]["row"] == "hopper-medium-replay" and float(rows[0]["ot_mean"]) == 75.0
+    assert (out / "tables" / "iql_K5.md").exists()
+    for name in ("iql_aggregate.png", "iql_curves.png", "iql_versus_K.png"):
+        path = out / "figures" / name
+        assert path in written and path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_paper_rows_and_numbers():
+    assert results.paper_row("hopper-medium-replay-local") == "hopper-medium-replay"
+    assert results.paper_row("antmaze-umaze-v2") == "antmaze-umaze-play"
+    assert results.paper_row("D4RL/pen/human-v2") == "pen-human"
+    assert (
+        results.paper_row("door-open-v3") == "door-open-v2"
+        and results.domain("door-open-v2") == "Metaworld"
+    )
+    assert results.paper_row("basketball-v3") == "basketball-v3"
+    paper = results.load_paper()
+    assert paper[("iql", "hopper-medium-replay", "segMatch")][:2] == (87.69, 1.1)  # Table 2
+    assert paper[("rebrac-tuned", "pen-human", "ot")][2] == "7"
+    assert paper[("drqv2", "stick-push-v2", "temporalOT")][0] == 98.19  # Table 12
+    assert paper[("td3bc", "MuJoCo-total", "oracle")][0] == 682.93  # Table 8
+
+
+# ----- --quick, at a CI budget -----
+def test_quick_end_to_end(tmp_path):
+    out = tmp_path / "r"
+    env = {"D4RL_DATASET_DIR": str(tmp_path / "d4rl"), "OMP_NUM_THREADS": "1"}
+    res = run_all(
+        "--quick",
+        "--steps",
+        "60",
+        "--eval-every",
+        "30",
+        "--eval-episodes",
+        "1",
+        "--out",
+        str(out),
+        env=env,
+    )
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert "SMOKE-SCALE" in res.stderr and "Reproducing the paper" in res.stderr
+    summaries = sorted(out.glob("*/summary.json"))
+    assert len(summaries) == 5  # oracle and the four labelers
+    assert (out / "tables" / "iql.md").exists() and (out / "figures" / "iql_curves.png").exists()
+    again = run_all(
+        "--quick",
+        "--steps",
+        "60",
+        "--eval-every",
+        "30",
+        "--eval-episodes",
+        "1",
+        "--out",
+        str(out),
+        env=env,
+    )
+    assert again.returncode == 0 and "nothing to run" in again.stderr
