@@ -93,6 +93,7 @@ for flag in SEEDS STEPS EVAL_EVERY EVAL_EPISODES; do
 done
 
 if [ "$QUICK" = 1 ]; then  # smoke scale: the local hopper set, every reward, a short budget
+  if [ -z "${VIRTUAL_ENV:-}" ] && [ "$DRY" = 0 ]; then . ./setup_env.sh || die "set-up failed"; fi
   SUITE=offline ALGOS=${ALGOS:-iql} ENVS=${ENVS:-hopper-medium-replay-local} SEEDS=${SEEDS:-1}
   STEPS=${STEPS:-5000} EVAL_EVERY=${EVAL_EVERY:-2500} EVAL_EPISODES=${EVAL_EPISODES:-5}
   [ "$JOBS" = 1 ] && JOBS=2

@@ -341,3 +341,140 @@ def test_quick_end_to_end(tmp_path):
         env=env,
     )
     assert again.returncode == 0 and "nothing to run" in again.stderr
+
+
+# ----- a real single-node SLURM (installed by .ci/run; skipped where it cannot start) -----
+SLURM_CONF = """ClusterName=localtest
+SlurmctldHost={host}(127.0.0.1)
+SlurmUser=root
+SlurmdUser=root
+AuthType=auth/munge
+AuthInfo=socket={base}/munge/munge.socket.2
+CredType=cred/munge
+SlurmctldPort=6817
+SlurmdPort=6818
+StateSaveLocation={base}/state
+SlurmdSpoolDir={base}/spool
+SlurmctldPidFile={base}/slurmctld.pid
+SlurmdPidFile={base}/slurmd.pid
+SlurmctldLogFile={base}/log/slurmctld.log
+SlurmdLogFile={base}/log/slurmd.log
+ProctrackType=proctrack/linuxproc
+TaskPlugin=task/none
+JobAcctGatherType=jobacct_gather/none
+AccountingStorageType=accounting_storage/none
+JobCompType=jobcomp/none
+MpiDefault=none
+SwitchType=switch/none
+MailProg=/bin/true
+SelectType=select/cons_tres
+SelectTypeParameters=CR_Core
+SchedulerType=sched/backfill
+ReturnToService=2
+NodeName={host} NodeAddr=127.0.0.1 CPUs=2 RealMemory=1000 State=UNKNOWN
+PartitionName=debug Nodes=ALL Default=YES MaxTime=INFINITE State=UP
+"""
+
+
+def _port_free(port: int) -> bool:
+    import socket
+
+    with socket.socket() as s:
+        return s.connect_ex(("127.0.0.1", port)) != 0
+
+
+def start_slurm(base: Path, env: dict, pids: list) -> None:
+    """munged, then slurmctld and slurmd, each PID recorded; skips the test if they do not start."""
+    key = base / "munge.key"
+    key.write_bytes(os.urandom(1024))
+    key.chmod(0o400)
+    munge = ["munged", f"--socket={base}/munge/munge.socket.2", f"--key-file={key}"]
+    munge += [f"--pid-file={base}/munged.pid", f"--seed-file={base}/munge.seed"]
+    munge += [f"--log-file={base}/log/munged.log", "--num-threads=1"]
+    started = subprocess.run(munge, capture_output=True, text=True, timeout=30)
+    if started.returncode != 0:
+        pytest.skip(f"munged did not start: {started.stderr.strip()}")
+    pids.append(int((base / "munged.pid").read_text()))
+    conf = env["SLURM_CONF"]
+    quiet = dict(env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    for daemon in (["slurmctld", "-D", "-c", "-f", conf], ["slurmd", "-D", "-f", conf]):
+        pids.append(subprocess.Popen(daemon, start_new_session=True, **quiet).pid)
+    deadline = time.time() + 60
+    while time.time() < deadline:
+        state = subprocess.run(["sinfo", "-h", "-o", "%t"], env=env, capture_output=True, text=True)
+        if state.stdout.strip() == "idle":
+            return
+        time.sleep(0.3)
+    pytest.skip("the local SLURM did not come up within 60 s")
+
+
+def stop_slurm(env: dict, pids: list) -> None:
+    """Cancel every job and wait for the queue to empty, then stop the daemons by their PIDs."""
+    subprocess.run(["scancel", "--user=root"], env=env, capture_output=True)
+    deadline = time.time() + 30
+    while time.time() < deadline:
+        queue = subprocess.run(["squeue", "-h"], env=env, capture_output=True, text=True)
+        if not queue.stdout.strip():
+            break
+        time.sleep(0.3)
+    for pid in reversed(pids):
+        try:
+            os.kill(pid, signal.SIGTERM)
+        except ProcessLookupError:
+            pass
+    time.sleep(1.0)
+
+
+@pytest.fixture
+def slurm():
+    """A single-node SLURM on localhost; yields the environment for SLURM clients."""
+    import shutil
+    import tempfile
+
+    tools = ("munged", "slurmctld", "slurmd", "sbatch", "squeue", "sinfo", "scancel")
+    if os.geteuid() != 0 or any(shutil.which(t) is None for t in tools):
+        pytest.skip("SLURM is not installed here (or not root): .ci/run installs slurm-wlm")
+    if not (_port_free(6817) and _port_free(6818)):
+        pytest.skip("SLURM ports 6817/6818 are taken by another cluster")
+    base = Path(tempfile.mkdtemp(prefix="otirl-slurm-"))  # munged wants o+x on every parent
+    base.chmod(0o755)
+    for sub in ("munge", "state", "spool", "log"):
+        (base / sub).mkdir()
+        (base / sub).chmod(0o755)
+    host = subprocess.run(["hostname", "-s"], capture_output=True, text=True).stdout.strip()
+    conf = base / "slurm.conf"
+    conf.write_text(SLURM_CONF.format(host=host, base=base))
+    env, pids = {**os.environ, "SLURM_CONF": str(conf)}, []
+    try:
+        start_slurm(base, env, pids)
+        yield env
+    finally:
+        stop_slurm(env, pids)
+        shutil.rmtree(base, ignore_errors=True)
+
+
+def test_slurm_array_of_two_tiny_runs(slurm, tmp_path):
+    out = tmp_path / "r"
+    env = {**slurm, "D4RL_DATASET_DIR": str(tmp_path / "d4rl"), "OMP_NUM_THREADS": "1"}
+    subprocess.run([sys.executable, "make_dataset.py", "--env", "hopper-medium-replay-local"],
+                   cwd=ROOT, env=env, check=True, capture_output=True)  # fmt: skip
+    res = run_all("--launcher", "slurm", "--envs", "hopper-medium-replay-local", "--rewards",
+                  "oracle,segMatch", "--seeds", "1", "--steps", "20", "--eval-every", "10",
+                  "--eval-episodes", "1", "--out", str(out), env=env)  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    job_id = res.stdout.strip().split(";")[0]
+    assert job_id.isdigit(), res.stdout
+    deadline = time.time() + 240
+    while time.time() < deadline:
+        queue = subprocess.run(
+            ["squeue", "-h", "-j", job_id], env=env, capture_output=True, text=True
+        )
+        if not queue.stdout.strip():
+            break
+        time.sleep(0.5)
+    logs = "".join(p.read_text() for p in (out / "logs").glob("slurm-*.log"))
+    summaries = sorted(out.glob("*/summary.json"))
+    assert len(summaries) == 2, logs[-3000:]
+    for path in summaries:
+        s = json.loads(path.read_text())
+        assert s["steps"] == s["total_steps"] == 20
