@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import ctypes
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -100,6 +101,7 @@ class Args:
     critic_lr: float = 3e-4  # Q learning rate (constant)
     value_lr: float = 3e-4  # V learning rate (constant)
     precision: Literal["fp32", "bf16"] = "fp32"  # bf16: autocast matmuls (see README evidence)
+    compile: bool = False  # torch.compile the loss computations (needs a C++ compiler; ~1 min)
 
 
 class UsageError(Exception):
@@ -393,25 +395,44 @@ def autocast(args: Args):
     return torch.autocast(device, dtype=torch.bfloat16, enabled=args.precision == "bf16")
 
 
-def update(agent: Agent, batch: torch.Tensor, args: Args) -> dict:
-    """One IQL step in OTR's order (V, actor, Q, Polyak) on a batch (S, B, row) holding each
-    seed's own transitions; returns detached per-seed losses (S,) (no host sync). Summing the
-    per-seed losses leaves each seed's gradients its own: the seeds share no parameter."""
-    obs, act, reward, mask, next_obs = split_batch(batch, agent.obs_dim, agent.act_dim)
+def value_losses(agent: Agent, obs, act, args: Args):
+    """The V step's loss: expectile regression of V(s) onto min_i Q_target_i(s, a)."""
     with torch.no_grad(), autocast(args):
         q = agent.q_target(obs, act).min(-2).values  # (S, B)
     with autocast(args):
         v_pred = agent.vf(obs).squeeze(-1)
-    v_loss = expectile_loss(q - v_pred, args.expectile)
-    optimizer_step(agent.v_opt, v_loss.sum())
-    with torch.no_grad(), autocast(args):  # the freshly updated V, on s and s' in one pass
+    return q, expectile_loss(q - v_pred, args.expectile)
+
+
+def policy_and_q_losses(agent: Agent, obs, act, reward, mask, next_obs, q, args: Args):
+    """The actor's AWR loss and the critics' TD loss, both with the freshly updated V."""
+    with torch.no_grad(), autocast(args):  # V on s and s' in one pass
         v, next_v = agent.vf(torch.cat([obs, next_obs], -2)).squeeze(-1).chunk(2, dim=-1)
     weights = awr_weights(q - v, args.temperature)
     target = td_target(reward, mask, next_v, args.gamma)
     with autocast(args):
         policy, q_pred = agent.actor(obs), agent.qf(obs, act)
-    a_loss = actor_loss(weights, gaussian_log_prob(act, *policy))
-    q_loss = critic_loss(q_pred, target)
+    return actor_loss(weights, gaussian_log_prob(act, *policy)), critic_loss(q_pred, target), v
+
+
+@functools.cache
+def loss_functions(compiled: bool):
+    """The two loss computations, or with --compile their torch.compile'd forms (Adam, the
+    scheduler and Polyak stay eager: compiling the whole update gained nothing). Measured at
+    S = 5 on a loaded core: 10.2 -> 8.1 ms per seed-update, after ~30-60 s of compiling."""
+    fns = (value_losses, policy_and_q_losses)
+    return tuple(torch.compile(f) for f in fns) if compiled else fns
+
+
+def update(agent: Agent, batch: torch.Tensor, args: Args) -> dict:
+    """One IQL step in OTR's order (V, actor, Q, Polyak) on a batch (S, B, row) holding each
+    seed's own transitions; returns detached per-seed losses (S,) (no host sync). Summing the
+    per-seed losses leaves each seed's gradients its own: the seeds share no parameter."""
+    obs, act, reward, mask, next_obs = split_batch(batch, agent.obs_dim, agent.act_dim)
+    value_fn, policy_and_q_fn = loss_functions(args.compile)
+    q, v_loss = value_fn(agent, obs, act, args)
+    optimizer_step(agent.v_opt, v_loss.sum())
+    a_loss, q_loss, v = policy_and_q_fn(agent, obs, act, reward, mask, next_obs, q, args)
     optimizer_step(agent.aq_opt, (a_loss + q_loss).sum())  # = separate actor and Q steps
     agent.scheduler.step()
     polyak_update(agent.q_target, agent.qf, args.tau)
@@ -433,7 +454,7 @@ def evaluate(actor: GaussianPolicy, env, buffer: Buffer, args: Args, step: int, 
 
 
 # ===== Checkpoints and summary (one checkpoint per seed, as a single-seed run writes it) =====
-UNCHECKED = {"out", "dataset", "device", "resume", "threads", "log_every", "seeds"}
+UNCHECKED = {"out", "dataset", "device", "resume", "threads", "log_every", "seeds", "compile"}
 
 
 def atomic_write(path: Path, write) -> None:

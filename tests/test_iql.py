@@ -356,3 +356,14 @@ def test_stacked_seeds_write_single_seed_folders_and_resume_exactly(tiny, tmp_pa
     assert alone["normalized_scores"] == full[1]["normalized_scores"]
     with pytest.raises(iql.UsageError, match="distinct"):
         iql.main(dataclasses.replace(args, seeds=(2, 2)))
+
+
+def test_compiled_losses_equal_eager_ones():
+    """--compile runs the same maths (torch.compile of the two loss computations)."""
+    args = iql.resolve(iql.Args(steps=10, hidden_dims=(16, 16)))
+    eager, compiled = iql.make_agent(11, 3, args, (0, 1)), iql.make_agent(11, 3, args, (0, 1))
+    for batch in torch.randn(3, 2, 32, 2 * 11 + 3 + 2):
+        expected = iql.update(eager, batch, args)
+        got = iql.update(compiled, batch, dataclasses.replace(args, compile=True))
+        for name, v in expected.items():
+            torch.testing.assert_close(got[name], v, rtol=1e-5, atol=1e-6)
