@@ -315,6 +315,7 @@ def main(cfg: Config) -> dict:
     fns |= {
         f"stacked_S{cfg.seeds}": ours_stacked(args),
         f"stacked_S{cfg.seeds}_bf16": ours_stacked(bf16),
+        f"stacked_S{cfg.seeds}_compiled": ours_stacked(dataclasses.replace(args, compile=True)),
     }
     per = {k: cfg.seeds if k.startswith("stacked") else 1 for k in fns}  # seed-updates per call
     times = {k: [] for k in fns}
