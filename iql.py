@@ -15,8 +15,10 @@ IMPL NOTES
   parameters and losses, so this equals two separate steps); batches are gathered on-device with a
   torch.Generator; losses are read back only every --log-every steps. The twin critics are one
   ensemble ([2, in, out] weights, one batched matmul per layer): as fast as two separate MLPs
-  here (2.0-2.2 ms fwd+bwd either way at batch 256), and it stacks further (e.g. seeds).
-  See benchmarks/iql_update.py for measurements.
+  here (2.0-2.2 ms fwd+bwd either way at batch 256), and it stacks further: `--seeds s_1 .. s_S`
+  trains S seeds on that member axis in one process (each seed as its single-seed run would
+  start, with its own batches, run folder, summary.json and checkpoint.pt). --precision bf16 and
+  --compile are opt-in speed-ups. See benchmarks/iql_update.py for measurements.
 
 Outputs in <out>/<env>__iql__<reward>__<seed>/: TensorBoard events, summary.json (scores per
 evaluation, avg4 = mean of the last four, timings) and checkpoint.pt (overwritten at every
@@ -77,7 +79,7 @@ class Args:
     n_experts: int = 1  # expert trajectories for the labelers (best-matching one per episode)
     metric: Literal["cosine", "euclidean"] = "cosine"  # state distance used by the labelers
     seed: int = 0  # seeds torch, numpy, python and the batch sampler
-    seeds: tuple[int, ...] | None = None  # train these seeds stacked in one process (not --seed)
+    seeds: tuple[int, ...] | None = None  # train these seeds stacked in one process (--seed unused)
     steps: int = 1_000_000  # gradient updates
     eval_every: int | None = None  # updates between evaluations (None: preset, 1e4 / AntMaze 5e4)
     eval_episodes: int | None = None  # episodes per evaluation (None: preset, 10 / AntMaze 100)
@@ -356,10 +358,10 @@ def make_agent(obs_dim: int, act_dim: int, args: Args, seeds: tuple[int, ...] = 
         nets["qf"].append(TwinQ(obs_dim, act_dim, h))
     vf = stack_(EnsembleMLP(obs_dim, 1, h, n=S), nets["vf"]).to(dev)
     actor = stack_(GaussianPolicy(obs_dim, act_dim, h, args.actor_dropout, S), nets["actor"])
+    actor = actor.to(dev)
     qf = stack_(TwinQ(obs_dim, act_dim, h, S), nets["qf"]).to(dev)
     q_target = TwinQ(obs_dim, act_dim, h, S).to(dev).requires_grad_(False)
     q_target.load_state_dict(qf.state_dict())
-    actor = actor.to(dev)
     fused = {"fused": True} if dev.split(":")[0] in ("cpu", "cuda") else {}
     v_opt = torch.optim.Adam(vf.parameters(), lr=args.value_lr, **fused)
     groups = [
