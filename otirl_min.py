@@ -664,3 +664,48 @@ def relabel(
         _print_report(stats, reward, metric, name, lengths)
     _warn_unconverged(error)
     return final.astype(np.float32), stats
+
+
+# ===== 7. Online rewards (App. B.1): one episode at a time, against each demo =====
+# PAPER App. B.1 / TemporalOT: no squashing online; the raw rewards r <= 0 are scaled by a fixed
+# factor set after the first episode, 10 / sum_t |r_t|, and Seg-match is Gaussian-smoothed.
+ONLINE_REWARDS = ("ot", "temporalOT", "segMatch", "segWindow", "minDist")
+ONLINE_SCALE_TARGET = 10.0  # PAPER/TemporalOT: auto_rew_scale_factor
+SEG_WINDOW = (5, 4)  # segWindow: W(t) = [floor(b t) - 5, floor(b t) + 4], 10 expert states
+
+
+def online_labeler(
+    reward: str, metric: str = "cosine"
+) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+    """The raw labeler of an online reward: (episode states (T, d), demo (T_e, d)) -> r (T,).
+
+    TemporalOT: k_c = 3, k_m = 10 (Table 13). Seg-match: smoothed with gaussian_smooth(std 0.5).
+    segWindow (Table 13's Seg-window, window size 10): window_reward with (a, b, c) = (5, T_e/T, 4),
+    the 10 expert states around the time-aligned one, floor(t T_e / T).
+    """
+    if reward not in ONLINE_REWARDS:
+        raise ValueError(f"unknown online reward {reward!r}; choose one of {ONLINE_REWARDS}")
+    if reward == "ot":
+        return lambda s, e: ot_reward(s, e, metric)
+    if reward == "temporalOT":
+        return lambda s, e: temporal_ot_reward(s, e, metric, context=3, mask_width=10)
+    if reward == "segMatch":
+        return lambda s, e: gaussian_smooth(seg_match_reward(s, e, metric), std=0.5)
+    if reward == "segWindow":
+        a, c = SEG_WINDOW
+        return lambda s, e: window_reward(s, e, a, len(e) / len(s), c, metric)
+    return lambda s, e: min_dist_reward(s, e, metric)
+
+
+def first_episode_scale(raw: np.ndarray, target: float = ONLINE_SCALE_TARGET) -> float:
+    """PAPER App. B.1: the fixed scale target / sum_t |r_t| of the first episode's raw rewards."""
+    total = float(np.abs(_finite_1d(raw, "first-episode rewards")).sum())
+    if total == 0.0:
+        raise ValueError("the first episode's rewards are all 0: no scale 10 / sum |r| exists")
+    return target / total
+
+
+def online_episode_rewards(states, demos: Sequence[np.ndarray], reward: str, metric="cosine"):
+    """Raw rewards of one finished episode against its best-matching demo (the highest summed
+    reward, as TemporalOT keeps), before the first-episode scale."""
+    return best_expert_rewards(states, demos, online_labeler(reward, metric), lambda r: r)

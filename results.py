@@ -61,7 +61,7 @@ def load_summaries(out: Path) -> list[dict]:
     runs = []
     for path in sorted(out.rglob("summary.json")):
         s = json.loads(path.read_text())
-        finished = s.get("steps") == s.get("total_steps")
+        finished = s.get("steps", 0) >= s.get("total_steps", 1)  # drqv2 ends on an episode
         if finished and s.get("success_rate_avg4", s.get("normalized_score_avg4")) is not None:
             runs.append(s | {"path": str(path.parent)})
     return runs

@@ -95,11 +95,17 @@ done
 if [ "$QUICK" = 1 ]; then  # smoke scale: the local hopper set, every reward, a short budget
   if [ -z "${VIRTUAL_ENV:-}" ] && [ "$DRY" = 0 ]; then . ./setup_env.sh || die "set-up failed"; fi
   SUITE=offline ALGOS=${ALGOS:-iql} ENVS=${ENVS:-hopper-medium-replay-local} SEEDS=${SEEDS:-1}
+  QUICK_ONLINE_STEPS=${STEPS:-15000}
   STEPS=${STEPS:-5000} EVAL_EVERY=${EVAL_EVERY:-2500} EVAL_EPISODES=${EVAL_EPISODES:-5}
   [ "$JOBS" = 1 ] && JOBS=2
 fi
 
 # ----- the job list: one command per line -----
+finished() {  # run folder -> true if its summary.json says it ran all its steps
+  [ -f "$1/summary.json" ] && "$PYTHON" -c 'import json, sys; s = json.load(open(sys.argv[1]))
+sys.exit(0 if s["steps"] >= s["total_steps"] else 1)' "$1/summary.json" 2> /dev/null
+}
+
 job() {  # algo env reward seed experts -> the command line (resumed if a checkpoint exists)
   local algo=$1 env=$2 reward=$3 seed=$4 k=$5 out=$OUT script flags=""
   [ "$k" = 1 ] || out="$OUT/K$k"
@@ -112,11 +118,7 @@ job() {  # algo env reward seed experts -> the command line (resumed if a checkp
     *) die "unknown algo $algo" ;;
   esac
   local dir="$out/${env}__${algo}__${reward}__${seed}"
-  if [ -f "$dir/summary.json" ] && "$PYTHON" -c 'import json,sys; s=json.load(open(sys.argv[1]));
-sys.exit(0 if s["steps"] == s["total_steps"] else 1)' "$dir/summary.json" 2>/dev/null; then
-    echo "skip (finished): $dir" >&2
-    return
-  fi
+  if finished "$dir"; then echo "skip (finished): $dir" >&2; return; fi
   local target="--env $env"
   [ "$algo" = drqv2 ] && target="--task $env"
   local cmd="$PYTHON $script $target --reward $reward --seed $seed --out $out --threads 1$flags"
@@ -152,8 +154,20 @@ suite_jobs() {  # suite -> job lines
   done
 }
 
+quick_online_job() {  # --quick: one short state-based MetaWorld run
+  local steps=${QUICK_ONLINE_STEPS:-15000} dir="$OUT/button-press-topdown-v3__drqv2__segMatch__0"
+  if finished "$dir"; then echo "skip (finished): $dir" >&2; return; fi
+  local cmd="$PYTHON drqv2.py --task button-press-topdown-v3 --obs state --reward segMatch"
+  cmd+=" --seed 0 --out $OUT --threads 1 --steps $steps --eval-every $((steps / 2))"
+  cmd+=" --eval-episodes ${EVAL_EPISODES:-10}"
+  [ -f "$dir/checkpoint.pt" ] && cmd+=" --resume"
+  echo "$cmd"
+}
+
 all_jobs() {
-  if [ "$SUITE" = all ]; then
+  if [ "$QUICK" = 1 ]; then
+    suite_jobs offline; quick_online_job
+  elif [ "$SUITE" = all ]; then
     suite_jobs offline; suite_jobs experts
     if [ -f "$ROOT/drqv2.py" ]; then suite_jobs online
     else echo "run_all.sh: drqv2.py is not in this checkout yet: the online suite is left out" >&2; fi
@@ -253,6 +267,4 @@ FAILED=0
   "figures in $OUT/figures" >&2 && cat "$OUT"/tables/*.md 2>/dev/null | grep -v '^$' >&2
 [ "$QUICK" = 1 ] && echo "run_all.sh --quick: smoke scale only. Paper-scale commands: README" \
   "'Reproducing the paper' (e.g. --suite offline --algo iql --seeds 10, 1M updates per run)." >&2
-[ "$QUICK" = 1 ] && [ ! -f drqv2.py ] && echo "run_all.sh --quick: the online MetaWorld run" \
-  "needs drqv2.py, which is not in this checkout yet." >&2
 exit "$FAILED"

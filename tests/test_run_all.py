@@ -138,7 +138,6 @@ def test_dry_run_slurm_shows_the_array_script(tmp_path):
         (["--suite", "nope"], "--suite must be"),
         (["--bogus"], "unknown flag"),
         (["--steps"], "--steps needs a value"),
-        (["--suite", "online"], "drqv2.py is not in this checkout"),
     ],
 )
 def test_bad_flags(flags, message, tmp_path):
@@ -326,7 +325,11 @@ def test_quick_end_to_end(tmp_path):
     assert res.returncode == 0, res.stderr[-3000:]
     assert "SMOKE-SCALE" in res.stderr and "Reproducing the paper" in res.stderr
     summaries = sorted(out.glob("*/summary.json"))
-    assert len(summaries) == 5  # oracle and the four labelers
+    assert len(summaries) == 6  # oracle and the four labelers, and one online MetaWorld run
+    online = json.loads(
+        (out / "button-press-topdown-v3__drqv2__segMatch__0" / "summary.json").read_text()
+    )
+    assert online["algo"] == "drqv2" and online["steps"] >= 60
     assert (out / "tables" / "iql.md").exists() and (out / "figures" / "iql_curves.png").exists()
     again = run_all(
         "--quick",
