@@ -14,7 +14,7 @@ set -uo pipefail
 cd "$(dirname "$0")"
 ROOT=$(pwd)
 
-SUITE=offline ALGOS="" ENVS="" REWARDS="" SEEDS="" STEPS="" EXPERTS="1,5,10,20" OUT=results
+SUITE=offline ALGOS="" ENVS="" REWARDS="" SEEDS="" STEPS="" EXPERTS="1,5,10,20" OUT=results METRIC=""
 JOBS=1 DRY=0 LAUNCHER=local QUICK=0 EVAL_EVERY="" EVAL_EPISODES="" PYTHON=${PYTHON:-python}
 PARTITION="" TIME="" CPUS=1 MEM="" GRES=""
 
@@ -23,7 +23,8 @@ usage() {
   cat <<'EOF'
 Flags: --suite {offline,online,experts,all} --algo {iql,rebrac,rebrac-tuned,td3bc,drqv2}[,...]
   --envs LIST (ids or mujoco, adroit, antmaze, metaworld, local) --rewards LIST --seeds N
-  --steps N --experts 1,5,10,20 --out DIR --jobs N --dry-run --launcher {local,slurm}
+  --steps N --experts 1,5,10,20 --metric {cosine,euclidean} --out DIR --jobs N --dry-run
+  --launcher {local,slurm}
   --partition P --time T --cpus-per-task C --mem M --gres G (SLURM) --eval-every N
   --eval-episodes N --quick
 EOF
@@ -32,7 +33,7 @@ die() { echo "run_all.sh: error: $*" >&2; exit 2; }
 
 while [ $# -gt 0 ]; do
   case "$1" in
-    --suite|--algo|--envs|--rewards|--seeds|--steps|--experts|--out|--jobs|--launcher|--partition|\
+    --suite|--algo|--envs|--rewards|--seeds|--steps|--experts|--metric|--out|--jobs|--launcher|--partition|\
     --time|--cpus-per-task|--mem|--gres|--eval-every|--eval-episodes)
       [ $# -ge 2 ] || die "$1 needs a value" ;;
   esac
@@ -44,6 +45,7 @@ while [ $# -gt 0 ]; do
     --seeds) SEEDS=$2; shift ;;
     --steps) STEPS=$2; shift ;;
     --experts) EXPERTS=$2; shift ;;
+    --metric) METRIC=$2; shift ;;
     --out) OUT=$2; shift ;;
     --jobs) JOBS=$2; shift ;;
     --dry-run) DRY=1 ;;
@@ -86,6 +88,7 @@ expand_envs() {  # domain names -> dataset ids, comma-separated
 check_int() { [[ "$2" =~ ^[1-9][0-9]*$ ]] || die "$1 must be an integer >= 1, got '$2'"; }
 case "$SUITE" in offline|online|experts|all) ;; *) die "--suite must be offline, online, experts or all" ;; esac
 case "$LAUNCHER" in local|slurm) ;; *) die "--launcher must be local or slurm" ;; esac
+case "$METRIC" in ""|cosine|euclidean) ;; *) die "--metric must be cosine or euclidean" ;; esac
 check_int --jobs "$JOBS"
 for flag in SEEDS STEPS EVAL_EVERY EVAL_EPISODES; do
   name=${flag,,}
@@ -108,7 +111,8 @@ sys.exit(0 if s["steps"] >= s["total_steps"] else 1)' "$1/summary.json" 2> /dev/
 
 job() {  # algo env reward seed experts -> the command line (resumed if a checkpoint exists)
   local algo=$1 env=$2 reward=$3 seed=$4 k=$5 out=$OUT script flags=""
-  [ "$k" = 1 ] || out="$OUT/K$k"
+  [ -z "$METRIC" ] || out="$OUT/$METRIC"  # Table 4's runs beside, not over, the cosine ones
+  [ "$k" = 1 ] || out="$out/K$k"
   case "$algo" in
     iql) script=iql.py ;;
     rebrac) script=rebrac.py ;;
@@ -123,6 +127,7 @@ job() {  # algo env reward seed experts -> the command line (resumed if a checkp
   [ "$algo" = drqv2 ] && target="--task $env"
   local cmd="$PYTHON $script $target --reward $reward --seed $seed --out $out --threads 1$flags"
   [ "$k" = 1 ] || cmd+=" --n-experts $k"
+  [ -z "$METRIC" ] || cmd+=" --metric $METRIC"
   [ -z "$STEPS" ] || cmd+=" --steps $STEPS"
   [ -z "$EVAL_EVERY" ] || cmd+=" --eval-every $EVAL_EVERY"
   [ -z "$EVAL_EPISODES" ] || cmd+=" --eval-episodes $EVAL_EPISODES"

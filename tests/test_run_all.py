@@ -72,6 +72,10 @@ def test_dry_run_job_lists(tmp_path):
     assert lines[-1].endswith(
         f"--env pen-human-v1 --reward segMatch --seed 1 --out {out} --threads 1 --td3bc --steps 500"
     )
+    res = run_all("--dry-run", "--metric", "euclidean", "--envs", "pen-human-v1", "--out", str(out))
+    assert res.stdout.splitlines()[0].endswith(
+        f"--out {out}/euclidean --threads 1 --metric euclidean"
+    )
     res = run_all(
         "--dry-run",
         "--suite",
