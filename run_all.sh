@@ -15,7 +15,7 @@ cd "$(dirname "$0")"
 ROOT=$(pwd)
 
 SUITE=offline ALGOS="" ENVS="" REWARDS="" SEEDS="" STEPS="" EXPERTS="1,5,10,20" OUT=results METRIC=""
-JOBS=1 DRY=0 LAUNCHER=local QUICK=0 EVAL_EVERY="" EVAL_EPISODES="" PYTHON=${PYTHON:-python}
+JOBS=1 DRY=0 LAUNCHER=local QUICK=0 STACK=0 EVAL_EVERY="" EVAL_EPISODES="" PYTHON=${PYTHON:-python}
 PARTITION="" TIME="" CPUS=1 MEM="" GRES=""
 
 usage() {
@@ -24,7 +24,7 @@ usage() {
 Flags: --suite {offline,online,experts,all} --algo {iql,rebrac,rebrac-tuned,td3bc,drqv2}[,...]
   --envs LIST (ids or mujoco, adroit, antmaze, metaworld, local) --rewards LIST --seeds N
   --steps N --experts 1,5,10,20 --metric {cosine,euclidean} --out DIR --jobs N --dry-run
-  --launcher {local,slurm}
+  --launcher {local,slurm} --stack-seeds (IQL: all seeds of a cell in one process, iql.py --seeds)
   --partition P --time T --cpus-per-task C --mem M --gres G (SLURM) --eval-every N
   --eval-episodes N --quick
 EOF
@@ -49,6 +49,7 @@ while [ $# -gt 0 ]; do
     --out) OUT=$2; shift ;;
     --jobs) JOBS=$2; shift ;;
     --dry-run) DRY=1 ;;
+    --stack-seeds) STACK=1 ;;
     --launcher) LAUNCHER=$2; shift ;;
     --partition) PARTITION=$2; shift ;;
     --time) TIME=$2; shift ;;
@@ -109,7 +110,15 @@ finished() {  # run folder -> true if its summary.json says it ran all its steps
 sys.exit(0 if s["steps"] >= s["total_steps"] else 1)' "$1/summary.json" 2> /dev/null
 }
 
-job() {  # algo env reward seed experts -> the command line (resumed if a checkpoint exists)
+job() {  # algo env reward seed experts -> the command line, or nothing if the run is finished
+  local out=$OUT
+  [ -z "$METRIC" ] || out="$OUT/$METRIC"
+  [ "$5" = 1 ] || out="$out/K$5"
+  if finished "$out/${2}__${1}__${3}__${4}"; then echo "skip (finished): $out/${2}__${1}__${3}__${4}" >&2; return; fi
+  job_line "$@"
+}
+
+job_line() {  # algo env reward seed experts -> the command line (resumed if a checkpoint exists)
   local algo=$1 env=$2 reward=$3 seed=$4 k=$5 out=$OUT script flags=""
   [ -z "$METRIC" ] || out="$OUT/$METRIC"  # Table 4's runs beside, not over, the cosine ones
   [ "$k" = 1 ] || out="$out/K$k"
@@ -122,7 +131,6 @@ job() {  # algo env reward seed experts -> the command line (resumed if a checkp
     *) die "unknown algo $algo" ;;
   esac
   local dir="$out/${env}__${algo}__${reward}__${seed}"
-  if finished "$dir"; then echo "skip (finished): $dir" >&2; return; fi
   local target="--env $env"
   [ "$algo" = drqv2 ] && target="--task $env"
   local cmd="$PYTHON $script $target --reward $reward --seed $seed --out $out --threads 1$flags"
@@ -133,6 +141,18 @@ job() {  # algo env reward seed experts -> the command line (resumed if a checkp
   [ -z "$EVAL_EPISODES" ] || cmd+=" --eval-episodes $EVAL_EPISODES"
   [ -f "$dir/checkpoint.pt" ] && cmd+=" --resume"
   echo "$cmd"
+}
+
+stacked_job() {  # env reward n_seeds experts -> one iql.py --seeds 0 .. N-1 line (unless all done)
+  local env=$1 reward=$2 n=$3 k=$4 line seeds="" s todo=0
+  for ((s = 0; s < n; s++)); do
+    line=$(job iql "$env" "$reward" "$s" "$k" 2> /dev/null)
+    [ -n "$line" ] && todo=1
+    seeds+=" $s"
+  done
+  [ "$todo" = 1 ] || { echo "skip (finished): $env $reward, $n seeds" >&2; return; }
+  line=$(job_line iql "$env" "$reward" 0 "$k")
+  echo "${line/--seed 0/--seeds$seeds}"
 }
 
 suite_jobs() {  # suite -> job lines
@@ -152,6 +172,7 @@ suite_jobs() {  # suite -> job lines
     for e in $(expand_envs "$envs" | tr , ' '); do
       for r in ${rewards//,/ }; do
         for k in ${ks//,/ }; do
+          if [ "$STACK" = 1 ] && [ "$a" = iql ]; then stacked_job "$e" "$r" "$seeds" "$k"; continue; fi
           for ((s = 0; s < seeds; s++)); do job "$a" "$e" "$r" "$s" "$k"; done
         done
       done

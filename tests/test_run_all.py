@@ -463,11 +463,32 @@ def slurm():
 def test_slurm_array_of_two_tiny_runs(slurm, tmp_path):
     out = tmp_path / "r"
     env = {**slurm, "D4RL_DATASET_DIR": str(tmp_path / "d4rl"), "OMP_NUM_THREADS": "1"}
-    subprocess.run([sys.executable, "make_dataset.py", "--env", "hopper-medium-replay-local"],
-                   cwd=ROOT, env=env, check=True, capture_output=True)  # fmt: skip
-    res = run_all("--launcher", "slurm", "--envs", "hopper-medium-replay-local", "--rewards",
-                  "oracle,segMatch", "--seeds", "1", "--steps", "20", "--eval-every", "10",
-                  "--eval-episodes", "1", "--out", str(out), env=env)  # fmt: skip
+    subprocess.run(
+        [sys.executable, "make_dataset.py", "--env", "hopper-medium-replay-local"],
+        cwd=ROOT,
+        env=env,
+        check=True,
+        capture_output=True,
+    )
+    res = run_all(
+        "--launcher",
+        "slurm",
+        "--envs",
+        "hopper-medium-replay-local",
+        "--rewards",
+        "oracle,segMatch",
+        "--seeds",
+        "1",
+        "--steps",
+        "20",
+        "--eval-every",
+        "10",
+        "--eval-episodes",
+        "1",
+        "--out",
+        str(out),
+        env=env,
+    )
     assert res.returncode == 0, res.stderr
     job_id = res.stdout.strip().split(";")[0]
     assert job_id.isdigit(), res.stdout
@@ -485,3 +506,43 @@ def test_slurm_array_of_two_tiny_runs(slurm, tmp_path):
     for path in summaries:
         s = json.loads(path.read_text())
         assert s["steps"] == s["total_steps"] == 20
+
+
+def test_stack_seeds_puts_a_cells_seeds_in_one_iql_process(tmp_path):
+    out = tmp_path / "r"
+    res = run_all(
+        "--dry-run",
+        "--stack-seeds",
+        "--envs",
+        "hopper-medium-v2",
+        "--rewards",
+        "ot",
+        "--seeds",
+        "3",
+        "--algo",
+        "iql,td3bc",
+        "--out",
+        str(out),
+    )
+    lines = res.stdout.splitlines()
+    assert lines[0].endswith(
+        f"iql.py --env hopper-medium-v2 --reward ot --seeds 0 1 2 --out {out} --threads 1"
+    )
+    assert len(lines) == 1 + 3  # TD3+BC keeps one process per seed
+    for s in range(3):
+        d = out / f"hopper-medium-v2__iql__ot__{s}"
+        d.mkdir(parents=True)
+        (d / "summary.json").write_text(json.dumps({"steps": 1, "total_steps": 1}))
+    res = run_all(
+        "--dry-run",
+        "--stack-seeds",
+        "--envs",
+        "hopper-medium-v2",
+        "--rewards",
+        "ot",
+        "--seeds",
+        "3",
+        "--out",
+        str(out),
+    )
+    assert res.stdout == "" and "skip (finished)" in res.stderr
