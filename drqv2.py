@@ -700,6 +700,7 @@ def start_run(args: Args) -> Run:
     labeler = Labeler(args, demos)
     rng = np.random.default_rng(args.seed)
     progress = {
+        "agent_steps": 0,
         "env_steps": 0,
         "episodes": 0,
         "updates": 0,
@@ -728,7 +729,7 @@ def start_run(args: Args) -> Run:
 def train_episode(run: Run) -> None:
     """Collect one episode, label it, store it, and take this episode's updates."""
     args, p = run.args, run.progress
-    agent_step = p["env_steps"] // ACTION_REPEAT
+    agent_step = p["agent_steps"]
     seed = int(np.random.SeedSequence([args.seed, p["episodes"]]).generate_state(1)[0])
     episode = run_episode(run.env, run.agent, args, seed, agent_step, explore=True)
     t0 = time.perf_counter()
@@ -749,6 +750,7 @@ def train_episode(run: Run) -> None:
             p["updates"] += 1
     p["update_seconds"] += time.perf_counter() - t0
     p["episodes"] += 1
+    p["agent_steps"] += T
     p["env_steps"] += run.env.t
     run.writer.add_scalar("charts/episode_return", float(rewards.sum()), p["env_steps"])
     run.writer.add_scalar("charts/episode_success", float(episode["success"]), p["env_steps"])
