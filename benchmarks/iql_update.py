@@ -265,6 +265,7 @@ def update_gemms(b: int, d: int, a: int, h: int) -> list[tuple[int, int, int]]:
 
 def main(cfg: Config) -> dict:
     torch.set_num_threads(cfg.threads)
+    iql.keep_freed_memory()  # as iql.py runs (the same allocator for every variant)
     torch.manual_seed(0)
     d, a, b = cfg.obs_dim, cfg.act_dim, cfg.batch_size
     args = iql.resolve(iql.Args(env="hopper-medium-v2", hidden_dims=(cfg.hidden, cfg.hidden)))

@@ -148,6 +148,7 @@ def update_gemms(b, d, a, h, n_layers) -> tuple[list, list]:
 
 def main(cfg: Config) -> dict:
     torch.set_num_threads(cfg.threads)
+    rebrac.keep_freed_memory()  # as rebrac.py runs (the same allocator for every variant)
     torch.manual_seed(0)
     d, a, b = cfg.obs_dim, cfg.act_dim, cfg.batch_size
     args = rebrac.resolve(rebrac.Args(env="hopper-medium-v2", batch_size=b, hidden_dim=cfg.hidden))
