@@ -120,10 +120,16 @@ def resolve(args: Args) -> Args:
         task = f"{task[:-3]}-v3"
     if task not in TASKS:
         raise UsageError(f"unknown task {args.task!r}; choose one of {', '.join(TASKS)}")
-    for name in ("steps", "eval_every", "eval_episodes", "threads", "n_demos", "log_every"):
-        if getattr(args, name) < 1:
-            raise UsageError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
-    for name in ("batch_size", "buffer_size", "nstep", "feature_dim", "hidden_dim", "update_every"):
+    at_least_1 = ("steps", "eval_every", "eval_episodes", "threads", "n_demos", "log_every")
+    at_least_1 += (
+        "batch_size",
+        "buffer_size",
+        "nstep",
+        "feature_dim",
+        "hidden_dim",
+        "update_every",
+    )
+    for name in at_least_1:
         if getattr(args, name) < 1:
             raise UsageError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     if not (0 <= args.gamma < 1 and 0 < args.tau <= 1 and 0 < args.lr < math.inf):

@@ -789,8 +789,9 @@ def grid_run(args: Args, folder: Path, seed: int) -> float:
     """avg4 of one grid run: read from its finished summary, or trained (resumed if started)."""
     run_dir = folder / f"{args.env}__{algo_name(args)}__{args.reward}__{seed}"
     done = run_dir / "summary.json"
-    if done.exists() and json.loads(done.read_text())["steps"] == args.steps:
-        return json.loads(done.read_text())["normalized_score_avg4"]
+    finished = json.loads(done.read_text()) if done.exists() else {}
+    if finished.get("steps") == args.steps:
+        return finished["normalized_score_avg4"]
     resume = (run_dir / "checkpoint.pt").exists()
     result = main(dataclasses.replace(args, out=str(folder), seed=seed, resume=resume))
     return result["normalized_score_avg4"]

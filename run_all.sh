@@ -110,18 +110,23 @@ finished() {  # run folder -> true if its summary.json says it ran all its steps
 sys.exit(0 if s["steps"] >= s["total_steps"] else 1)' "$1/summary.json" 2> /dev/null
 }
 
-job() {  # algo env reward seed experts -> the command line, or nothing if the run is finished
+out_dir() {  # experts -> the --out of a run: Table 4's and K > 1 runs beside, not over, the rest
   local out=$OUT
   [ -z "$METRIC" ] || out="$OUT/$METRIC"
-  [ "$5" = 1 ] || out="$out/K$5"
-  if finished "$out/${2}__${1}__${3}__${4}"; then echo "skip (finished): $out/${2}__${1}__${3}__${4}" >&2; return; fi
+  [ "$1" = 1 ] || out="$out/K$1"
+  echo "$out"
+}
+
+job() {  # algo env reward seed experts -> the command line, or nothing if the run is finished
+  local dir
+  dir="$(out_dir "$5")/${2}__${1}__${3}__${4}"
+  if finished "$dir"; then echo "skip (finished): $dir" >&2; return; fi
   job_line "$@"
 }
 
 job_line() {  # algo env reward seed experts -> the command line (resumed if a checkpoint exists)
-  local algo=$1 env=$2 reward=$3 seed=$4 k=$5 out=$OUT script flags=""
-  [ -z "$METRIC" ] || out="$OUT/$METRIC"  # Table 4's runs beside, not over, the cosine ones
-  [ "$k" = 1 ] || out="$out/K$k"
+  local algo=$1 env=$2 reward=$3 seed=$4 k=$5 out script flags=""
+  out=$(out_dir "$k")
   case "$algo" in
     iql) script=iql.py ;;
     rebrac) script=rebrac.py ;;
