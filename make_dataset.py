@@ -201,14 +201,19 @@ class SAC:
         self.opts[name].step()
 
 
-def evaluate(actor: Actor, env_name: str, episodes: int, seed: int) -> np.ndarray:
-    """Deterministic (mean-action) returns of `episodes` episodes, run in lockstep."""
+def evaluate(
+    actor: Actor, env_name: str, episodes: int, seed: int, stochastic: bool = False
+) -> np.ndarray:
+    """Returns of `episodes` episodes run in lockstep: mean actions, or (stochastic) actions
+    sampled as the datasets' rollouts sample them, from a generator seeded with `seed`."""
     envs = [gym.make(env_name) for _ in range(episodes)]
     obs = np.stack([e.reset(seed=seed + i)[0] for i, e in enumerate(envs)])
     returns, alive = np.zeros(episodes), np.ones(episodes, bool)
+    gen = torch.Generator().manual_seed(seed)
     while alive.any():
         with torch.no_grad():
-            act = actor.act(torch.as_tensor(obs, dtype=torch.float32)).numpy()
+            x = torch.as_tensor(obs, dtype=torch.float32)
+            act = (actor.sample(x, gen)[0] if stochastic else actor.act(x)).numpy()
         for i in np.flatnonzero(alive):
             obs[i], r, term, trunc, _ = envs[i].step(act[i])
             returns[i] += r
@@ -353,6 +358,27 @@ def pick_medium(checkpoints: list[dict], expert_return: float) -> dict:
     )
 
 
+def train_command(train_args: dict) -> str:
+    """The `make_dataset.py train` command line that differs from the defaults in `train_args`."""
+    defaults = dataclasses.asdict(TrainArgs())
+    flags = [
+        f"--{k.replace('_', '-')} {v}"
+        for k, v in train_args.items()
+        if k in defaults and (v != defaults[k] or k == "env") and k != "resume"
+    ]
+    return " ".join(["python make_dataset.py train", *flags])
+
+
+def policy_returns(actor: Actor, env_name: str, episodes: int = 10) -> dict:
+    """The manifest's returns over `episodes` episodes: mean actions (`deterministic_*`) and the
+    sampled actions the datasets are rolled out with (`stochastic_*`)."""
+    out = {}
+    for mode in ("deterministic", "stochastic"):
+        r = evaluate(actor, env_name, episodes, seed=20_000, stochastic=mode == "stochastic")
+        out |= {f"{mode}_return_mean": float(r.mean()), f"{mode}_return_std": float(r.std())}
+    return out
+
+
 def export(args: ExportArgs) -> None:
     run, out = Path(args.run_dir), Path(args.policy_dir)
     log = json.loads((run / "log.json").read_text())
@@ -368,12 +394,16 @@ def export(args: ExportArgs) -> None:
     manifest_path = out / "manifest.json"
     manifest = json.loads(manifest_path.read_text()) if manifest_path.exists() else {}
     entry = {"env": log["env"], "train_steps": log["steps_done"], "args": log["args"]}
+    export_cmd = f"python make_dataset.py export --run-dir {run}"
+    export_cmd += f" --expert-step {args.expert_step}" if args.expert_step else ""
+    entry["commands"] = [train_command(log["args"]), export_cmd]
     for name, ckpt in (("medium", medium), ("expert", expert)):
         dst = out / f"{short}-{name}.pt"
         dst.write_bytes((run / ckpt["file"]).read_bytes())
         entry[name] = {"file": dst.name, "sha256": sha256(dst)} | {
             k: ckpt[k] for k in ("step", "return_mean", "return_std")
         }
+        entry[name] |= policy_returns(load_actor(dst), log["env"])
     # PAPER: D4RL medium-replay = the replay buffer up to the point the medium policy was saved.
     n = medium["step"]
     buf = {k: np.load(run / f"buffer_{k}.npy", mmap_mode="r")[:n] for k in BUFFER_KEYS}

@@ -163,3 +163,23 @@ def test_resumed_training_closes_the_interrupted_episode(tmp_path):
     ended = {"terminals": np.array([0.0, 1.0]), "timeouts": np.zeros(2)}
     md.close_interrupted_episode(ended, 2)  # the episode had terminated: nothing to flag
     assert ended["timeouts"].tolist() == [0.0, 0.0]
+
+
+def test_export_writes_the_manifest_row(tmp_path):
+    """export: medium/expert actors with their hashes, both kinds of returns, the commands."""
+    run = tmp_path / "run"
+    md.train(md.TrainArgs(env="Hopper-v5", total_steps=90, learning_starts=30, eval_every=30,
+                          eval_episodes=2, hidden=16, out_dir=str(run)))  # fmt: skip
+    md.export(md.ExportArgs(run_dir=str(run), policy_dir=str(tmp_path / "policies")))
+    row = md.load_manifest(tmp_path / "policies", "hopper")
+    assert row["train_steps"] == 90 and row["expert"]["step"] == 90
+    assert row["commands"][0] == (
+        "python make_dataset.py train --env Hopper-v5 --total-steps 90 --learning-starts 30 "
+        f"--hidden 16 --eval-every 30 --eval-episodes 2 --out-dir {run}"
+    )
+    assert row["commands"][1] == f"python make_dataset.py export --run-dir {run}"
+    for name in ("medium", "expert"):
+        actor = md.load_actor(tmp_path / "policies" / row[name]["file"], row[name]["sha256"])
+        assert row[name] | md.policy_returns(actor, "Hopper-v5") == row[name]  # reproducible
+        assert row[name]["stochastic_return_mean"] != row[name]["deterministic_return_mean"]
+    assert row["medium_replay_buffer"]["size"] == row["medium"]["step"]
