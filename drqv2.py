@@ -405,11 +405,12 @@ def trunk(in_dim: int, feature_dim: int) -> nn.Sequential:
 
 
 def mlp(in_dim: int, hidden: int, out_dim: int) -> nn.Sequential:
+    """ReLUs in place (Linear's backward needs only its input): one 2 MB pass fewer per layer."""
     return nn.Sequential(
         nn.Linear(in_dim, hidden),
-        nn.ReLU(),
+        nn.ReLU(inplace=True),
         nn.Linear(hidden, hidden),
-        nn.ReLU(),
+        nn.ReLU(inplace=True),
         nn.Linear(hidden, out_dim),
     )
 

@@ -255,8 +255,8 @@ class EnsembleMLP(nn.Module):
         x = x.expand(len(weights[0]), *x.shape) if x.dim() == 2 else x
         for i, (w, b) in enumerate(zip(weights, biases, strict=True)):
             x = torch.baddbmm(b, x, w)
-            if i < len(weights) - 1:
-                x = F.dropout(torch.relu(x), self.dropout, self.training)
+            if i < len(weights) - 1:  # in place: baddbmm's backward needs only x and w
+                x = F.dropout(x.relu_(), self.dropout, self.training)
         return x.float()  # float32 also under --precision bf16
 
 

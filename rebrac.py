@@ -362,7 +362,7 @@ class Actor(nn.Module):
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         x = obs
         for layer in self.layers[:-1]:
-            x = torch.relu(layer(x))
+            x = layer(x).relu_()  # in place: Linear's backward needs only its input
         return torch.tanh(self.layers[-1](x)).float()  # float32 also under bf16 autocast
 
     @torch.no_grad()
