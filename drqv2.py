@@ -120,16 +120,8 @@ def resolve(args: Args) -> Args:
         task = f"{task[:-3]}-v3"
     if task not in TASKS:
         raise UsageError(f"unknown task {args.task!r}; choose one of {', '.join(TASKS)}")
-    at_least_1 = ("steps", "eval_every", "eval_episodes", "threads", "n_demos", "log_every")
-    at_least_1 += (
-        "batch_size",
-        "buffer_size",
-        "nstep",
-        "feature_dim",
-        "hidden_dim",
-        "update_every",
-    )
-    for name in at_least_1:
+    at_least_1 = "steps eval_every eval_episodes threads n_demos log_every batch_size buffer_size"
+    for name in (at_least_1 + " nstep feature_dim hidden_dim update_every").split():
         if getattr(args, name) < 1:
             raise UsageError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     if not (0 <= args.gamma < 1 and 0 < args.tau <= 1 and 0 < args.lr < math.inf):
@@ -349,13 +341,8 @@ class Replay:
         return self.stacked(ep, t), self.act[ep, t], ret, disc, self.stacked(ep, t + nstep)
 
     def state_dict(self) -> dict:
-        return {
-            "obs": self.obs[: self.n],
-            "act": self.act[: self.n],
-            "rew": self.rew[: self.n],
-            "n": np.array(self.n),
-            "next": np.array(self.next),
-        }
+        arrays = {k: getattr(self, k)[: self.n] for k in ("obs", "act", "rew")}
+        return arrays | {"n": np.array(self.n), "next": np.array(self.next)}
 
     def load(self, z) -> None:
         n = int(z["n"])
@@ -551,15 +538,8 @@ class Labeler:
         return (self.scale * raw).astype(np.float32)
 
 
-def run_episode(
-    env: MetaWorld,
-    agent: Agent,
-    args: Args,
-    seed: int,
-    agent_step: int,
-    explore: bool,
-    video: list | None = None,
-) -> dict:
+def run_episode(env: MetaWorld, agent: Agent, args: Args, seed: int, agent_step: int,
+                explore: bool, video: list | None = None) -> dict:  # fmt: skip
     """One episode; returns observations (T + 1), actions, next states, success flags."""
     obs, state = env.reset(seed)
     record = {"obs": [env.frames[-1] if env.pixels else obs], "act": [], "next": [], "succ": []}
@@ -600,21 +580,21 @@ def atomic_write(path: Path, write) -> None:
 
 def save_checkpoint(run: Run) -> None:
     state = {name: getattr(run.agent, name).state_dict() for name in Agent.STATE}
-    np_state = run.rng.bit_generator.state
-    state["rng"] = {
+    rng = {
         "torch": torch.get_rng_state(),
         "numpy_global": _np_global(),
         "python": random.getstate(),
-        "sampler": json.dumps(np_state),
     }
-    state.update(
-        progress=run.progress, scale=run.labeler.scale, config=dataclasses.asdict(run.args)
-    )
-    atomic_write(
-        run.dir / "replay.npz",
-        lambda tmp: np.savez_compressed(open(tmp, "wb"), **run.replay.state_dict()),
-    )
+    state["rng"] = rng | {"sampler": json.dumps(run.rng.bit_generator.state)}
+    state |= {"progress": run.progress, "scale": run.labeler.scale}
+    state["config"] = dataclasses.asdict(run.args)
+    atomic_write(run.dir / "replay.npz", lambda tmp: save_npz(tmp, run.replay.state_dict()))
     atomic_write(run.dir / "checkpoint.pt", lambda tmp: torch.save(state, tmp))
+
+
+def save_npz(path: Path, arrays: dict) -> None:
+    with open(path, "wb") as f:  # a file object: savez would append ".npz" to the .tmp name
+        np.savez_compressed(f, **arrays)
 
 
 def _np_global():
@@ -706,18 +686,11 @@ def start_run(args: Args) -> Run:
     replay = Replay(args.buffer_size, T, obs.shape, act_dim, args.obs == "pixels")
     labeler = Labeler(args, demos)
     rng = np.random.default_rng(args.seed)
-    progress = {
-        "agent_steps": 0,
-        "env_steps": 0,
-        "episodes": 0,
-        "updates": 0,
-        "history": [],
-        "next_eval": args.eval_every,
-        "wall_train": 0.0,
-        "update_seconds": 0.0,
-        "label_seconds": 0.0,
-        "eval_seconds": 0.0,
-    }
+    progress = dict.fromkeys(("agent_steps", "env_steps", "episodes", "updates"), 0)
+    progress |= dict.fromkeys(
+        ("wall_train", "update_seconds", "label_seconds", "eval_seconds"), 0.0
+    )
+    progress |= {"history": [], "next_eval": args.eval_every}
     if ckpt is not None:
         for name in Agent.STATE:
             getattr(agent, name).load_state_dict(ckpt[name])
@@ -787,13 +760,9 @@ def evaluate_and_save(run: Run) -> float:
 
 def train(run: Run) -> dict:
     args, p = run.args, run.progress
-    bar = tqdm(
-        total=args.steps,
-        initial=p["env_steps"],
-        desc=f"{args.task} {args.reward}",
-        mininterval=1 if sys.stderr.isatty() else 60,
-        unit="env-step",
-    )
+    every = 1 if sys.stderr.isatty() else 60
+    desc, unit = f"{args.task} {args.reward}", "env-step"
+    bar = tqdm(total=args.steps, initial=p["env_steps"], desc=desc, mininterval=every, unit=unit)
     while p["env_steps"] < args.steps:
         t0 = time.perf_counter()
         train_episode(run)
