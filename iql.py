@@ -181,15 +181,9 @@ def load_buffer(args: Args, info, rewards: np.ndarray | None = None) -> Buffer:
         data = offline_data.load_dataset(args.env, args.dataset)
         if rewards is None:
             rewards, label_info = otirl_min.relabel(
-                data,
-                args.reward,
-                info.domain,
-                args.n_experts,
-                args.metric,
-                info.obs_dim,
-                info.name,
-                start_xy=info.start_xy,
-            )
+                data, args.reward, info.domain, args.n_experts, args.metric, info.obs_dim,
+                info.name, start_xy=info.start_xy,
+            )  # fmt: skip
     except (ValueError, FileNotFoundError) as e:
         raise UsageError(str(e)) from e
     if len(rewards) != len(data["rewards"]):

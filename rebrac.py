@@ -302,15 +302,9 @@ def load_buffer(args: Args, info, rewards: np.ndarray | None = None) -> Buffer:
         data = offline_data.load_dataset(args.env, args.dataset)
         if rewards is None:
             rewards, label_info = otirl_min.relabel(
-                data,
-                args.reward,
-                info.domain,
-                args.n_experts,
-                args.metric,
-                info.obs_dim,
-                info.name,
-                start_xy=info.start_xy,
-            )
+                data, args.reward, info.domain, args.n_experts, args.metric, info.obs_dim,
+                info.name, start_xy=info.start_xy,
+            )  # fmt: skip
             if args.reward == "oracle":
                 # PAPER: the ReBRAC oracle is ReBRAC's own setup (CORL): the dataset's rewards,
                 # AntMaze x100 (normalize_reward), not IQL's 1000 / (max - min return) scaling.
