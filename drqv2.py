@@ -720,20 +720,32 @@ def train_episode(run: Run) -> None:
     t0 = time.perf_counter()
     # DEVIATION: the updates due during an episode run when it ends (its rewards exist only then);
     # TemporalOT interleaves them with the episode's steps, on the same earlier data.
+    losses = None
     for k in range(T):  # one update per update_every agent steps
         step = agent_step + k + 1
         if step > args.update_after and step % args.update_every == 0:
             batch = run.replay.sample(run.rng, args.batch_size, args.nstep, args.gamma)
-            p["last_losses"] = {
-                n: v.item() for n, v in update(run.agent, batch, args, step).items()
-            }
+            losses = update(run.agent, batch, args, step)
             p["updates"] += 1
+    if losses is not None:  # the episode's last update
+        p["last_losses"] = {name: v.item() for name, v in losses.items()}
     p["update_seconds"] += time.perf_counter() - t0
     p["episodes"] += 1
     p["agent_steps"] += T
     p["env_steps"] += run.env.t
     run.writer.add_scalar("charts/episode_return", float(rewards.sum()), p["env_steps"])
     run.writer.add_scalar("charts/episode_success", float(episode["success"]), p["env_steps"])
+
+
+def log_scalars(run: Run) -> None:
+    """Every --log-every env steps: the last update's losses, env steps/s, exploration std."""
+    p, step = run.progress, run.progress["env_steps"]
+    for name, value in p.get("last_losses", {}).items():
+        run.writer.add_scalar(f"losses/{name}", value, step)
+    run.writer.add_scalar("charts/SPS", step / p["wall_train"], step)  # env steps/s
+    run.writer.add_scalar(
+        "charts/exploration_std", exploration_std(run.args, p["agent_steps"]), step
+    )
 
 
 def evaluate_and_save(run: Run) -> float:
@@ -764,9 +776,11 @@ def train(run: Run) -> dict:
     desc, unit = f"{args.task} {args.reward}", "env-step"
     bar = tqdm(total=args.steps, initial=p["env_steps"], desc=desc, mininterval=every, unit=unit)
     while p["env_steps"] < args.steps:
-        t0 = time.perf_counter()
+        t0, before = time.perf_counter(), p["env_steps"]
         train_episode(run)
         p["wall_train"] += time.perf_counter() - t0
+        if p["env_steps"] // args.log_every > before // args.log_every:
+            log_scalars(run)
         bar.update(p["env_steps"] - bar.n)
         if p["env_steps"] >= p["next_eval"] or p["env_steps"] >= args.steps:
             success = evaluate_and_save(run)

@@ -14,12 +14,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 import drqv2
 import otirl_min as om
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = dict(update_after=100, random_steps=50, batch_size=16, hidden_dim=32, eval_episodes=1)
+TINY |= dict(log_every=250)
 
 
 # ----- environment -----
@@ -168,6 +170,11 @@ def test_smoke_runs_in_a_subprocess(obs, tmp_path):
     assert [h["step"] for h in s["evaluations"]] == list(range(250, int(steps) + 1, 250))
     assert s["env_steps_per_second"] > 0 and s["reward_scale"] > 0 and s["replay_mb"] > 0
     assert (d / "checkpoint.pt").exists() and (d / "replay.npz").exists()
+    events = EventAccumulator(str(d))
+    events.Reload()
+    tags = set(events.Tags()["scalars"])
+    assert {"losses/critic_loss", "losses/actor_loss", "charts/SPS", "eval/success_rate"} <= tags
+    assert len(events.Scalars("charts/SPS")) == int(steps) // TINY["log_every"]
 
 
 def test_resume_continues_exactly(tmp_path, monkeypatch):
