@@ -265,6 +265,7 @@ def train(args: TrainArgs) -> None:
         step, episode = int(state["step"]), int(state["episode"])
         log = json.loads((out_dir / "log.json").read_text())
         print(f"resumed at step {step}")
+        log.setdefault("resumed", []).append({"step": step, "args": dataclasses.asdict(args)})
         # DEVIATION: a resumed run starts a fresh episode (the simulator state is not saved), so
         # the interrupted one ends here, as a timeout (else the loader would merge the two).
         close_interrupted_episode(buf, step)
@@ -396,7 +397,8 @@ def export(args: ExportArgs) -> None:
     entry = {"env": log["env"], "train_steps": log["steps_done"], "args": log["args"]}
     export_cmd = f"python make_dataset.py export --run-dir {run}"
     export_cmd += f" --expert-step {args.expert_step}" if args.expert_step else ""
-    entry["commands"] = [train_command(log["args"]), export_cmd]
+    resumes = [train_command(r["args"]) for r in log.get("resumed", [])]
+    entry["commands"] = [train_command(log["args"]), *resumes, export_cmd]
     for name, ckpt in (("medium", medium), ("expert", expert)):
         dst = out / f"{short}-{name}.pt"
         dst.write_bytes((run / ckpt["file"]).read_bytes())

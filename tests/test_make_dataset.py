@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import h5py
 import numpy as np
 import pytest
@@ -160,6 +162,8 @@ def test_resumed_training_closes_the_interrupted_episode(tmp_path):
     md.train(md.TrainArgs(**common))  # resumes at step 1 and runs to 120
     buf = {k: np.load(tmp_path / f"buffer_{k}.npy") for k in ("terminals", "timeouts")}
     assert buf["timeouts"][0] == 1
+    log = json.loads((tmp_path / "log.json").read_text())
+    assert [r["step"] for r in log["resumed"]] == [1]  # the export lists the resumed command too
     ended = {"terminals": np.array([0.0, 1.0]), "timeouts": np.zeros(2)}
     md.close_interrupted_episode(ended, 2)  # the episode had terminated: nothing to flag
     assert ended["timeouts"].tolist() == [0.0, 0.0]
