@@ -1,5 +1,6 @@
 """Offline data path (offline_data.py): the registry, D4RL/Minari loading, local builds, envs."""
 
+import functools
 import json
 import os
 
@@ -151,7 +152,7 @@ def test_antmaze_goal_change_split(tmp_path):
 
 
 # ----- clear errors -----
-def test_missing_file_message(tmp_path):
+def test_missing_file_message(tmp_path, monkeypatch):
     with pytest.raises(FileNotFoundError) as e:
         od.load_dataset("hopper-medium-replay-v2")
     msg = str(e.value)
@@ -164,8 +165,12 @@ def test_missing_file_message(tmp_path):
         "--dataset PATH",
     ):
         assert part in msg, part
-    with pytest.raises(FileNotFoundError, match="cannot be built here: no walker2d policies"):
-        od.load_dataset("walker2d-expert-local")  # a local id is built, if a policy is shipped
+    import make_dataset  # a local id is built if its policy is shipped: here none is
+
+    no_policies = functools.partial(make_dataset.BuildArgs, policy_dir=str(tmp_path / "none"))
+    monkeypatch.setattr(make_dataset, "BuildArgs", no_policies)
+    with pytest.raises(FileNotFoundError, match="cannot be built here: .* train and export a"):
+        od.load_dataset("walker2d-expert-local")
     with pytest.raises(FileNotFoundError, match="no such file"):
         od.load_dataset("hopper-medium-v2", path=str(tmp_path / "nope.hdf5"))
 
