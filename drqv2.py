@@ -265,9 +265,8 @@ def load_demos(args: Args) -> list[dict]:
     arrays = {f"{i}_{k}": v for i, d in enumerate(demos) for k, v in d.items()}
     versions = {p: version(p) for p in ("metaworld", "mujoco", "gymnasium")}
     versions |= {"seed": args.seed, "attempts": attempt}
-    tmp = path.with_name(f"{path.name}.{os.getpid()}.npz")
-    np.savez_compressed(tmp, **arrays, meta=np.array(json.dumps(versions)))
-    os.replace(tmp, path)
+    arrays["meta"] = np.array(json.dumps(versions))
+    atomic_write(path, lambda tmp: save_npz(tmp, arrays))
     print(f"drqv2.py: {len(demos)} demos of {args.task} ({attempt} attempts) cached in {path}")
     return demos
 
@@ -573,7 +572,8 @@ def evaluate(agent: Agent, env: MetaWorld, args: Args, step: int, video: list | 
 
 # ===== Checkpoints and summary =====
 def atomic_write(path: Path, write) -> None:
-    tmp = path.with_name(path.name + ".tmp")
+    """write(tmp), then rename onto path; tmp is per process (runs may cache the same demos)."""
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
     write(tmp)
     os.replace(tmp, path)
 
