@@ -244,12 +244,15 @@ class EnsembleMLP(nn.Module):
         )  # (n, 1, out) per layer
         self.dropout = dropout
 
-    def forward(self, x: torch.Tensor, members: slice = slice(None)) -> torch.Tensor:
-        weights, biases = [w[members] for w in self.weights], [b[members] for b in self.biases]
+    def forward(self, x: torch.Tensor, members: slice | None = None) -> torch.Tensor:
+        weights, biases = list(self.weights), list(self.biases)
+        if members is not None:  # not in training: a sliced parameter's backward costs a pass
+            weights, biases = [w[members] for w in weights], [b[members] for b in biases]
         x = x.expand(len(weights[0]), *x.shape) if x.dim() == 2 else x
         for i, (w, b) in enumerate(zip(weights, biases, strict=True)):
-            x = torch.baddbmm(b, x, w)
-            if i < len(weights) - 1:  # in place: baddbmm's backward needs only x and w
+            # bmm, then the bias: --compile fuses `+ b` into the ReLU (baddbmm would copy b first)
+            x = torch.bmm(x, w).add_(b)  # in place: bmm's backward needs only x and w
+            if i < len(weights) - 1:
                 x = F.dropout(x.relu_(), self.dropout, self.training)
         return x.float()  # float32 also under --precision bf16
 
@@ -274,9 +277,10 @@ class GaussianPolicy(nn.Module):
         self.net = EnsembleMLP(obs_dim, act_dim, hidden, n=n_seeds, dropout=dropout)
         self.log_std = nn.Parameter(torch.zeros(n_seeds, 1, act_dim))
 
-    def forward(self, obs: torch.Tensor, members: slice = slice(None)):
-        """obs (S, B, d) -> mean (S, B, a), log-std (S, 1, a)."""
-        log_std = self.log_std[members].clamp(LOG_STD_MIN, LOG_STD_MAX)
+    def forward(self, obs: torch.Tensor, members: slice | None = None):
+        """obs (S, B, d) -> mean (S, B, a), log-std (S, 1, a); `members`: some seeds only."""
+        log_std = self.log_std if members is None else self.log_std[members]
+        log_std = log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
         return torch.tanh(self.net(obs, members)), log_std
 
     @torch.no_grad()

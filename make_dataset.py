@@ -123,7 +123,7 @@ class EnsembleCritic(nn.Module):
 
     def __init__(self, in_dim: int, hidden: int = 256, n: int = 2):
         super().__init__()
-        # Separate Linear stacks: on 1 CPU thread they take the same time as iql.py's baddbmm
+        # Separate Linear stacks: on 1 CPU thread they take the same time as iql.py's batched bmm
         # ensemble (2.16-2.18 vs 2.01-2.20 ms fwd+bwd, twin 2x256 critics, batch 256, measured
         # twice, alternating), so the plainer form is kept here.
         self.qs = nn.ModuleList(mlp(in_dim, 1, hidden) for _ in range(n))
