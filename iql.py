@@ -250,8 +250,10 @@ class EnsembleMLP(nn.Module):
             weights, biases = [w[members] for w in weights], [b[members] for b in biases]
         x = x.expand(len(weights[0]), *x.shape) if x.dim() == 2 else x
         for i, (w, b) in enumerate(zip(weights, biases, strict=True)):
-            # bmm, then the bias: --compile fuses `+ b` into the ReLU (baddbmm would copy b first)
-            x = torch.bmm(x, w).add_(b)  # in place: bmm's backward needs only x and w
+            # bmm, then the bias: --compile fuses `+ b` into the ReLU (baddbmm would copy b first);
+            # in place, as bmm's backward needs only x and w; b in x's dtype under bf16 autocast
+            x = torch.bmm(x, w)
+            x.add_(b.to(x.dtype))
             if i < len(weights) - 1:
                 x = F.dropout(x.relu_(), self.dropout, self.training)
         return x.float()  # float32 also under --precision bf16
@@ -418,8 +420,9 @@ def policy_and_q_losses(agent: Agent, obs, act, reward, mask, next_obs, q, args:
 @functools.cache
 def loss_functions(compiled: bool):
     """The two loss computations, or with --compile their torch.compile'd forms (Adam, the
-    scheduler and Polyak stay eager: compiling the whole update gained nothing). Measured at
-    S = 5 on a loaded core: 10.2 -> 8.1 ms per seed-update, after ~30-60 s of compiling."""
+    scheduler and Polyak stay eager: compiling the whole update gained nothing). It fuses each
+    layer's bias add with its ReLU, and the losses' elementwise maths; measured at S = 5
+    on an idle core: 6.2 -> 5.6 ms per seed-update, after ~30-60 s of compiling."""
     fns = (value_losses, policy_and_q_losses)
     return tuple(torch.compile(f) for f in fns) if compiled else fns
 

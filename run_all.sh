@@ -15,7 +15,7 @@ cd "$(dirname "$0")"
 ROOT=$(pwd)
 
 SUITE=offline ALGOS="" ENVS="" REWARDS="" SEEDS="" STEPS="" EXPERTS="1,5,10,20" OUT=results METRIC=""
-JOBS=1 DRY=0 LAUNCHER=local QUICK=0 STACK=0 EVAL_EVERY="" EVAL_EPISODES="" PYTHON=${PYTHON:-python}
+JOBS=1 DRY=0 LAUNCHER=local QUICK=0 STACK=0 COMPILE=0 EVAL_EVERY="" EVAL_EPISODES="" PYTHON=${PYTHON:-python}
 PARTITION="" TIME="" CPUS=1 MEM="" GRES=""
 
 usage() {
@@ -25,6 +25,7 @@ Flags: --suite {offline,online,experts,all} --algo {iql,rebrac,rebrac-tuned,td3b
   --envs LIST (ids or mujoco, adroit, antmaze, metaworld, local) --rewards LIST --seeds N
   --steps N --experts 1,5,10,20 --metric {cosine,euclidean} --out DIR --jobs N --dry-run
   --launcher {local,slurm} --stack-seeds (IQL: all seeds of a cell in one process, iql.py --seeds)
+  --compile (IQL: torch.compile the losses, ~10% faster after ~1 min; needs a C++ compiler)
   --partition P --time T --cpus-per-task C --mem M --gres G (SLURM) --eval-every N
   --eval-episodes N --quick
 EOF
@@ -50,6 +51,7 @@ while [ $# -gt 0 ]; do
     --jobs) JOBS=$2; shift ;;
     --dry-run) DRY=1 ;;
     --stack-seeds) STACK=1 ;;
+    --compile) COMPILE=1 ;;
     --launcher) LAUNCHER=$2; shift ;;
     --partition) PARTITION=$2; shift ;;
     --time) TIME=$2; shift ;;
@@ -144,6 +146,7 @@ job_line() {  # algo env reward seed experts -> the command line (resumed if a c
   [ -z "$STEPS" ] || cmd+=" --steps $STEPS"
   [ -z "$EVAL_EVERY" ] || cmd+=" --eval-every $EVAL_EVERY"
   [ -z "$EVAL_EPISODES" ] || cmd+=" --eval-episodes $EVAL_EPISODES"
+  if [ "$COMPILE" = 1 ] && [ "$algo" = iql ]; then cmd+=" --compile"; fi
   [ -f "$dir/checkpoint.pt" ] && cmd+=" --resume"
   echo "$cmd"
 }

@@ -1,6 +1,6 @@
-"""Time one IQL update: iql.py's, a straightforward CORL-style one, and the pure-matmul limit.
+"""Time one IQL update: iql.py's (one seed and S stacked seeds), a CORL-style one, the GEMM limit.
 
-All three run in one process on the same batch indices and at the same shapes, interleaved in
+All variants run in one process on the same batch indices and at the same shapes, interleaved in
 rounds (the machine is shared, so the median over rounds is reported, and the minimum too):
   (a) ours: iql.update on iql.make_agent (batched twin critics, fused Adam, one backward for the
       actor and Q, losses left on device), batches gathered from one packed tensor;
@@ -13,20 +13,21 @@ rounds (the machine is shared, so the median over rounds is reported, and the mi
   (d) manual: the same update with hand-written backward passes (no autograd, gradients written
       into preallocated buffers, same fused Adam), checked to give the same weights as (a).
       It shows how much of the gap between (a) and (c) is framework overhead.
+  (e) stacked: iql.update on `--seeds 0 .. S-1` (S seeds on the member axis, each with its own
+      batch), per seed-update, in fp32 eager, with --compile and with --precision bf16.
 
-Example: OMP_NUM_THREADS=1 python benchmarks/iql_update.py --threads 1
+Example: OMP_NUM_THREADS=1 python benchmarks/iql_update.py --rounds 12
 
-Measured 2026-12-12 (Xeon, Sapphire Rapids, 1 thread, the other core busy with a training job;
-median / min over 15 rounds (--rounds 15) of 50 updates, ms per update):
-  hopper dims (obs 11, act 3):  ours 9.50 / 7.77, CORL-style 10.81 / 8.89, manual 7.92 / 7.01,
-                                limit 4.45 / 4.25 (126 GFLOP/s)
-  obs 17, act 6:                ours 9.93 / 8.45, CORL-style 12.70 / 9.67, manual 8.72 / 7.59,
-                                limit 5.14 / 4.31
-i.e. CORL-style/ours 1.14-1.28x, ours/limit 1.8-2.1x, manual/limit 1.65-1.8x: at these shapes
-the update is bound by the GEMMs plus memory-bound elementwise/Adam passes, not by framework
-overhead. bf16 autocast (AMX) made the whole update ~1.4x faster but is not used: Q and V in
-bf16 leave ~0.4% relative error, large against the advantages Q - V that the AWR weights
-exp(3·adv) amplify, and no learning-curve evidence was collected.
+Measured 2026-12-15 (Xeon, Sapphire Rapids, 1 thread, the other core idle; median over 12 rounds
+of 50 updates, ms per seed-update, three runs; hopper dims, S = 5):
+  CORL-style 8.72 / 8.83 / 8.47, ours 7.37 / 7.38 / 7.33, manual 6.72 / 6.93 / 6.65,
+  stacked 6.25 / 6.21 / 6.23 (1.39 / 1.42 / 1.36x CORL-style),
+  stacked --compile 5.60 / 5.59 / 5.59 (1.56 / 1.58 / 1.52x), stacked bf16 3.10 (2.73x, run 3),
+  limit 4.10 / 4.16 / 4.08 (~135 GFLOP/s).
+At these shapes the update is bound by the GEMMs plus memory-bound elementwise and Adam passes,
+not by framework overhead: at S = 5 the (2S, 256, 256) activations (2.6 MB) exceed the 2 MB L2,
+and only --compile, which fuses each bias add with its ReLU, takes a pass off every layer. bf16
+is opt-in: see README "Many seeds in one process" for its learning curves.
 """
 
 from __future__ import annotations

@@ -513,6 +513,7 @@ def test_stack_seeds_puts_a_cells_seeds_in_one_iql_process(tmp_path):
     res = run_all(
         "--dry-run",
         "--stack-seeds",
+        "--compile",
         "--envs",
         "hopper-medium-v2",
         "--rewards",
@@ -527,8 +528,10 @@ def test_stack_seeds_puts_a_cells_seeds_in_one_iql_process(tmp_path):
     lines = res.stdout.splitlines()
     assert lines[0].endswith(
         f"iql.py --env hopper-medium-v2 --reward ot --seeds 0 1 2 --out {out} --threads 1"
+        " --compile"
     )
-    assert len(lines) == 1 + 3  # TD3+BC keeps one process per seed
+    assert len(lines) == 1 + 3  # TD3+BC keeps one process per seed, and has no --compile
+    assert not any("--compile" in line for line in lines[1:])
     for s in range(3):
         d = out / f"hopper-medium-v2__iql__ot__{s}"
         d.mkdir(parents=True)
