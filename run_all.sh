@@ -15,8 +15,8 @@ cd "$(dirname "$0")"
 ROOT=$(pwd)
 
 SUITE=offline ALGOS="" ENVS="" REWARDS="" SEEDS="" STEPS="" EXPERTS="1,5,10,20" OUT=results METRIC=""
-JOBS=1 DRY=0 LAUNCHER=local QUICK=0 STACK=0 COMPILE=0 EVAL_EVERY="" EVAL_EPISODES="" PYTHON=${PYTHON:-python}
-PARTITION="" TIME="" CPUS=1 MEM="" GRES=""
+JOBS=1 DRY=0 LAUNCHER=local QUICK=0 STACK=0 COMPILE=0 EVAL_EVERY="" EVAL_EPISODES=""
+PYTHON=${PYTHON:-python} PARTITION="" TIME="" CPUS=1 MEM="" GRES=""
 
 usage() {
   sed -n '2,12p' "$0" | sed 's/^# \{0,1\}//'
