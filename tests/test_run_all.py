@@ -527,8 +527,7 @@ def test_stack_seeds_puts_a_cells_seeds_in_one_iql_process(tmp_path):
     )
     lines = res.stdout.splitlines()
     assert lines[0].endswith(
-        f"iql.py --env hopper-medium-v2 --reward ot --seeds 0 1 2 --out {out} --threads 1"
-        " --compile"
+        f"iql.py --env hopper-medium-v2 --reward ot --seeds 0 1 2 --out {out} --threads 1 --compile"
     )
     assert len(lines) == 1 + 3  # TD3+BC keeps one process per seed, and has no --compile
     assert not any("--compile" in line for line in lines[1:])
