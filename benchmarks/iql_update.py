@@ -64,6 +64,8 @@ class Config:
     """S of the stacked-seeds measurement (iql.py --seeds)"""
     updates_per_round: int = 50
     threads: int = 1
+    compile: bool = True
+    """also time stacked S with --compile (needs a C++ compiler, ~1 min to compile)"""
 
 
 # ----- (b) CORL-style update (structure of CORL's algorithms/offline/iql.py) -----
@@ -317,8 +319,10 @@ def main(cfg: Config) -> dict:
     fns |= {
         f"stacked_S{cfg.seeds}": ours_stacked(args),
         f"stacked_S{cfg.seeds}_bf16": ours_stacked(bf16),
-        f"stacked_S{cfg.seeds}_compiled": ours_stacked(dataclasses.replace(args, compile=True)),
     }
+    if cfg.compile:
+        compiled = dataclasses.replace(args, compile=True)
+        fns[f"stacked_S{cfg.seeds}_compiled"] = ours_stacked(compiled)
     per = {k: cfg.seeds if k.startswith("stacked") else 1 for k in fns}  # seed-updates per call
     times = {k: [] for k in fns}
     for fn in fns.values():  # warm-up
