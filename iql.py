@@ -695,8 +695,9 @@ def train(run: Run) -> None:
 def keep_freed_memory() -> None:
     """Ask glibc to keep freed blocks instead of returning them to the OS: otherwise stacked-seed
     activations (S x 256 x 256 floats, > 1 MB at S = 5) are fresh mmaps that page-fault on first
-    touch. Measured: 8.1 -> 7.6 ms per seed-update at S = 5 (benchmarks/iql_update.py). No effect
-    where libc is not glibc."""
+    touch. Measured at S = 5: ~1200 minor page faults per update without it, none with it; the
+    time gain (8.1 -> 7.6 ms per seed-update before the bias and slicing fixes) is now within
+    noise (6.3-6.5 vs 6.2-6.8 ms, one short A/B). No effect where libc is not glibc."""
     try:
         libc = ctypes.CDLL("libc.so.6")
     except OSError:
