@@ -6,6 +6,7 @@
 #   bash run_all.sh --suite offline --algo iql --envs mujoco --seeds 10      # Table 2, MuJoCo rows
 #   bash run_all.sh --suite offline --algo rebrac-tuned --envs local --dry-run   # print the jobs
 #   bash run_all.sh --suite experts --envs mujoco --launcher slurm --partition gpu --time 12:00:00
+#   bash run_all.sh --suite cpu-repro --jobs 2       # the reduced-budget reproduction (README)
 #
 # Runs whose summary.json is finished are skipped, unfinished ones resume (--resume), a failed run
 # is reported at the end with its log's last line and does not stop the others; Ctrl-C stops the
@@ -15,13 +16,13 @@ cd "$(dirname "$0")"
 ROOT=$(pwd)
 
 SUITE=offline ALGOS="" ENVS="" REWARDS="" SEEDS="" STEPS="" EXPERTS="1,5,10,20" OUT=results METRIC=""
-JOBS=1 DRY=0 LAUNCHER=local QUICK=0 STACK=0 COMPILE=0 EVAL_EVERY="" EVAL_EPISODES=""
+OUT_SET="" JOBS=1 DRY=0 LAUNCHER=local QUICK=0 STACK=0 COMPILE=0 EVAL_EVERY="" EVAL_EPISODES=""
 PYTHON=${PYTHON:-python} PARTITION="" TIME="" CPUS=1 MEM="" GRES=""
 
 usage() {
   sed -n '2,12p' "$0" | sed 's/^# \{0,1\}//'
   cat <<'EOF'
-Flags: --suite {offline,online,experts,all} --algo {iql,rebrac,rebrac-tuned,td3bc,drqv2}[,...]
+Flags: --suite {offline,online,experts,all,cpu-repro} --algo {iql,rebrac,rebrac-tuned,td3bc,drqv2}[,...]
   --envs LIST (ids or mujoco, adroit, antmaze, metaworld, local) --rewards LIST --seeds N
   --steps N --experts 1,5,10,20 --metric {cosine,euclidean} --out DIR --jobs N --dry-run
   --launcher {local,slurm} --stack-seeds (IQL: all seeds of a cell in one process, iql.py --seeds)
@@ -47,7 +48,7 @@ while [ $# -gt 0 ]; do
     --steps) STEPS=$2; shift ;;
     --experts) EXPERTS=$2; shift ;;
     --metric) METRIC=$2; shift ;;
-    --out) OUT=$2; shift ;;
+    --out) OUT=$2 OUT_SET=1; shift ;;
     --jobs) JOBS=$2; shift ;;
     --dry-run) DRY=1 ;;
     --stack-seeds) STACK=1 ;;
@@ -89,7 +90,10 @@ expand_envs() {  # domain names -> dataset ids, comma-separated
 }
 
 check_int() { [[ "$2" =~ ^[1-9][0-9]*$ ]] || die "$1 must be an integer >= 1, got '$2'"; }
-case "$SUITE" in offline|online|experts|all) ;; *) die "--suite must be offline, online, experts or all" ;; esac
+case "$SUITE" in
+  offline|online|experts|all|cpu-repro) ;;
+  *) die "--suite must be offline, online, experts, all or cpu-repro" ;;
+esac
 case "$LAUNCHER" in local|slurm) ;; *) die "--launcher must be local or slurm" ;; esac
 case "$METRIC" in ""|cosine|euclidean) ;; *) die "--metric must be cosine or euclidean" ;; esac
 check_int --jobs "$JOBS"
@@ -104,6 +108,13 @@ if [ "$QUICK" = 1 ]; then  # smoke scale: the local hopper set, every reward, a 
   QUICK_ONLINE_STEPS=${STEPS:-15000}
   STEPS=${STEPS:-5000} EVAL_EVERY=${EVAL_EVERY:-2500} EVAL_EPISODES=${EVAL_EPISODES:-5}
   [ "$JOBS" = 1 ] && JOBS=2
+fi
+
+if [ "$SUITE" = cpu-repro ]; then  # the reduced-budget reproduction on this project's own data
+  # IQL: 3 seeds stacked in one process per cell, --compile, 100k updates, eval 10k x 10 episodes.
+  [ -n "$OUT_SET" ] || OUT=results/cpu-repro
+  ALGOS=${ALGOS:-iql} SEEDS=${SEEDS:-3} STEPS=${STEPS:-100000} STACK=1 COMPILE=1
+  EVAL_EVERY=${EVAL_EVERY:-10000} EVAL_EPISODES=${EVAL_EPISODES:-10}
 fi
 
 # ----- the job list: one command per line -----
@@ -198,8 +209,27 @@ quick_online_job() {  # --quick: one short state-based MetaWorld run
   echo "$cmd"
 }
 
+REPRO_ENVS="hopper-medium-replay-local,hopper-medium-local,walker2d-medium-replay-local,"
+REPRO_ENVS+="walker2d-medium-local"
+cpu_repro_jobs() {  # part 1 (K = 1), part 2 (K = 10), then halfcheetah; --envs/--rewards subset
+  local want e r k rewards=${REWARDS:-oracle,ot,temporalOT,segMatch,minDist}
+  want=",$(expand_envs "${ENVS:-$REPRO_ENVS,halfcheetah-medium-local}"),"
+  for e in ${REPRO_ENVS//,/ } hopper-medium-replay-local/10 walker2d-medium-replay-local/10 \
+    halfcheetah-medium-local; do
+    k=1
+    [[ "$e" == */10 ]] && e=${e%/10} k=10
+    [[ "$want" == *",$e,"* ]] || continue
+    for r in ${rewards//,/ }; do
+      [ "$k" = 1 ] || [ "$r" != oracle ] || continue  # K experts change no true reward
+      stacked_job "$e" "$r" "$SEEDS" "$k"
+    done
+  done
+}
+
 all_jobs() {
-  if [ "$QUICK" = 1 ]; then
+  if [ "$SUITE" = cpu-repro ]; then
+    cpu_repro_jobs
+  elif [ "$QUICK" = 1 ]; then
     suite_jobs offline; quick_online_job
   elif [ "$SUITE" = all ]; then
     suite_jobs offline; suite_jobs experts
