@@ -13,17 +13,35 @@ against each of 2 scripted-expert demos and the best-matching demo's rewards kep
   random-shift augmentation (pad 4); --obs state: the 39-dim state, no encoder (TemporalOT's
   default policy input). Trunk Linear -> LayerNorm -> Tanh to 50, actor and twin critics 1024
   wide, 3-step returns, gamma 0.9, tau 0.005, lr 1e-4, batch 512, buffer 1.5e5, truncated-normal
-  exploration with std linear 0.4 -> 0 over 500k agent steps, target smoothing std 0.1 clip 0.3,
-  2000 random agent steps, updates from agent step 6000 on, one per 2 agent steps.
+  exploration with std linear 0.4 -> 0 over 500k agent steps (acting only), a fixed std 0.1
+  clipped at 0.3 for the sampled actions of both updates (the critic target's and the actor
+  loss's; DrQ-v2 uses its exploration schedule in all three places), 2000 random agent steps,
+  updates from agent step 6000 on, one per 2 agent steps.
+- Tasks: MetaWorld 3.1's v3 envs; the paper's -v2 names are aliases in name only (TemporalOT ran
+  its vendored MetaWorld v2 envs, and its own basketball-v3). The reset ranges are TemporalOT's:
+  basketball's basket x is narrowed to TemporalOT's [-0.025, 0.025] here (MetaWorld 3.1 draws it
+  in [-0.1, 0.1]); door-open-v3's ranges, goal offset and success test equal MetaWorld v2's. What
+  still differs: MetaWorld 3's MuJoCo 3 physics and assets and its V3 scripted policies.
+- Demos: 2 per task, collected once with --demo-seed (default 0, the same for every training
+  seed: PAPER App. B.2 fixes the demos per task, TemporalOT loads one demo file for all seeds).
+- Evaluation: every --eval-every environment steps (PAPER Table 13: "every 5e4 steps", listed
+  beside "total environment steps 1e6", so env steps: 20 evaluations per run) x 10 episodes.
+  TemporalOT evaluates every 10k agent steps (20k env steps) x 100 episodes.
 - Rewards: the reward of transition t is labeled from the state *after* the step (TemporalOT's
   convention: agent state t+1 against expert state t). --reward oracle: MetaWorld's sparse
   success flag. Costs on --cost-features state (39 dims, the goal zeroed as TemporalOT recorded
   demo states) or frozen ImageNet ResNet-50 features of 224x224 frames (needs torchvision and its
   weights on disk).
+- DEVIATION: the defaults (--obs state --cost-features state) are this project's CPU mode, not
+  the paper's Table 12 experiment (PAPER App. B.2, Table 13: pixels, costs on ResNet-50 features
+  of the frames): a pixel update takes seconds on this CPU and no pretrained weights can be
+  fetched here. `--obs pixels --cost-features resnet` is the paper's setup. Runs of other modes
+  are tagged in their algo name (drqv2-pixels, drqv2-resnet, drqv2-pixels-resnet; algo_name), so
+  their folders and table cells never mix with the state runs.
 
-Outputs in <out>/<task>__drqv2__<reward>__<seed>/: TensorBoard events, summary.json, checkpoint.pt
-and replay.npz (compressed replay buffer), written at every evaluation, at an episode boundary;
---resume continues exactly from there.
+Outputs in <out>/<task>__<algo>__<reward>__<seed>/ (algo: drqv2, or tagged as above):
+TensorBoard events, summary.json, checkpoint.pt and replay.npz (compressed replay buffer),
+written at every evaluation, at an episode boundary; --resume continues exactly from there.
 
 Example: python drqv2.py --task button-press-topdown-v3 --reward segMatch --steps 100000
 """
@@ -52,7 +70,12 @@ from tqdm import tqdm
 import otirl_min
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering (before mujoco is imported)
-ALGO = "drqv2"
+# Table 12's "Seg-Match" column is `segMatch`: Seg-match smoothed by gaussian_smooth (std 0.5), as
+# its header, §5.2's discussion of it and App. B.1 ("for Segment-matching, we apply Gaussian
+# smoothing") say; §5.2's one "Segment-window" is read as a slip. `segWindow` is Table 13's
+# "segment window size 10", an extra reward outside Table 12: window_reward with (a, b, c) =
+# (5, T_e/T, 4), i.e. exactly 10 expert states, [floor(bt) - 5, floor(bt) + 4], around the
+# time-aligned one (App. C.2's window; an even size cannot be centred, so one more behind).
 REWARDS = ("oracle", "ot", "temporalOT", "segMatch", "segWindow", "minDist")
 # task -> (raw-step horizon, camera); PAPER/TemporalOT: 175 steps for basketball and lever-pull,
 # corner3 for door-open, push, window-open, corner4 for lever-pull, corner for the others.
@@ -62,13 +85,23 @@ TASKS = {
     "door-lock-v3": (125, "corner"),
     "push-v3": (125, "corner3"),
     "stick-push-v3": (125, "corner"),
-    "basketball-v3": (175, "corner"),
+    "basketball-v3": (175, "corner"),  # basket x narrowed to TemporalOT's (MetaWorld.__init__)
     "button-press-topdown-v3": (125, "corner"),
     "hand-insert-v3": (125, "corner"),
     "lever-pull-v3": (175, "corner4"),
 }
 ACTION_REPEAT, FRAME_STACK, IMAGE = 2, 3, 84
 GOAL_DIMS = slice(36, 39)  # the goal position in MetaWorld's 39-dim goal-observable state
+# PAPER/TemporalOT: its custom basketball-v3 draws the basket (goal) x in [-0.025, 0.025];
+# MetaWorld 3.1's draws it in [-0.1, 0.1].
+BASKETBALL_GOAL_X = 0.025
+
+
+def algo_name(args: Args) -> str:
+    """drqv2, tagged -pixels / -resnet where the run is not the default state mode: the modes are
+    different experiments, so they get their own folders and table cells."""
+    pixels = "-pixels" if args.obs == "pixels" else ""
+    return f"drqv2{pixels}" + ("-resnet" if args.cost_features == "resnet" else "")
 
 
 @dataclass
@@ -77,9 +110,10 @@ class Args:
     obs: Literal["state", "pixels"] = "state"  # policy input: 39-dim state, or 3 stacked frames
     reward: Literal["oracle", "ot", "temporalOT", "segMatch", "segWindow", "minDist"] = "segMatch"
     cost_features: Literal["state", "resnet"] = "state"  # what the labelers compare
-    seed: int = 0  # seeds torch, numpy, python, the demos' episodes and the env resets
+    seed: int = 0  # seeds torch, numpy, python and the env resets (not the demos)
+    demo_seed: int = 0  # seeds the demos' episodes: PAPER, fixed per task for every --seed
     steps: int = 1_000_000  # environment steps (the paper's unit; 2 per agent step)
-    eval_every: int = 50_000  # environment steps between evaluations (PAPER: 5e4)
+    eval_every: int = 50_000  # environment steps between evaluations (PAPER Table 13: 5e4)
     eval_episodes: int = 10  # deterministic evaluation episodes (PAPER: 10)
     out: str = "results"  # the run writes <out>/<task>__drqv2__<reward>__<seed>/
     resume: bool = False  # continue from the run's checkpoint and replay buffer
@@ -101,8 +135,9 @@ class Args:
     std_start: float = 0.4  # exploration std, linear in agent steps ...
     std_end: float = 0.0
     std_steps: int = 500_000  # ... over this many agent steps
-    target_std: float = 0.1  # target-policy smoothing std
-    std_clip: float = 0.3
+    # PAPER/TemporalOT: std of the sampled actions in both updates (critic target, actor loss)
+    update_std: float = 0.1
+    std_clip: float = 0.3  # clip of that noise
     random_steps: int = 2000  # agent steps of uniform random actions
     update_after: int = 6000  # agent steps before the first update
     update_every: int = 2  # agent steps per update
@@ -150,6 +185,10 @@ class MetaWorld:
         self.env._freeze_rand_vec = False  # PAPER/TemporalOT: new object and goal every reset
         self.env.seeded_rand_vec = True  # drawn from the env's own RNG (seed()), not np.random
         self.env.max_path_length = max(self.env.max_path_length, self.horizon)
+        if task == "basketball-v3":  # the reset vector's basket x, and the goal space's x
+            reset, goal = self.env._random_reset_space, self.env.goal_space
+            reset.low[3], reset.high[3] = -BASKETBALL_GOAL_X, BASKETBALL_GOAL_X
+            goal.low[0], goal.high[0] = -BASKETBALL_GOAL_X, BASKETBALL_GOAL_X
         self.flip = camera.startswith("corner")  # MetaWorld's corner cameras render upside down
         if render:
             model = self.env.model  # fast software rendering (MACHINE_FEASIBILITY §4)
@@ -237,11 +276,12 @@ def collect_demo(env: MetaWorld, seed: int) -> dict | None:
 
 
 def load_demos(args: Args) -> list[dict]:
-    """The task's n_demos demos: from the .npz cache, or collected (seeded) and cached."""
+    """The task's n_demos demos: from the .npz cache, or collected with --demo-seed and cached.
+    The training --seed plays no part: every seed of a task learns from the same demos."""
     from importlib.metadata import version
 
     kind = "frames" if args.cost_features == "resnet" else "states"
-    path = Path(args.demo_dir) / f"{args.task}__seed{args.seed}__{args.n_demos}__{kind}.npz"
+    path = Path(args.demo_dir) / f"{args.task}__seed{args.demo_seed}__{args.n_demos}__{kind}.npz"
     if path.exists():
         with np.load(path) as z:  # data, never code: no pickle
             return [
@@ -256,7 +296,7 @@ def load_demos(args: Args) -> list[dict]:
                 f"the scripted {args.task} policy succeeded {len(demos)} of {attempt} times"
             )
         demo = collect_demo(
-            env, seed=int(np.random.SeedSequence([args.seed, 7, attempt]).generate_state(1)[0])
+            env, seed=int(np.random.SeedSequence([args.demo_seed, 7, attempt]).generate_state(1)[0])
         )
         demos += [demo] if demo is not None else []
         attempt += 1
@@ -264,7 +304,7 @@ def load_demos(args: Args) -> list[dict]:
     path.parent.mkdir(parents=True, exist_ok=True)
     arrays = {f"{i}_{k}": v for i, d in enumerate(demos) for k, v in d.items()}
     versions = {p: version(p) for p in ("metaworld", "mujoco", "gymnasium")}
-    versions |= {"seed": args.seed, "attempts": attempt}
+    versions |= {"seed": args.demo_seed, "attempts": attempt}
     arrays["meta"] = np.array(json.dumps(versions))
     atomic_write(path, lambda tmp: save_npz(tmp, arrays))
     print(f"drqv2.py: {len(demos)} demos of {args.task} ({attempt} attempts) cached in {path}")
@@ -480,19 +520,22 @@ def act(agent: Agent, obs: np.ndarray, args: Args, agent_step: int, explore: boo
 def critic_loss(agent: Agent, h, act, ret, disc, next_h, args: Args) -> torch.Tensor:
     """MSE(Q1, y) + MSE(Q2, y), y = R_n + gamma^n min Q'(s_n, a'), a' smoothed (std 0.1, ±0.3)."""
     with torch.no_grad():
-        next_act = truncated_normal(agent.actor(next_h), args.target_std, args.std_clip)
+        next_act = truncated_normal(agent.actor(next_h), args.update_std, args.std_clip)
         y = ret + disc * torch.minimum(*agent.critic_target(next_h, next_act))
     q1, q2 = agent.critic(h, act)
     return F.mse_loss(q1, y) + F.mse_loss(q2, y)
 
 
-def actor_loss(agent: Agent, h, args: Args, agent_step: int) -> torch.Tensor:
-    """DDPG: -mean min(Q1, Q2)(s, a), a ~ the exploration distribution (clipped at 0.3)."""
-    action = truncated_normal(agent.actor(h), exploration_std(args, agent_step), args.std_clip)
+def actor_loss(agent: Agent, h, args: Args) -> torch.Tensor:
+    """DDPG: -mean min(Q1, Q2)(s, a), a = pi(s) + clip(N(0, 0.1^2), ±0.3).
+
+    PAPER/TemporalOT: a fixed std 0.1 here (its actor update); DrQ-v2 samples this action with its
+    exploration schedule instead (std 1.0 -> 0.1 there)."""
+    action = truncated_normal(agent.actor(h), args.update_std, args.std_clip)
     return -torch.minimum(*agent.critic(h, action)).mean()
 
 
-def update(agent: Agent, batch, args: Args, agent_step: int) -> dict:
+def update(agent: Agent, batch, args: Args) -> dict:
     """One DrQ-v2 update: critic (and encoder), actor on detached features, Polyak."""
     obs, act_, ret, disc, next_obs = (torch.as_tensor(x, device=args.device) for x in batch)
     obs, next_obs = obs.float(), next_obs.float()
@@ -505,7 +548,7 @@ def update(agent: Agent, batch, args: Args, agent_step: int) -> dict:
     agent.critic_opt.zero_grad(set_to_none=True)
     c_loss.backward()
     agent.critic_opt.step()
-    a_loss = actor_loss(agent, h.detach(), args, agent_step)
+    a_loss = actor_loss(agent, h.detach(), args)
     agent.actor_opt.zero_grad(set_to_none=True)
     a_loss.backward(inputs=list(agent.actor.parameters()))
     agent.actor_opt.step()
@@ -623,12 +666,13 @@ def summary(run: Run) -> dict:
     last4 = [100.0 * h["success_rate"] for h in hist[-4:]]
     avg4 = float(np.mean(last4)) if last4 else None
     return {
-        "algo": ALGO,
+        "algo": algo_name(run.args),
         "env": run.args.task,
         "task": run.args.task,
         "reward": run.args.reward,
         "seed": run.args.seed,
         "obs": run.args.obs,
+        "cost_features": run.args.cost_features,
         "steps": p["env_steps"],
         "total_steps": run.args.steps,
         "evaluations": hist,
@@ -667,7 +711,7 @@ class Run:
 def start_run(args: Args) -> Run:
     args = resolve(args)
     torch.set_num_threads(args.threads)
-    run_dir = Path(args.out) / f"{args.task}__{ALGO}__{args.reward}__{args.seed}"
+    run_dir = Path(args.out) / f"{args.task}__{algo_name(args)}__{args.reward}__{args.seed}"
     resume = args.resume and (run_dir / "checkpoint.pt").exists()
     ckpt, replay_state = load_checkpoint(run_dir, args) if resume else (None, None)
     demos = load_demos(args) if args.reward != "oracle" else []
@@ -725,7 +769,7 @@ def train_episode(run: Run) -> None:
         step = agent_step + k + 1
         if step > args.update_after and step % args.update_every == 0:
             batch = run.replay.sample(run.rng, args.batch_size, args.nstep, args.gamma)
-            losses = update(run.agent, batch, args, step)
+            losses = update(run.agent, batch, args)
             p["updates"] += 1
     if losses is not None:  # the episode's last update
         p["last_losses"] = {name: v.item() for name, v in losses.items()}

@@ -64,7 +64,7 @@ def update_ms(obs: str, precision: str, updates: int) -> float:
 
     def one():
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"):
-            drqv2.update(agent, replay.sample(rng, args.batch_size, 3, args.gamma), args, 10_000)
+            drqv2.update(agent, replay.sample(rng, args.batch_size, 3, args.gamma), args)
 
     return 1e3 * per_call(one, updates)
 

@@ -52,6 +52,18 @@ def test_success_counts_only_at_the_final_step():
     env.close()
 
 
+def test_basketball_draws_temporalots_goal_range():
+    """TemporalOT's basketball-v3 puts the basket at x in [-0.025, 0.025] (MetaWorld 3.1: ±0.1)."""
+    env = drqv2.MetaWorld("basketball-v3", pixels=False)
+    goal_x = np.array([env.reset(seed)[1][36] for seed in range(40)])
+    assert np.abs(goal_x).max() <= 0.025 and np.ptp(goal_x) > 0.02  # narrowed, still random
+    assert env.env.goal_space.low[0] == -0.025 and env.env.goal_space.high[0] == 0.025
+    env.close()
+    other = drqv2.MetaWorld("door-open-v3", pixels=False)  # the other tasks keep their ranges
+    assert other.env._random_reset_space.low.tolist() == [0.0, 0.85, 0.15]
+    other.close()
+
+
 def test_corner_cameras_are_flipped_upright():
     env = drqv2.MetaWorld("door-open-v3", pixels=True)  # corner3
     env.reset(seed=0)
@@ -73,6 +85,19 @@ def test_scripted_demos_are_successful_seeded_and_cached(task, tmp_path):
         assert json.loads(str(z["meta"]))["metaworld"] == "3.1.1"
     again = drqv2.load_demos(args)
     assert all(np.array_equal(a["states"], b["states"]) for a, b in zip(demos, again, strict=True))
+
+
+def test_demos_are_the_same_for_every_training_seed(tmp_path):
+    """PAPER App. B.2: the demos are fixed per task; --demo-seed, not --seed, picks them."""
+
+    def demos(name, **kw):
+        args = drqv2.Args(task="button-press-topdown-v3", demo_dir=str(tmp_path / name), **kw)
+        return [d["states"] for d in drqv2.load_demos(drqv2.resolve(args))]
+
+    seed0, seed3 = demos("a", seed=0), demos("b", seed=3)  # collected afresh twice
+    assert all(np.array_equal(a, b) for a, b in zip(seed0, seed3, strict=True))
+    other = demos("c", seed=0, demo_seed=1)
+    assert not np.array_equal(other[0], seed0[0])
 
 
 def test_episode_end_relabel_rewards_the_state_after_each_step():
@@ -131,6 +156,36 @@ def test_nstep_returns_and_frame_stacks_by_hand():
     assert [int(stack[1, c, 0, 0]) for c in (0, 3, 6)] == [0, 1, 2]
 
 
+def test_both_updates_sample_with_the_fixed_std_not_the_exploration_schedule(monkeypatch):
+    """PAPER/TemporalOT: std 0.1 (clip 0.3) in the critic target and the actor loss, whatever the
+    exploration std (0.4 at the start) is."""
+    args = drqv2.resolve(drqv2.Args(batch_size=8, hidden_dim=16))
+    torch.manual_seed(0)
+    agent = drqv2.make_agent((39,), 4, args)
+    calls, real = [], drqv2.truncated_normal
+
+    def spy(mean, std, clip):
+        calls.append((std, clip))
+        return real(mean, std, clip)
+
+    monkeypatch.setattr(drqv2, "truncated_normal", spy)
+    rng = np.random.default_rng(0)
+    obs, nxt = rng.normal(size=(2, 8, 39)).astype(np.float32)
+    batch = (obs, rng.uniform(-1, 1, (8, 4)).astype(np.float32), np.ones(8, np.float32),
+             np.full(8, 0.729, np.float32), nxt)  # fmt: skip
+    drqv2.update(agent, batch, args)
+    assert calls == [(0.1, 0.3), (0.1, 0.3)]  # critic target, then actor loss
+    assert drqv2.exploration_std(args, 0) == 0.4  # acting keeps the schedule
+
+
+def test_state_and_pixel_runs_are_tagged_apart():
+    assert drqv2.algo_name(drqv2.Args()) == "drqv2"
+    assert drqv2.algo_name(drqv2.Args(obs="pixels")) == "drqv2-pixels"
+    assert (
+        drqv2.algo_name(drqv2.Args(obs="pixels", cost_features="resnet")) == "drqv2-pixels-resnet"
+    )
+
+
 def test_truncated_normal_stays_inside_and_clips_noise():
     torch.manual_seed(0)
     x = drqv2.truncated_normal(torch.full((1000, 4), 0.99), std=1.0, clip=0.3)
@@ -164,9 +219,11 @@ def test_smoke_runs_in_a_subprocess(obs, tmp_path):
     res = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr[-2000:]
     assert "MetaWorld 3's button-press-topdown-v3" in res.stdout  # the -v2 alias, said once
-    d = tmp_path / "button-press-topdown-v3__drqv2__segMatch__0"
+    algo = "drqv2" if obs == "state" else "drqv2-pixels"
+    d = tmp_path / f"button-press-topdown-v3__{algo}__segMatch__0"
     s = json.loads((d / "summary.json").read_text())
-    assert s["algo"] == "drqv2" and s["steps"] == int(steps) and s["success_rate_avg4"] is not None
+    assert s["algo"] == algo and s["steps"] == int(steps) and s["success_rate_avg4"] is not None
+    assert (s["obs"], s["cost_features"]) == (obs, "state")
     assert [h["step"] for h in s["evaluations"]] == list(range(250, int(steps) + 1, 250))
     assert s["env_steps_per_second"] > 0 and s["reward_scale"] > 0 and s["replay_mb"] > 0
     assert (d / "checkpoint.pt").exists() and (d / "replay.npz").exists()
