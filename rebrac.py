@@ -10,11 +10,14 @@ that code (CORL algorithms/offline/rebrac.py, ALGO_FACTS §2):
   ã' = clip(π'(s') + clip(N(0, 0.2²), ±0.5), ±1), a'_data the dataset's next action;
   critic loss MSE_1 + MSE_2, every step;
 - actor loss  mean[β_a Σ_dims (π(s) − a)² − λ min_i Q_i(s, π(s))], λ = 1 / mean|min Q| (detached),
-  with the critic after this step's update, every 2nd step; then Polyak (τ 5e-3) on both targets.
+  with the critic after this step's update, every 2nd step; on those steps Polyak (τ 5e-3) on
+  both targets, the actor target toward the actor *before* this step's actor update (CORL).
 
 --preset default: CORL's per-dataset configs; --preset tuned: the paper's Tables 9-10 with the
-changes of App. A.3; --td3bc: TD3+BC as Table 8 ran it, ReBRAC with β_c = 0, 2-layer nets, no
-LayerNorm, batch 256 (see TD3BC below); --grid: the tuning grid of App. A.3 for one dataset.
+changes of App. A.3; --td3bc: TD3+BC as the paper describes it (p. 24), the untuned reduction of
+ReBRAC to β_c = 0, β_a = 1 with 2-layer nets, no LayerNorm, batch 256; --td3bc --preset tuned:
+the ReBRAC repo's tuned per-dataset β_a instead (see TD3BC below); --grid: the tuning grid of
+App. A.3 for one dataset.
 
 IMPL NOTES
 - Speed: Adam is fused; the actor's loss is backpropagated only into the actor's weights
@@ -118,13 +121,16 @@ GRIDS = {
     "adroit": ([0.001, 0.05, 0.01, 0.1], [0, 0.001, 0.01, 0.1, 0.5]),
     "antmaze": ([0.001, 0.002, 0.01, 0.02, 0.1, 0.2], [0, 0.001, 0.01, 0.1]),
 }
-# TD3+BC (Table 8). We run the ReBRAC repo's own TD3+BC configs (configs/td3_bc: the ReBRAC
-# script with critic_bc 0, 2 hidden layers, no LayerNorm, batch 256, lr 3e-4; AntMaze critic lr
-# 5e-5, γ 0.99, rewards x100), because that is what the paper describes (p. 24: "ReBRAC with
-# critic coefficient 0 [...] without ReBRAC's larger nets, batch and LayerNorm") and it runs
-# through this same code. Their actor_bc per dataset is below. `--actor-bc 1` is the paper's
-# literal "actor coefficient 1"; CORL's td3_bc.py (α = 2.5, Q1 only, normalized states) is close
-# to `--td3bc --actor-bc 0.133 --normalize-states` on hopper (β_a = 1/(α·act_dim), ALGO_FACTS §3).
+# TD3+BC (Table 8). PAPER p. 24: TD3+BC is "a reduction to an untuned primitive ReBRAC", critic
+# coefficient 0 and actor coefficient 1, without ReBRAC's larger nets, batch and LayerNorm: so
+# --td3bc runs the ReBRAC code with (actor_bc, critic_bc) = TD3BC_PAPER, 2 hidden layers, no
+# LayerNorm, batch 256, lr 3e-4 (AntMaze critic lr 5e-5, γ 0.99, rewards x100, as the ReBRAC
+# repo's configs/td3_bc). `--td3bc --preset tuned` takes that repo's tuned actor_bc per dataset
+# (below) instead. Neither is CORL's separate td3_bc.py (α = 2.5, Q1 only, normalized states,
+# AntMaze r − 1), which `--td3bc --actor-bc 0.133 --normalize-states` approaches on hopper
+# (β_a = 1/(α·act_dim), ALGO_FACTS §3).
+TD3BC_PAPER = (1.0, 0.0)
+TD3BC_SOURCE = "PAPER p. 24: TD3+BC as untuned ReBRAC, β_a 1, β_c 0"
 # fmt: off
 TD3BC = {
     "halfcheetah-random": 0.001, "halfcheetah-medium": 0.01, "halfcheetah-expert": 0.4,
@@ -164,7 +170,7 @@ class Args:
     deterministic: bool = True  # torch deterministic algorithms on CUDA (CPU kernels already are)
     log_every: int = 1000  # updates between loss logs (each read of a loss is a host sync)
     preset: Literal["default", "tuned"] = "default"  # CORL's configs, or the paper's Tables 9-10
-    td3bc: bool = False  # TD3+BC (Table 8): the ReBRAC repo's td3_bc configs; ignores --preset
+    td3bc: bool = False  # TD3+BC (Table 8): β_c 0, β_a 1 (--preset tuned: the repo's tuned β_a)
     grid: bool = False  # run App. A.3's actor_bc x critic_bc grid and write its avg4 table
     grid_seeds: int = 1  # seeds 0..N-1 per grid pair (with --grid)
     # Algorithm; None = the preset's value
@@ -191,7 +197,8 @@ class UsageError(Exception):
 
 
 def algo_name(args: Args) -> str:
-    return "td3bc" if args.td3bc else ("rebrac-tuned" if args.preset == "tuned" else "rebrac")
+    tuned = "-tuned" if args.preset == "tuned" else ""
+    return ("td3bc" if args.td3bc else "rebrac") + tuned
 
 
 def preset_key(info: offline_data.DatasetInfo) -> str:
@@ -204,23 +211,43 @@ def preset_key(info: offline_data.DatasetInfo) -> str:
     return info.name.rsplit("-", 1)[0]  # drop D4RL's -v2 / -v1 / -v0
 
 
-def coefficients(args: Args, info, key: str) -> tuple[float, float]:
-    """(actor_bc, critic_bc) of the chosen preset for this dataset and reward."""
-    if args.td3bc:
+# Where the preset's (actor_bc, critic_bc) came from: in summary.json as coefficients_source.
+FALLBACK = "CORL's ReBRAC config: Tables 9-10 have no entry, with the tuned preset's batch, γ, lr"
+
+
+def coefficients(args: Args, info, key: str) -> tuple[tuple[float, float], str]:
+    """(actor_bc, critic_bc) of the chosen preset for this dataset and reward, and their source."""
+    table = "Table 9" if key in T9 else "Table 10"
+    if args.td3bc and args.preset == "default":
+        found, source = TD3BC_PAPER, TD3BC_SOURCE
+    elif args.td3bc:
         found = (TD3BC[key], 0.0) if key in TD3BC else None
+        source = "the ReBRAC repo's tuned configs/td3_bc"
     elif args.preset == "tuned" and (key, args.reward) in TUNED:
-        found = TUNED[(key, args.reward)]
+        found, source = TUNED[(key, args.reward)], f"PAPER {table}"
     else:
         # PAPER: Tables 9-10 have no oracle entry (the paper's oracle column is ReBRAC's own tuned
         # config), no door/hammer/relocate and no TemporalOT/Min-Dist outside MuJoCo; there we use
         # CORL's coefficients, which is what "untuned" meant for Table 5.
-        found = CORL.get(key)
+        found, source = CORL.get(key), "CORL's ReBRAC config"
+        if args.preset == "tuned" and args.reward != "oracle":
+            source = FALLBACK
     if found is None:
         raise UsageError(
             f"no {algo_name(args)} coefficients for {info.name} (config {key!r}); "
             "pass --actor-bc and --critic-bc"
         )
-    return found
+    return found, source
+
+
+def coefficients_source(args: Args) -> str:
+    """Where a resolved run's (actor_bc, critic_bc) came from: its preset's source, or the flags."""
+    info = offline_data.dataset_info(args.env)
+    try:
+        found, source = coefficients(args, info, preset_key(info))
+    except UsageError:
+        return "--actor-bc / --critic-bc"
+    return source if found == (args.actor_bc, args.critic_bc) else "--actor-bc / --critic-bc"
 
 
 def resolve(args: Args) -> Args:
@@ -243,11 +270,22 @@ def resolve(args: Args) -> Args:
             preset["batch_size"] = 256
         if info.domain == "antmaze":
             preset.update(gamma=0.99, actor_lr=3e-4, critic_lr=3e-4)
+    source = None
     if args.actor_bc is None or args.critic_bc is None:
-        preset["actor_bc"], preset["critic_bc"] = coefficients(args, info, preset_key(info))
+        (preset["actor_bc"], preset["critic_bc"]), source = coefficients(
+            args, info, preset_key(info)
+        )
     filled = {k: v for k, v in preset.items() if getattr(args, k) is None}
     args = dataclasses.replace(args, **filled)
     check_args(args)
+    if source == FALLBACK:
+        print(
+            f"rebrac.py: Tables 9-10 have no {args.reward} entry for {preset_key(info)}: CORL's "
+            f"coefficients (actor_bc {args.actor_bc:g}, critic_bc {args.critic_bc:g}) with the "
+            f"tuned preset's batch {args.batch_size}, γ {args.gamma:g}, lr "
+            f"{args.actor_lr:g}/{args.critic_lr:g}",
+            file=sys.stderr,
+        )
     return args
 
 
@@ -319,6 +357,9 @@ def load_buffer(args: Args, info, rewards: np.ndarray | None = None) -> Buffer:
     if args.normalize_states:
         mean, std = obs.mean(0), obs.std(0) + 1e-3
     act, next_act = data["actions"], data["next_actions"]
+    # DEVIATION: on D4RL's AntMaze files the transitions dropped as episode ends are those where
+    # infos/goal changes (OTR's timeout fix, offline_data.load_dataset), the same episodes the
+    # labelers see; CORL's ReBRAC drops the ones its `timeouts` flag, so a few transitions differ.
     mask = 1.0 - data["terminals"]  # bootstrap through timeouts, not terminals
     cols = [(obs - mean) / std, act, rewards[:, None], mask[:, None], (next_obs - mean) / std]
     rows = np.concatenate([*cols, next_act], 1).astype(np.float32)
@@ -480,7 +521,10 @@ def critic_step(agent: Agent, obs, act, reward, mask, next_obs, next_act, args) 
 
 
 def actor_step(agent: Agent, obs, act, args) -> torch.Tensor:
-    """Actor step on the critic after this step's update, then Polyak on both targets."""
+    """Actor step on the critic after this step's update, and Polyak on both targets: CORL moves
+    the actor target toward the actor *before* this step's update (incremental_update on the old
+    actor.params), the critic target toward the critic after this step's critic update."""
+    polyak_update(agent.actor_target, agent.actor, args.tau)
     with autocast(args):
         pi = agent.actor(obs)
         q_min = agent.critic(obs, pi).min(0).values
@@ -488,7 +532,6 @@ def actor_step(agent: Agent, obs, act, args) -> torch.Tensor:
     agent.actor_opt.zero_grad(set_to_none=True)
     loss.backward(inputs=list(agent.actor.parameters()))  # no critic weight gradients
     agent.actor_opt.step()
-    polyak_update(agent.actor_target, agent.actor, args.tau)
     polyak_update(agent.critic_target, agent.critic, args.tau)
     return loss.detach()
 
@@ -585,6 +628,7 @@ def summary(args: Args, progress: dict, label_info: dict) -> dict:
         "normalized_scores": scores,
         "normalized_score_avg4": float(np.mean(last4)) if last4 else None,  # PAPER: last 4
         "normalized_score_last": last4[-1] if last4 else None,
+        "coefficients_source": coefficients_source(args),  # Tables 9-10, CORL, the flags, ...
         "labeling_seconds": progress["labeling_seconds"],
         "wall_seconds": progress["wall_seconds"],
         "train_seconds": train_s,
@@ -758,37 +802,83 @@ def main(args: Args) -> dict:
 # ===== The tuning grid of App. A.3 =====
 def grid(args: Args) -> dict:
     """Every (actor_bc, critic_bc) pair of the domain's grid x --grid-seeds seeds, with the tuned
-    preset (App. A.3's batch, γ and learning rates); finished runs are skipped, unfinished ones
-    resumed. Writes grid.csv and grid.md (avg4 mean ± std per pair); returns the chosen pair."""
+    preset (App. A.3's batch, γ and learning rates); runs finished with these settings are
+    skipped, unfinished ones resumed, and a run of other settings under --out refuses the whole
+    grid before anything trains. Writes grid.csv and grid.md (avg4 mean ± std per pair); returns
+    the chosen pair."""
     args = dataclasses.replace(args, grid=False, preset="tuned")
-    resolve(dataclasses.replace(args, actor_bc=0.0, critic_bc=0.0))  # check the flags first
+    base = resolve(dataclasses.replace(args, actor_bc=0.0, critic_bc=0.0))  # check the flags first
     actors, critics = GRIDS[offline_data.dataset_info(args.env).domain]
     root = Path(args.out) / f"grid__{args.env}__{algo_name(args)}__{args.reward}"
+    runs = [
+        (a, c, grid_run_dir(root, a, c, seed, args), seed)
+        for a in actors
+        for c in critics
+        for seed in range(args.grid_seeds)
+    ]
+    for a, c, run_dir, seed in runs:
+        check_grid_run(run_dir, grid_pair(args, a, c, seed, run_dir))
     rows = []
     for a in actors:
         for c in critics:
-            pair = dataclasses.replace(args, actor_bc=a, critic_bc=c)
             scores = [
-                grid_run(pair, root / f"actor{a:g}_critic{c:g}", seed)
-                for seed in range(args.grid_seeds)
+                grid_run(grid_pair(args, a, c, seed, run_dir), run_dir)
+                for aa, cc, run_dir, seed in runs
+                if (aa, cc) == (a, c)
             ]
             mean, std = float(np.mean(scores)), float(np.std(scores))
             rows.append(dict(actor_bc=a, critic_bc=c, avg4_mean=mean, avg4_std=std))
     best = max(rows, key=lambda r: r["avg4_mean"])
-    write_grid_tables(root, rows, best, args)
+    write_grid_tables(root, rows, best, base)
     return best
 
 
-def grid_run(args: Args, folder: Path, seed: int) -> float:
-    """avg4 of one grid run: read from its finished summary, or trained (resumed if started)."""
-    run_dir = folder / f"{args.env}__{algo_name(args)}__{args.reward}__{seed}"
+def grid_run_dir(root: Path, actor_bc: float, critic_bc: float, seed: int, args: Args) -> Path:
+    folder = root / f"actor{actor_bc:g}_critic{critic_bc:g}"
+    return folder / f"{args.env}__{algo_name(args)}__{args.reward}__{seed}"
+
+
+def grid_pair(args: Args, actor_bc: float, critic_bc: float, seed: int, run_dir: Path) -> Args:
+    """The resolved settings of one grid run (writing to run_dir, resumed if it has started)."""
+    resume = (run_dir / "checkpoint.pt").exists()
+    pair = dataclasses.replace(args, actor_bc=actor_bc, critic_bc=critic_bc, seed=seed)
+    return resolve(dataclasses.replace(pair, out=str(run_dir.parent), resume=resume))
+
+
+def recorded_config(run_dir: Path) -> dict | None:
+    """The config a grid run recorded in its summary.json (written with every checkpoint)."""
+    try:
+        return json.loads((run_dir / "summary.json").read_text())["config"]
+    except FileNotFoundError:
+        return None
+    except (ValueError, KeyError, TypeError) as e:
+        raise UsageError(f"{run_dir / 'summary.json'} is unreadable ({e}); delete it") from e
+
+
+def check_grid_run(run_dir: Path, args: Args) -> None:
+    """Refuse (one line) a grid run recorded with other settings: it is neither reused nor
+    overwritten, so a rerun with another --batch-size, --gamma, --steps, ... needs another --out."""
+    config = recorded_config(run_dir)
+    if config is None:
+        return
+    now = dataclasses.asdict(args)
+    keys = sorted((set(config) | set(now)) - UNCHECKED)
+    diff = {k: (config.get(k), now.get(k)) for k in keys if config.get(k) != now.get(k)}
+    if diff:
+        raise UsageError(
+            f"{run_dir} holds a grid run of other settings (recorded, asked: {diff}); it is "
+            "neither reused nor overwritten: pass another --out"
+        )
+
+
+def grid_run(args: Args, run_dir: Path) -> float:
+    """avg4 of one grid run (its settings already checked against run_dir's): read from its
+    finished summary, or trained (resumed if started)."""
     done = run_dir / "summary.json"
     finished = json.loads(done.read_text()) if done.exists() else {}
     if finished.get("steps") == args.steps:
         return finished["normalized_score_avg4"]
-    resume = (run_dir / "checkpoint.pt").exists()
-    result = main(dataclasses.replace(args, out=str(folder), seed=seed, resume=resume))
-    return result["normalized_score_avg4"]
+    return main(args)["normalized_score_avg4"]
 
 
 def write_grid_tables(root: Path, rows: list, best: dict, args: Args) -> None:
@@ -799,6 +889,7 @@ def write_grid_tables(root: Path, rows: list, best: dict, args: Args) -> None:
         writer.writerows(rows)
     os.replace(root / "grid.csv.tmp", root / "grid.csv")
     title = f"# {args.env} {args.reward}: avg4 over {args.grid_seeds} seed(s), {args.steps} steps"
+    title += f", batch {args.batch_size}, γ {args.gamma:g}, lr {args.actor_lr:g}/{args.critic_lr:g}"
     lines = [title, "", "| actor_bc | critic_bc | avg4 |", "|---|---|---|"]
     for r in rows:
         cell = f"{r['avg4_mean']:.1f} ± {r['avg4_std']:.1f}" + (" (chosen)" if r is best else "")

@@ -7,7 +7,7 @@ machine is shared, so the median over rounds is reported, and the minimum too):
   (b) port: the same networks (same initial weights) in a straightforward port of CORL's JAX
       update: PyTorch's default (single-tensor) Adam, six per-field gathers, F.mse_loss, a plain
       `actor_loss.backward()` (which also fills the critics' gradients), `.item()` logging every
-      step. Checked to give the same weights as (a) after a few updates;
+      step. Checked to give the same weights and targets as (a) after a few updates;
   (c) limit: only the GEMMs of an average update (the critic step every time, the actor step every
       second time: forward and backward of every layer that needs it), each one torch.mm into a
       preallocated output: the FLOP-bound time of this CPU.
@@ -92,11 +92,15 @@ class PortReBRAC:
             actor_loss = (args.actor_bc * ((pi - a) ** 2).sum(-1) - lam * q).mean()
             self.actor_opt.zero_grad()
             actor_loss.backward()
+            with torch.no_grad():  # CORL: the actor target moves toward the pre-update actor
+                for p, pt in zip(self.actor.parameters(), self.actor_t.parameters(), strict=True):
+                    pt.data.mul_(1 - args.tau).add_(args.tau * p.data)
             self.actor_opt.step()
             with torch.no_grad():
-                for net, tgt in ((self.actor, self.actor_t), (self.critics, self.critics_t)):
-                    for p, pt in zip(net.parameters(), tgt.parameters(), strict=True):
-                        pt.data.mul_(1 - args.tau).add_(args.tau * p.data)
+                for p, pt in zip(
+                    self.critics.parameters(), self.critics_t.parameters(), strict=True
+                ):
+                    pt.data.mul_(1 - args.tau).add_(args.tau * p.data)
             log["actor_loss"] = actor_loss.item()
         return log
 
@@ -108,7 +112,7 @@ def _copy(module: nn.Module) -> nn.Module:
 
 
 def check_port(args, d, a, packed, fields, indices) -> None:
-    """(b) must reproduce (a): same weights after a few updates (same init, same noise)."""
+    """(b) must reproduce (a): same weights and targets after a few updates (same init, noise)."""
     torch.manual_seed(1)
     agent = rebrac.make_agent(d, a, args)
     port = PortReBRAC(agent, args)
@@ -120,6 +124,11 @@ def check_port(args, d, a, packed, fields, indices) -> None:
     for layer, lin in zip(agent.actor.layers, port.actor[::2], strict=True):
         torch.testing.assert_close(layer.weight, lin.weight, rtol=1e-4, atol=1e-5)
     for ours, theirs in zip(agent.critic.parameters(), port.critics.parameters(), strict=True):
+        torch.testing.assert_close(ours, theirs, rtol=1e-4, atol=1e-5)
+    for layer, lin in zip(agent.actor_target.layers, port.actor_t[::2], strict=True):
+        torch.testing.assert_close(layer.weight, lin.weight, rtol=1e-4, atol=1e-5)
+    targets = zip(agent.critic_target.parameters(), port.critics_t.parameters(), strict=True)
+    for ours, theirs in targets:
         torch.testing.assert_close(ours, theirs, rtol=1e-4, atol=1e-5)
 
 

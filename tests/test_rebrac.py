@@ -98,8 +98,33 @@ def test_update_order_critic_every_step_actor_and_targets_every_second():
         log.append({n: moved(old, getattr(agent, n)) for n, old in nets.items()})
         assert ("actor_loss" in losses) == (step % 2 == 1)
     assert [e["critic"] for e in log] == [True] * 4
-    for name in ("actor", "actor_target", "critic_target"):
+    for name in ("actor", "critic_target"):
         assert [e[name] for e in log] == [True, False, True, False], name
+    # the actor target moves toward the actor before its update, which at step 1 it still equals
+    assert [e["actor_target"] for e in log] == [False, False, True, False]
+
+
+def test_actor_target_moves_toward_the_actor_before_its_update():
+    """CORL: incremental_update on the actor params *before* this step's actor update; the critic
+    target toward the critic after this step's critic update. Both on actor steps only."""
+    args = rebrac.resolve(rebrac.Args(env=ENV, hidden_dim=8))
+    torch.manual_seed(0)
+    agent = rebrac.make_agent(11, 3, args)
+    batch = torch.randn(32, 2 * 11 + 2 * 3 + 2).clamp(-1, 1)
+    params = lambda m: [p.detach().clone() for p in m.parameters()]  # noqa: E731
+    lerp = lambda old, new: [o + args.tau * (n - o) for o, n in zip(old, new, strict=True)]  # noqa: E731
+    for step in range(1, 6):
+        actor, actor_t = params(agent.actor), params(agent.actor_target)
+        critic_t = params(agent.critic_target)
+        rebrac.update(agent, batch, args, step)
+        if (step - 1) % args.policy_freq:
+            continue
+        want = lerp(actor_t, actor)  # the actor before its update
+        for got, w in zip(agent.actor_target.parameters(), want, strict=True):
+            torch.testing.assert_close(got, w, rtol=0, atol=1e-7)
+        want = lerp(critic_t, params(agent.critic))  # the critic after its update
+        for got, w in zip(agent.critic_target.parameters(), want, strict=True):
+            torch.testing.assert_close(got, w, rtol=0, atol=1e-7)
 
 
 # ----- networks -----
@@ -207,13 +232,48 @@ def test_default_presets_are_corls_configs():
         rebrac.resolve(rebrac.Args(env="mujoco/hopper/simple-v0"))
 
 
-def test_td3bc_preset():
+def test_td3bc_is_the_papers_untuned_reduction_by_default():
+    """PAPER p. 24: TD3+BC = ReBRAC with critic coefficient 0 and actor coefficient 1, untuned."""
+    for env in ("hopper-medium-v2", "pen-human-v1", "antmaze-umaze-v2"):
+        r = rebrac.resolve(rebrac.Args(env=env, td3bc=True, reward="ot"))
+        assert (r.actor_bc, r.critic_bc, r.n_layers, r.critic_ln) == (1.0, 0.0, 2, False), env
+        assert rebrac.algo_name(r) == "td3bc"
+        assert rebrac.coefficients_source(r).startswith("PAPER p. 24")
+    assert (r.critic_lr, r.gamma, r.reward_scale) == (5e-5, 0.99, 100.0)  # AntMaze
     r = rebrac.resolve(rebrac.Args(env="hopper-medium-v2", td3bc=True, preset="tuned"))
     assert (r.actor_bc, r.critic_bc, r.n_layers, r.critic_ln) == (0.05, 0.0, 2, False)
     assert (r.batch_size, r.actor_lr, r.critic_lr, r.gamma) == (256, 3e-4, 3e-4, 0.99)
-    assert rebrac.algo_name(r) == "td3bc"
-    r = rebrac.resolve(rebrac.Args(env="antmaze-umaze-v2", td3bc=True))
+    assert rebrac.algo_name(r) == "td3bc-tuned"  # the repo's tuned values: their own runs
+    r = rebrac.resolve(rebrac.Args(env="antmaze-umaze-v2", td3bc=True, preset="tuned"))
     assert (r.actor_bc, r.critic_lr, r.gamma, r.reward_scale) == (0.4, 5e-5, 0.99, 100.0)
+
+
+def test_tuned_preset_without_a_table_entry_says_so(capsys):
+    """Tables 9-10 have no TemporalOT / Min-Dist entry on pen and AntMaze (nor door, hammer,
+    relocate): one line says that CORL's coefficients run with the tuned batch, γ and lr."""
+    r = rebrac.resolve(rebrac.Args(env="antmaze-umaze-v2", reward="temporalOT", preset="tuned"))
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "no temporalOT entry for antmaze-umaze" in err
+    assert "actor_bc 0.003, critic_bc 0.002" in err and "γ 0.99" in err
+    assert rebrac.coefficients_source(r) == rebrac.FALLBACK
+    for kw in (
+        dict(env="door-human-v1", reward="segMatch"),
+        dict(env="pen-human-v1", reward="minDist"),
+    ):
+        rebrac.resolve(rebrac.Args(preset="tuned", **kw))
+        assert "Tables 9-10 have no" in capsys.readouterr().err, kw
+    for kw in (
+        dict(env="pen-human-v1", reward="segMatch", preset="tuned"),  # Table 10
+        dict(env="antmaze-umaze-v2", reward="oracle", preset="tuned"),  # CORL's, as meant
+        dict(env="antmaze-umaze-v2", reward="temporalOT"),
+    ):  # the default preset
+        r = rebrac.resolve(rebrac.Args(**kw))
+        assert capsys.readouterr().err == "", kw
+    assert rebrac.coefficients_source(r) == "CORL's ReBRAC config"
+    r = rebrac.resolve(rebrac.Args(env="pen-human-v1", reward="segMatch", preset="tuned"))
+    assert rebrac.coefficients_source(r) == "PAPER Table 10"
+    r = rebrac.resolve(rebrac.Args(env="pen-human-v1", actor_bc=0.3, critic_bc=0.0))
+    assert rebrac.coefficients_source(r) == "--actor-bc / --critic-bc"
 
 
 # ----- end to end -----
@@ -242,16 +302,19 @@ def check_summary(d: Path, reward: str, steps: int, every: int, algo: str) -> di
 
 
 @pytest.mark.parametrize(
-    "kw, algo",
-    [({"reward": "minDist"}, "rebrac"), ({"reward": "ot", "preset": "tuned"}, "rebrac-tuned"),
-     ({"reward": "oracle", "td3bc": True}, "td3bc")],
+    "kw, algo, source",
+    [({"reward": "minDist"}, "rebrac", "CORL's ReBRAC config"),
+     ({"reward": "ot", "preset": "tuned"}, "rebrac-tuned", "PAPER Table 9"),
+     ({"reward": "oracle", "td3bc": True}, "td3bc", rebrac.TD3BC_SOURCE)],
 )  # fmt: skip
-def test_smoke_runs_in_process(tiny, tmp_path, kw, algo):
+def test_smoke_runs_in_process(tiny, tmp_path, kw, algo, source):
     result = rebrac.main(small_args(tiny, tmp_path, steps=100, eval_every=50, **kw))
     d = tmp_path / f"{ENV}__{algo}__{kw['reward']}__0"
     summary = check_summary(d, kw["reward"], 100, 50, algo)
     assert result["normalized_scores"] == summary["normalized_scores"]
-    assert set(summary) == set(iql.summary(iql.resolve(iql.Args()), _progress(), {}))
+    extra = {"coefficients_source"}  # where (actor_bc, critic_bc) came from
+    assert set(summary) == set(iql.summary(iql.resolve(iql.Args()), _progress(), {})) | extra
+    assert summary["coefficients_source"] == source
 
 
 def _progress() -> dict:
@@ -317,6 +380,33 @@ def test_grid_runs_every_pair_writes_the_table_and_skips_finished_runs(tiny, tmp
     summary = root / "actor0.01_critic0" / f"{ENV}__rebrac-tuned__segMatch__0" / "summary.json"
     stamp = summary.stat().st_mtime_ns
     assert rebrac.grid(args) == best and summary.stat().st_mtime_ns == stamp  # skipped
+
+
+def test_grid_refuses_runs_of_other_settings(tiny, tmp_path, monkeypatch, capsys):
+    """Issue 19: a rerun with another --batch-size / --gamma / --steps neither reuses nor
+    overwrites the finished grid runs (or the chosen pair): one line, exit 2, another --out."""
+    monkeypatch.setitem(rebrac.GRIDS, "mujoco", ([0.01, 0.1], [0.0]))
+    args = small_args(tiny, tmp_path, reward="segMatch", steps=20, eval_every=10, grid=True)
+    rebrac.grid(args)
+    root = tmp_path / f"grid__{ENV}__rebrac-tuned__segMatch"
+    files = sorted(root.rglob("summary.json")) + [root / "grid.md", root / "grid.csv"]
+    stamps = [f.stat().st_mtime_ns for f in files]
+    capsys.readouterr()
+    same = {"--batch-size": "32", "--gamma": "0.99", "--steps": "20"}
+    for flag, value in (("--batch-size", "16"), ("--gamma", "0.9"), ("--steps", "30")):
+        asked = {**same, flag: value}
+        flags = ["--env", ENV, "--dataset", str(tiny), "--out", str(tmp_path), "--grid"]
+        flags += ["--reward", "segMatch", "--eval-every", "10", "--hidden-dim", "32"]
+        flags += ["--eval-episodes", "1", "--eval-max-steps", "20", "--log-every", "50"]
+        flags += [x for kv in asked.items() for x in kv]
+        monkeypatch.setattr(sys, "argv", ["rebrac.py", *flags])
+        with pytest.raises(SystemExit) as exit_info:
+            rebrac.cli()
+        err = capsys.readouterr().err
+        assert exit_info.value.code == 2 and err.count("\n") == 1 and "Traceback" not in err
+        assert "holds a grid run of other settings" in err and "another --out" in err, err
+        assert str(root / "actor0.01_critic0") in err
+    assert [f.stat().st_mtime_ns for f in files] == stamps  # nothing reused, nothing rewritten
 
 
 # ----- errors -----
