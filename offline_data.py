@@ -18,6 +18,7 @@ D4RL-frame AntMaze (D4RLAntMaze), Minari's AntMaze data in the env they were rec
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import hashlib
 import json
 import os
@@ -259,11 +260,19 @@ def dataset_info(env: str) -> DatasetInfo:
         return _info(name, name.split("-", 1)[0], filename=f"{name}.hdf5")
     if name in MINARI_IDS:
         return _minari_refs(_info(name, MINARI_IDS[name], minari_id=name))
-    known = sorted(D4RL_FILES) + LOCAL_IDS + sorted(MINARI_IDS)
+    known = known_ids()
+    close = difflib.get_close_matches(env, known, n=3)
+    hint = f"did you mean {' or '.join(close)}? " if close else ""
     raise ValueError(
-        f"unknown dataset id {env!r}; known ids (D4RL ones also without the version, e.g. "
-        f"hopper-medium-replay): {', '.join(known)}"
+        f"unknown dataset id {env!r}; {hint}known ids: D4RL's (also without the version, e.g. "
+        f"hopper-medium-replay), <env>-<kind>-local and Minari's ({len(known)} in all: "
+        "python -c 'import offline_data; print(offline_data.known_ids())')"
     )
+
+
+def known_ids() -> list[str]:
+    """Every dataset id dataset_info accepts (D4RL ones also without their version)."""
+    return sorted(D4RL_FILES) + LOCAL_IDS + sorted(MINARI_IDS)
 
 
 def normalized_score(info: DatasetInfo, mean_return: float) -> float:
