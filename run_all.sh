@@ -8,39 +8,45 @@
 #   bash run_all.sh --suite experts --envs mujoco --launcher slurm --partition gpu --time 12:00:00
 #   bash run_all.sh --suite cpu-repro --jobs 2       # the reduced-budget reproduction (README)
 #
-# Runs whose summary.json is finished are skipped, unfinished ones resume (--resume), a failed run
-# is reported at the end with its log's last line and does not stop the others; Ctrl-C stops the
-# runs this script started. Logs: <out>/logs/. See README "Reproducing the paper".
+# Every job line is checked first (run_plan.py: a bad value stops everything, exit 2). Runs finished
+# with the same settings are skipped, started ones resume (--resume), a folder holding a run of
+# other settings is named and left alone; a failed run is reported at the end with its log's last
+# line and does not stop the others; Ctrl-C stops the runs this script started. Each invocation
+# logs to its own <out>/logs/<time>/ (a SLURM array reads its own, unchanging job list there).
 set -uo pipefail
 cd "$(dirname "$0")"
 ROOT=$(pwd)
 
-SUITE=offline ALGOS="" ENVS="" REWARDS="" SEEDS="" STEPS="" EXPERTS="1,5,10,20" OUT=results METRIC=""
-OUT_SET="" JOBS=1 DRY=0 LAUNCHER=local QUICK=0 STACK=0 COMPILE=0 EVAL_EVERY="" EVAL_EPISODES=""
-PYTHON=${PYTHON:-python} PARTITION="" TIME="" CPUS=1 MEM="" GRES=""
+SUITE=offline ALGOS="" ENVS="" REWARDS="" SEEDS="" STEPS="" EXPERTS="" OUT=results METRIC="" OBS=""
+SUITE_SET="" OUT_SET="" JOBS=1 DRY=0 LAUNCHER=local QUICK=0 STACK=0 COMPILE=0
+EVAL_EVERY="" EVAL_EPISODES="" PYTHON=${PYTHON:-python} PARTITION="" TIME="" CPUS=1 MEM="" GRES=""
 
 usage() {
-  sed -n '2,12p' "$0" | sed 's/^# \{0,1\}//'
+  sed -n '2,15p' "$0" | sed 's/^# \{0,1\}//'
   cat <<'EOF'
-Flags: --suite {offline,online,experts,all,cpu-repro} --algo {iql,rebrac,rebrac-tuned,td3bc,drqv2}[,...]
+Flags: --suite {offline,online,experts,all,cpu-repro}
+  --algo {iql,rebrac,rebrac-tuned,td3bc,drqv2}[,...]
   --envs LIST (ids or mujoco, adroit, antmaze, metaworld, local) --rewards LIST --seeds N
-  --steps N --experts 1,5,10,20 --metric {cosine,euclidean} --out DIR --jobs N --dry-run
-  --launcher {local,slurm} --stack-seeds (IQL: all seeds of a cell in one process, iql.py --seeds)
+  --steps N --experts 1,5,10,20 --metric {cosine,euclidean} (offline) --obs {state,pixels}
+  (online) --out DIR --jobs N --dry-run --launcher {local,slurm}
+  --stack-seeds (IQL: all seeds of a cell in one process, iql.py --seeds)
   --compile (IQL: torch.compile the losses, ~10% faster after ~1 min; needs a C++ compiler)
   --partition P --time T --cpus-per-task C --mem M --gres G (SLURM) --eval-every N
   --eval-episodes N --quick
 EOF
 }
 die() { echo "run_all.sh: error: $*" >&2; exit 2; }
+note() { echo "run_all.sh: $*" >&2; }
 
 while [ $# -gt 0 ]; do
   case "$1" in
-    --suite|--algo|--envs|--rewards|--seeds|--steps|--experts|--metric|--out|--jobs|--launcher|--partition|\
-    --time|--cpus-per-task|--mem|--gres|--eval-every|--eval-episodes)
-      [ $# -ge 2 ] || die "$1 needs a value" ;;
+    --suite|--algo|--envs|--rewards|--seeds|--steps|--experts|--metric|--obs|--out|--jobs|\
+    --launcher|--partition|--time|--cpus-per-task|--mem|--gres|--eval-every|--eval-episodes)
+      [ $# -ge 2 ] || die "$1 needs a value"
+      [ -n "${2//,/}" ] || die "$1 needs a value, got '$2'" ;;
   esac
   case "$1" in
-    --suite) SUITE=$2; shift ;;
+    --suite) SUITE=$2 SUITE_SET=1; shift ;;
     --algo) ALGOS=$2; shift ;;
     --envs) ENVS=$2; shift ;;
     --rewards) REWARDS=$2; shift ;;
@@ -48,6 +54,7 @@ while [ $# -gt 0 ]; do
     --steps) STEPS=$2; shift ;;
     --experts) EXPERTS=$2; shift ;;
     --metric) METRIC=$2; shift ;;
+    --obs) OBS=$2; shift ;;
     --out) OUT=$2 OUT_SET=1; shift ;;
     --jobs) JOBS=$2; shift ;;
     --dry-run) DRY=1 ;;
@@ -77,6 +84,7 @@ ANTMAZE=$(for m in umaze umaze-diverse medium-play medium-diverse large-play lar
 METAWORLD="window-open-v3,door-open-v3,door-lock-v3,push-v3,stick-push-v3,basketball-v3,"
 METAWORLD+="button-press-topdown-v3,hand-insert-v3,lever-pull-v3,"
 LOCAL="hopper-medium-replay-local,hopper-medium-local,hopper-medium-expert-local,"
+LEARNERS=" iql rebrac rebrac-tuned td3bc drqv2 "
 
 expand_envs() {  # domain names -> dataset ids, comma-separated
   local out="" e
@@ -89,17 +97,73 @@ expand_envs() {  # domain names -> dataset ids, comma-separated
   echo "${out%,}"
 }
 
+is_task() { [[ ",$METAWORLD" == *",${1%-v[23]}-v3,"* ]]; }  # a MetaWorld task (v2 or v3 name)
+
+only() {  # tasks|datasets LIST -> the MetaWorld tasks, or the datasets, of a list of envs
+  local e out=""
+  for e in $(expand_envs "$2" | tr , ' '); do
+    if is_task "$e"; then [ "$1" = tasks ] && out+="$e,"; else [ "$1" = datasets ] && out+="$e,"; fi
+  done
+  echo "${out%,}"
+}
+
+# ----- every flag checked before anything runs -----
 check_int() { [[ "$2" =~ ^[1-9][0-9]*$ ]] || die "$1 must be an integer >= 1, got '$2'"; }
 case "$SUITE" in
   offline|online|experts|all|cpu-repro) ;;
-  *) die "--suite must be offline, online, experts, all or cpu-repro" ;;
+  *) die "--suite must be offline, online, experts, all or cpu-repro, got '$SUITE'" ;;
 esac
 case "$LAUNCHER" in local|slurm) ;; *) die "--launcher must be local or slurm" ;; esac
 case "$METRIC" in ""|cosine|euclidean) ;; *) die "--metric must be cosine or euclidean" ;; esac
+case "$OBS" in ""|state|pixels) ;; *) die "--obs must be state or pixels" ;; esac
 check_int --jobs "$JOBS"
 for flag in SEEDS STEPS EVAL_EVERY EVAL_EPISODES; do
   name=${flag,,}
   [ -z "${!flag}" ] || check_int "--${name//_/-}" "${!flag}"
+done
+for a in ${ALGOS//,/ }; do
+  [[ "$LEARNERS" == *" $a "* ]] || die "--algo: unknown learner '$a' (choose from$LEARNERS)"
+done
+seen=","
+for k in ${EXPERTS//,/ }; do
+  check_int "--experts (each K)" "$k"
+  [[ "$seen" != *",$k,"* ]] || die "--experts lists K = $k twice"
+  seen+="$k,"
+done
+[ -z "$EXPERTS" ] || [ "$SUITE" = experts ] || [ "$SUITE" = all ] \
+  || die "--experts belongs to --suite experts (or all), not --suite $SUITE"
+EXPERTS=${EXPERTS:-1,5,10,20}
+if [ "$QUICK" = 1 ] && [ -n "$SUITE_SET" ]; then
+  die "--quick runs its own smoke suite: drop --suite $SUITE (or drop --quick)"
+fi
+has_drqv2=0 offline_algos=""
+for a in ${ALGOS//,/ }; do if [ "$a" = drqv2 ]; then has_drqv2=1; else offline_algos+="$a,"; fi; done
+offline_algos=${offline_algos%,}
+case "$SUITE" in
+  online)
+    [ -z "$offline_algos" ] || die "--suite online runs drqv2 only, not --algo $offline_algos"
+    [ -z "$METRIC" ] || die "--metric is for the offline learners (drqv2 has no --metric)"
+    [ -z "$(only datasets "${ENVS:-metaworld}")" ] \
+      || die "--suite online runs MetaWorld tasks, not $(only datasets "$ENVS")" ;;
+  offline|experts)
+    [ "$has_drqv2" = 0 ] || die "--suite $SUITE runs the offline learners; drqv2 is --suite online"
+    [ -z "$OBS" ] || die "--obs is for the online suite (drqv2), not --suite $SUITE"
+    [ -z "$(only tasks "${ENVS:-mujoco}")" ] \
+      || die "--suite $SUITE runs datasets, not the MetaWorld tasks $(only tasks "$ENVS")" ;;
+  cpu-repro)
+    [ -z "$ALGOS$METRIC$OBS" ] || die "--suite cpu-repro fixes its learners (no --algo/--metric/--obs)"
+    [ "$STACK$COMPILE" = 00 ] || note "--suite cpu-repro stacks and compiles IQL already" ;;
+  all)
+    [ -z "$METRIC" ] || note "--metric $METRIC: applied to the offline and experts suites only"
+    [ -z "$OBS" ] || note "--obs $OBS: applied to the online suite only" ;;
+esac
+uses_iql=0  # --algo names iql, or the suite's default learner is iql
+[[ ",$ALGOS," == *",iql,"* ]] && uses_iql=1
+[ -z "$ALGOS" ] && [ "$SUITE" != online ] && uses_iql=1
+for flag in --stack-seeds:$STACK --compile:$COMPILE; do
+  [ "${flag#*:}" = 1 ] && [ "$SUITE" != cpu-repro ] || continue
+  [ "$uses_iql" = 1 ] || die "${flag%%:*} is for IQL lines, and --algo has no iql"
+  [ "${ALGOS:-iql}" = iql ] || note "${flag%%:*}: applied to the IQL lines only"
 done
 
 if [ "$QUICK" = 1 ]; then  # smoke scale: the local hopper set, every reward, a short budget
@@ -113,16 +177,11 @@ fi
 if [ "$SUITE" = cpu-repro ]; then  # the reduced-budget reproduction on this project's own data
   # IQL: 3 seeds stacked in one process per cell, --compile, 100k updates, eval 10k x 10 episodes.
   [ -n "$OUT_SET" ] || OUT=results/cpu-repro
-  ALGOS=${ALGOS:-iql} SEEDS=${SEEDS:-3} STEPS=${STEPS:-100000} STACK=1 COMPILE=1
+  SEEDS=${SEEDS:-3} STEPS=${STEPS:-100000} STACK=1 COMPILE=1
   EVAL_EVERY=${EVAL_EVERY:-10000} EVAL_EPISODES=${EVAL_EPISODES:-10}
 fi
 
-# ----- the job list: one command per line -----
-finished() {  # run folder -> true if its summary.json says it ran all its steps
-  [ -f "$1/summary.json" ] && "$PYTHON" -c 'import json, sys; s = json.load(open(sys.argv[1]))
-sys.exit(0 if s["steps"] >= s["total_steps"] else 1)' "$1/summary.json" 2> /dev/null
-}
-
+# ----- the candidate job list: one command per line (run_plan.py then skips or resumes) -----
 out_dir() {  # experts -> the --out of a run: Table 4's and K > 1 runs beside, not over, the rest
   local out=$OUT
   [ -z "$METRIC" ] || out="$OUT/$METRIC"
@@ -130,14 +189,7 @@ out_dir() {  # experts -> the --out of a run: Table 4's and K > 1 runs beside, n
   echo "$out"
 }
 
-job() {  # algo env reward seed experts -> the command line, or nothing if the run is finished
-  local dir
-  dir="$(out_dir "$5")/${2}__${1}__${3}__${4}"
-  if finished "$dir"; then echo "skip (finished): $dir" >&2; return; fi
-  job_line "$@"
-}
-
-job_line() {  # algo env reward seed experts -> the command line (resumed if a checkpoint exists)
+job_line() {  # algo env reward seed experts -> the command line
   local algo=$1 env=$2 reward=$3 seed=$4 k=$5 out script flags=""
   out=$(out_dir "$k")
   case "$algo" in
@@ -145,85 +197,79 @@ job_line() {  # algo env reward seed experts -> the command line (resumed if a c
     rebrac) script=rebrac.py ;;
     rebrac-tuned) script=rebrac.py flags=" --preset tuned" ;;
     td3bc) script=rebrac.py flags=" --td3bc" ;;
-    drqv2) script=drqv2.py ;;
-    *) die "unknown algo $algo" ;;
+    drqv2) script=drqv2.py out=$OUT flags=${OBS:+ --obs $OBS} ;;
   esac
-  local dir="$out/${env}__${algo}__${reward}__${seed}"
   local target="--env $env"
   [ "$algo" = drqv2 ] && target="--task $env"
   local cmd="$PYTHON $script $target --reward $reward --seed $seed --out $out --threads 1$flags"
   [ "$k" = 1 ] || cmd+=" --n-experts $k"
-  [ -z "$METRIC" ] || cmd+=" --metric $METRIC"
+  [ -z "$METRIC" ] || [ "$algo" = drqv2 ] || cmd+=" --metric $METRIC"
   [ -z "$STEPS" ] || cmd+=" --steps $STEPS"
   [ -z "$EVAL_EVERY" ] || cmd+=" --eval-every $EVAL_EVERY"
   [ -z "$EVAL_EPISODES" ] || cmd+=" --eval-episodes $EVAL_EPISODES"
   if [ "$COMPILE" = 1 ] && [ "$algo" = iql ]; then cmd+=" --compile"; fi
-  [ -f "$dir/checkpoint.pt" ] && cmd+=" --resume"
   echo "$cmd"
 }
 
-stacked_job() {  # env reward n_seeds experts -> one iql.py --seeds 0 .. N-1 line (unless all done)
-  local env=$1 reward=$2 n=$3 k=$4 line seeds="" s todo=0
-  for ((s = 0; s < n; s++)); do
-    line=$(job iql "$env" "$reward" "$s" "$k" 2> /dev/null)
-    [ -n "$line" ] && todo=1
-    seeds+=" $s"
-  done
-  [ "$todo" = 1 ] || { echo "skip (finished): $env $reward, $n seeds" >&2; return; }
-  line=$(job_line iql "$env" "$reward" 0 "$k")
+stacked_job() {  # env reward n_seeds experts -> one iql.py --seeds 0 .. N-1 line
+  local line seeds="" s
+  for ((s = 0; s < $3; s++)); do seeds+=" $s"; done
+  line=$(job_line iql "$1" "$2" 0 "$4")
   echo "${line/--seed 0/--seeds$seeds}"
 }
 
 suite_jobs() {  # suite -> job lines
-  local suite=$1 algos envs rewards seeds ks a e r s k
+  local suite=$1 algos envs rewards seeds ks a e r s k what
   case "$suite" in
-    offline) algos=${ALGOS:-iql} envs=${ENVS:-mujoco,adroit,antmaze} seeds=${SEEDS:-10}
-      rewards=${REWARDS:-oracle,ot,temporalOT,segMatch,minDist} ks=1 ;;
-    experts) algos=${ALGOS:-iql} envs=${ENVS:-mujoco,adroit,antmaze} seeds=${SEEDS:-5}
-      rewards=${REWARDS:-ot,temporalOT,segMatch,minDist} ks=$EXPERTS ;;
-    online) algos=${ALGOS:-drqv2} envs=${ENVS:-metaworld} seeds=${SEEDS:-5}
+    offline) algos=${offline_algos:-iql} envs=$(only datasets "${ENVS:-mujoco,adroit,antmaze}")
+      seeds=${SEEDS:-10} rewards=${REWARDS:-oracle,ot,temporalOT,segMatch,minDist} ks=1 ;;
+    experts) algos=${offline_algos:-iql} envs=$(only datasets "${ENVS:-mujoco,adroit,antmaze}")
+      seeds=${SEEDS:-5} rewards=${REWARDS:-ot,temporalOT,segMatch,minDist} ks=$EXPERTS ;;
+    online) algos=drqv2 envs=$(only tasks "${ENVS:-metaworld}") seeds=${SEEDS:-5}
       rewards=${REWARDS:-oracle,ot,temporalOT,segMatch} ks=1 ;;
   esac
+  if [ -z "$envs" ]; then
+    [ "$suite" = online ] && what="MetaWorld task" || what="dataset"
+    note "--suite $SUITE: no $what in --envs: the $suite suite is left out"
+  fi
   for a in ${algos//,/ }; do
-    if [ "$a" = drqv2 ] && [ ! -f "$ROOT/drqv2.py" ]; then
-      die "drqv2.py is not in this checkout yet (the online suite needs it)"
-    fi
-    for e in $(expand_envs "$envs" | tr , ' '); do
+    for e in ${envs//,/ }; do
       for r in ${rewards//,/ }; do
         for k in ${ks//,/ }; do
           if [ "$STACK" = 1 ] && [ "$a" = iql ]; then stacked_job "$e" "$r" "$seeds" "$k"; continue; fi
-          for ((s = 0; s < seeds; s++)); do job "$a" "$e" "$r" "$s" "$k"; done
+          for ((s = 0; s < seeds; s++)); do job_line "$a" "$e" "$r" "$s" "$k"; done
         done
       done
     done
   done
 }
 
-quick_online_job() {  # --quick: one short state-based MetaWorld run
-  local steps=${QUICK_ONLINE_STEPS:-15000} dir="$OUT/button-press-topdown-v3__drqv2__segMatch__0"
-  if finished "$dir"; then echo "skip (finished): $dir" >&2; return; fi
-  local cmd="$PYTHON drqv2.py --task button-press-topdown-v3 --obs state --reward segMatch"
-  cmd+=" --seed 0 --out $OUT --threads 1 --steps $steps --eval-every $((steps / 2))"
-  cmd+=" --eval-episodes ${EVAL_EPISODES:-10}"
-  [ -f "$dir/checkpoint.pt" ] && cmd+=" --resume"
-  echo "$cmd"
-}
-
 REPRO_ENVS="hopper-medium-replay-local,hopper-medium-local,walker2d-medium-replay-local,"
 REPRO_ENVS+="walker2d-medium-local"
-cpu_repro_jobs() {  # part 1 (K = 1), part 2 (K = 10), then halfcheetah; --envs/--rewards subset
-  local want e r k rewards=${REWARDS:-oracle,ot,temporalOT,segMatch,minDist}
-  want=",$(expand_envs "${ENVS:-$REPRO_ENVS,halfcheetah-medium-local}"),"
-  for e in ${REPRO_ENVS//,/ } hopper-medium-replay-local/10 walker2d-medium-replay-local/10 \
-    halfcheetah-medium-local; do
+REPRO_TASK=door-open-v3  # online: one task on which the paper's OT, TemporalOT and Seg-match learn
+cpu_repro_jobs() {  # parts 1 (K = 1), 2 (K = 10), 3 (online), then the extras; --envs subset
+  local want e r k line rewards=${REWARDS:-oracle,ot,temporalOT,segMatch,minDist}
+  want=",$(expand_envs "${ENVS:-$REPRO_ENVS,halfcheetah-medium-local,$REPRO_TASK}"),"
+  for e in ${REPRO_ENVS//,/ } hopper-medium-replay-local/10 "$REPRO_TASK" \
+    walker2d-medium-replay-local/10 halfcheetah-medium-local; do
     k=1
     [[ "$e" == */10 ]] && e=${e%/10} k=10
     [[ "$want" == *",$e,"* ]] || continue
     for r in ${rewards//,/ }; do
       [ "$k" = 1 ] || [ "$r" != oracle ] || continue  # K experts change no true reward
-      stacked_job "$e" "$r" "$SEEDS" "$k"
+      if ! is_task "$e"; then stacked_job "$e" "$r" "$SEEDS" "$k"; continue; fi
+      [ "$r" != oracle ] || continue  # Table 12's oracle is borrowed; Min-Dist "fails" (§5.2)?
+      line=$(OBS=state job_line drqv2 "$e" "$r" 0 1)
+      echo "${line/ --compile/}"
     done
   done
+}
+
+quick_online_job() {  # --quick: one short state-based MetaWorld run
+  local steps=${QUICK_ONLINE_STEPS:-15000}
+  local cmd="$PYTHON drqv2.py --task button-press-topdown-v3 --obs state --reward segMatch"
+  cmd+=" --seed 0 --out $OUT --threads 1 --steps $steps --eval-every $((steps / 2))"
+  echo "$cmd --eval-episodes ${EVAL_EPISODES:-10}"
 }
 
 all_jobs() {
@@ -232,18 +278,19 @@ all_jobs() {
   elif [ "$QUICK" = 1 ]; then
     suite_jobs offline; quick_online_job
   elif [ "$SUITE" = all ]; then
-    suite_jobs offline; suite_jobs experts
-    if [ -f "$ROOT/drqv2.py" ]; then suite_jobs online
-    else echo "run_all.sh: drqv2.py is not in this checkout yet: the online suite is left out" >&2; fi
+    if [ -z "$ALGOS" ] || [ -n "$offline_algos" ]; then suite_jobs offline; suite_jobs experts
+    else note "--suite all: no offline learner in --algo: the offline suites are left out"; fi
+    if [ -z "$ALGOS" ] || [ "$has_drqv2" = 1 ]; then suite_jobs online
+    else note "--suite all: drqv2 is not in --algo: the online suite is left out"; fi
   else
     suite_jobs "$SUITE"
   fi
 }
 
 # ----- launchers -----
-sbatch_script() {  # job-list file -> the sbatch script of one array, one task per line
+sbatch_script() {  # job-list path [file to count] -> the sbatch script of one array, a task a line
   local list=$1 n
-  n=$(wc -l < "$list")
+  n=$(wc -l < "${2:-$1}")
   echo "#!/usr/bin/env bash"
   echo "#SBATCH --job-name=otirl-min"
   echo "#SBATCH --array=0-$((n - 1))"
@@ -252,7 +299,7 @@ sbatch_script() {  # job-list file -> the sbatch script of one array, one task p
   [ -z "$TIME" ] || echo "#SBATCH --time=$TIME"
   [ -z "$MEM" ] || echo "#SBATCH --mem=$MEM"
   [ -z "$GRES" ] || echo "#SBATCH --gres=$GRES"
-  echo "#SBATCH --output=$OUT/logs/slurm-%A_%a.log"
+  echo "#SBATCH --output=$(dirname "$list")/slurm-%A_%a.log"
   echo "cd $ROOT"
   echo "[ -f .venv/bin/activate ] && . .venv/bin/activate"
   echo "export OMP_NUM_THREADS=$CPUS MUJOCO_GL=\${MUJOCO_GL:-egl}"
@@ -268,13 +315,14 @@ stop_children() {
 }
 
 run_local() {  # job-list file: at most $JOBS runs at once, one thread each
-  local list=$1 i=0 line log status=$OUT/logs/status.txt
+  local list=$1 i=0 line log logs status
+  logs=$(dirname "$list") status=$(dirname "$list")/status.txt
   : > "$status"
   trap stop_children INT TERM
   while IFS= read -r line; do
     while [ "$(jobs -rp | wc -l)" -ge "$JOBS" ]; do wait -n; done
     i=$((i + 1))
-    log="$OUT/logs/job_$i.log"
+    log="$logs/job_$i.log"
     echo "[$i/$(wc -l < "$list")] $line" >&2
     setsid bash -c "OMP_NUM_THREADS=1 $line > '$log' 2>&1; echo \"\$? $log $line\" >> '$status'" &
     CHILDREN+=($!)
@@ -296,26 +344,6 @@ report() {  # the failed runs, with their log's last line; exit status 1 if any 
   return 1
 }
 
-# ----- main -----
-mkdir -p "$OUT/logs"
-LIST="$OUT/logs/jobs.txt"
-all_jobs > "$LIST.tmp" || exit 2
-mv "$LIST.tmp" "$LIST"
-
-if [ "$DRY" = 1 ]; then
-  if [ "$LAUNCHER" = slurm ]; then sbatch_script "$LIST"; else cat "$LIST"; fi
-  exit 0
-fi
-[ "$QUICK" = 1 ] && echo "run_all.sh --quick: a SMOKE-SCALE budget ($STEPS updates, $SEEDS seed):" \
-  "it shows the pipeline end to end, not the paper's numbers (README: Reproducing the paper)." >&2
-if [ ! -s "$LIST" ]; then
-  echo "run_all.sh: nothing to run (every run is finished)" >&2
-elif [ "$LAUNCHER" = slurm ]; then
-  sbatch_script "$LIST" > "$OUT/logs/run_all.sbatch"
-  command -v sbatch > /dev/null || die "sbatch not found; the script is $OUT/logs/run_all.sbatch"
-  sbatch --parsable "$OUT/logs/run_all.sbatch" || die "sbatch failed"
-  exit 0
-fi
 prebuild_local_datasets() {  # build missing -local datasets once, before parallel runs need them
   local env
   for env in $(grep -o -- '--env [^ ]*-local' "$1" | cut -d' ' -f2 | sort -u); do
@@ -324,11 +352,40 @@ prebuild_local_datasets() {  # build missing -local datasets once, before parall
   done
 }
 
+# ----- main -----
+PLAN=$(mktemp) CANDIDATES=$(mktemp)
+trap 'rm -f "$PLAN" "$CANDIDATES"' EXIT
+all_jobs > "$CANDIDATES" || exit 2
+"$PYTHON" run_plan.py < "$CANDIDATES" > "$PLAN" || exit 2
+LOGS="$OUT/logs/$(date +%Y%m%d-%H%M%S)-$(cksum < "$PLAN" | cut -d' ' -f1)"  # one per invocation
+LIST="$LOGS/jobs.txt"
+
+if [ "$DRY" = 1 ]; then  # writes nothing: the list (or the sbatch script that would read it)
+  if [ "$LAUNCHER" != slurm ]; then cat "$PLAN"; exit 0; fi
+  echo "# --dry-run: at submission the job list is written to $LIST"
+  sbatch_script "$LIST" "$PLAN"
+  exit 0
+fi
+[ "$QUICK" = 1 ] && echo "run_all.sh --quick: a SMOKE-SCALE budget ($STEPS updates, $SEEDS seed):" \
+  "it shows the pipeline end to end, not the paper's numbers (README: Reproducing the paper)." >&2
 FAILED=0
-[ ! -s "$LIST" ] || prebuild_local_datasets "$LIST"
-[ ! -s "$LIST" ] || run_local "$LIST" || FAILED=1
-"$PYTHON" results.py --out "$OUT" > /dev/null && echo "run_all.sh: tables in $OUT/tables," \
-  "figures in $OUT/figures" >&2 && cat "$OUT"/tables/*.md 2>/dev/null | grep -v '^$' >&2
+if [ ! -s "$PLAN" ]; then
+  echo "run_all.sh: nothing to run (every run is finished)" >&2
+else
+  mkdir -p "$LOGS" && cp "$PLAN" "$LIST" && chmod a-w "$LIST"
+  if [ "$LAUNCHER" = slurm ]; then
+    sbatch_script "$LIST" > "$LOGS/run_all.sbatch"
+    command -v sbatch > /dev/null || die "sbatch not found; the script is $LOGS/run_all.sbatch"
+    sbatch --parsable "$LOGS/run_all.sbatch" || die "sbatch failed"
+    exit 0
+  fi
+  prebuild_local_datasets "$LIST"
+  run_local "$LIST" || FAILED=1
+fi
+if [ -d "$OUT" ] && "$PYTHON" results.py --out "$OUT" > /dev/null 2> "$CANDIDATES"; then
+  echo "run_all.sh: tables in $OUT/tables, figures in $OUT/figures" >&2
+  grep -h -v '^$' "$OUT"/tables/*.md >&2
+fi
 [ "$QUICK" = 1 ] && echo "run_all.sh --quick: smoke scale only. Paper-scale commands: README" \
   "'Reproducing the paper' (e.g. --suite offline --algo iql --seeds 10, 1M updates per run)." >&2
 exit "$FAILED"

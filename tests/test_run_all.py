@@ -1,9 +1,10 @@
-"""run_all.sh and results.py: job lists of the dry run, skip and resume, failures reported without
-stopping the others, Ctrl-C, aggregation into tables and figures, and --quick end to end."""
+"""run_all.sh and its planner run_plan.py: job lists of the dry run, every flag checked before
+anything runs, skip and resume only with the same settings, failures reported without stopping the
+others, Ctrl-C, immutable SLURM job lists and --quick end to end (tables: tests/test_results.py)."""
 
 from __future__ import annotations
 
-import csv
+import dataclasses
 import json
 import os
 import signal
@@ -13,8 +14,6 @@ import time
 from pathlib import Path
 
 import pytest
-
-import results
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -29,7 +28,7 @@ def fake_python(tmp_path: Path, body: str) -> str:
     """A stand-in for `python` in the job lines: results.py goes to the real interpreter, a
     learner's command line runs `body` (bash, with the learner's flags in $@)."""
     stub = tmp_path / "fake_python"
-    real = f'if [ "$1" = results.py ]; then exec {sys.executable} "$@"; fi'
+    real = f'case "$1" in results.py|run_plan.py) exec {sys.executable} "$@" ;; esac'
     stub.write_text(f"#!/usr/bin/env bash\n{real}\n{body}\n")
     stub.chmod(0o755)
     return str(stub)
@@ -129,10 +128,7 @@ def test_dry_run_slurm_shows_the_array_script(tmp_path):
         "#SBATCH --cpus-per-task=2",
     ):
         assert line in script, line
-    assert (
-        "SLURM_ARRAY_TASK_ID" in script
-        and (tmp_path / "logs" / "jobs.txt").read_text().count("\n") == 3
-    )
+    assert "SLURM_ARRAY_TASK_ID" in script and not (tmp_path / "logs").exists()  # wrote nothing
 
 
 @pytest.mark.parametrize(
@@ -142,37 +138,97 @@ def test_dry_run_slurm_shows_the_array_script(tmp_path):
         (["--suite", "nope"], "--suite must be"),
         (["--bogus"], "unknown flag"),
         (["--steps"], "--steps needs a value"),
+        (
+            ["--envs", "hoper-medium-v2"],
+            "unknown dataset id 'hoper-medium-v2'; did you mean hopper",
+        ),
+        (["--rewards", "segmatch"], "unknown reward 'segmatch' for iql.py"),
+        (["--algo", "iqll"], "--algo: unknown learner 'iqll'"),
+        (["--suite", "experts", "--experts", "0"], "--experts (each K) must be an integer >= 1"),
+        (["--suite", "experts", "--experts", "abc"], "got 'abc'"),
+        (["--suite", "experts", "--experts", ""], "--experts needs a value"),
+        (["--suite", "experts", "--experts", "1,1"], "--experts lists K = 1 twice"),
+        (["--experts", "5"], "--experts belongs to --suite experts"),
+        (["--envs", ""], "--envs needs a value"),
+        (["--algo", ","], "--algo needs a value"),
+        (["--rewards", ""], "--rewards needs a value"),
+        (["--suite", "online", "--algo", "iql"], "--suite online runs drqv2 only"),
+        (["--suite", "offline", "--algo", "drqv2"], "drqv2 is --suite online"),
+        (["--suite", "online", "--envs", "hopper-medium-v2"], "runs MetaWorld tasks, not hopper"),
+        (["--suite", "offline", "--envs", "door-open-v3"], "not the MetaWorld tasks door-open-v3"),
+        (["--suite", "online", "--metric", "euclidean"], "--metric is for the offline learners"),
+        (["--suite", "offline", "--obs", "pixels"], "--obs is for the online suite"),
+        (["--quick", "--suite", "offline"], "--quick runs its own smoke suite"),
+        (["--stack-seeds", "--algo", "td3bc"], "--stack-seeds is for IQL lines"),
+        (["--suite", "online", "--compile"], "--compile is for IQL lines"),
+        (["--suite", "cpu-repro", "--algo", "rebrac"], "--suite cpu-repro fixes its learners"),
     ],
 )
 def test_bad_flags(flags, message, tmp_path):
-    res = run_all("--dry-run", "--out", str(tmp_path), *flags)
-    assert res.returncode == 2 and message in res.stderr and res.stdout == ""
+    res = run_all("--dry-run", "--out", str(tmp_path / "r"), *flags)
+    assert res.returncode == 2 and message in res.stderr and res.stdout == "", res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1 and "Traceback" not in res.stderr
+    assert not (tmp_path / "r").exists()
+
+
+def test_suites_keep_their_own_flags(tmp_path):
+    out = tmp_path / "r"
+    res = run_all(
+        "--dry-run", "--suite", "all", "--envs", "mujoco", "--seeds", "1", "--out", str(out)
+    )
+    assert res.returncode == 0 and "drqv2" not in res.stdout  # no DrQ-v2 job on hopper
+    assert "no MetaWorld task in --envs: the online suite is left out" in res.stderr
+    mixed = ["--envs", "hopper-medium-v2,door-open-v3", "--metric", "euclidean", "--obs", "pixels"]
+    res = run_all("--dry-run", "--suite", "all", *mixed, "--seeds", "1", "--out", str(out))
+    online = [x for x in res.stdout.splitlines() if "drqv2.py" in x]
+    offline = [x for x in res.stdout.splitlines() if "iql.py" in x]
+    assert len(online) == 4 and all("--obs pixels" in x and "--metric" not in x for x in online)
+    assert offline and all("--metric euclidean" in x and "door-open" not in x for x in offline)
+    assert "--metric euclidean: applied to the offline and experts suites only" in res.stderr
+    flags = ["--algo", "iql,td3bc", "--envs", "hopper-medium-v2", "--rewards", "ot", "--seeds", "2"]
+    res = run_all("--dry-run", "--stack-seeds", *flags, "--out", str(out))
+    assert "--stack-seeds: applied to the IQL lines only" in res.stderr
+
+
+def iql_summary(folder: Path, env: str, reward: str, seed: int, steps: int, done: int, **flags):
+    """A summary.json as iql.py writes it for these flags (its resolved config)."""
+    import iql
+
+    args = iql.resolve(iql.Args(env=env, reward=reward, seed=seed, steps=steps, **flags))
+    d = folder / f"{env}__iql__{reward}__{seed}"
+    d.mkdir(parents=True)
+    config = json.loads(json.dumps(dataclasses.asdict(args)))
+    summary = {"steps": done, "total_steps": steps, "config": config}
+    (d / "summary.json").write_text(json.dumps(summary))
+    return d
 
 
 def test_finished_runs_are_skipped_and_unfinished_ones_resumed(tmp_path):
     out = tmp_path / "r"
-    done = out / "hopper-medium-v2__iql__oracle__0"
-    done.mkdir(parents=True)
-    (done / "summary.json").write_text(json.dumps({"steps": 10, "total_steps": 10}))
-    half = out / "hopper-medium-v2__iql__oracle__1"
-    half.mkdir()
-    (half / "summary.json").write_text(json.dumps({"steps": 5, "total_steps": 10}))
+    iql_summary(out, "hopper-medium-v2", "oracle", 0, 10, 10, out=str(tmp_path / "elsewhere"))
+    half = iql_summary(out, "hopper-medium-v2", "oracle", 1, 10, 5)
     (half / "checkpoint.pt").write_bytes(b"")
-    res = run_all(
-        "--dry-run",
-        "--envs",
-        "hopper-medium-v2",
-        "--rewards",
-        "oracle",
-        "--seeds",
-        "3",
-        "--out",
-        str(out),
-    )
+    flags = ["--envs", "hopper-medium-v2", "--rewards", "oracle", "--seeds", "3", "--steps", "10"]
+    res = run_all("--dry-run", *flags, "--out", str(out))
     lines = res.stdout.splitlines()
-    assert len(lines) == 2 and "skip (finished)" in res.stderr
-    assert lines[0].endswith("--seed 1 --out " + str(out) + " --threads 1 --resume")
+    assert len(lines) == 2 and "skip (finished)" in res.stderr  # --out is no setting of the run
+    assert lines[0].endswith("--seed 1 --out " + str(out) + " --threads 1 --steps 10 --resume")
     assert "--seed 2" in lines[1] and "--resume" not in lines[1]
+
+
+def test_a_run_of_other_settings_is_neither_reused_nor_overwritten(tmp_path):
+    out = tmp_path / "r"
+    done = iql_summary(out, "hopper-medium-v2", "oracle", 0, 200, 200)
+    before = (done / "summary.json").read_text()
+    flags = ["--envs", "hopper-medium-v2", "--rewards", "oracle", "--seeds", "2"]
+    res = run_all("--dry-run", *flags, "--steps", "400", "--out", str(out))
+    assert res.returncode == 0 and len(res.stdout.splitlines()) == 1 and "--seed 1" in res.stdout
+    assert f"{done} holds a run of other settings (steps 200 (recorded) vs 400)" in res.stderr
+    stub = fake_python(tmp_path, "exit 0")
+    res = run_all(*flags, "--steps", "400", "--out", str(out), env={"PYTHON": stub})
+    assert "nothing to run" not in res.stderr and (done / "summary.json").read_text() == before
+    res = run_all("--dry-run", *flags, "--steps", "200", "--out", str(out))
+    assert "skip (finished)" in res.stderr and "--seed 0" not in res.stdout
 
 
 # ----- running -----
@@ -244,72 +300,6 @@ def alive(pid: int) -> bool:
         return False
 
 
-# ----- aggregation -----
-def fixture_summary(folder: Path, algo, env, reward, seed, scores, k=1, metric="cosine"):
-    d = folder / f"{env}__{algo}__{reward}__{seed}"
-    d.mkdir(parents=True)
-    hist = [{"step": 1000 * (i + 1), "normalized_score": s} for i, s in enumerate(scores)]
-    s = {
-        "algo": algo,
-        "env": env,
-        "reward": reward,
-        "seed": seed,
-        "steps": 1000 * len(scores),
-        "total_steps": 1000 * len(scores),
-        "normalized_scores": hist,
-        "normalized_score_avg4": sum(scores[-4:]) / len(scores[-4:]),
-        "config": {"n_experts": k, "metric": metric},
-    }
-    (d / "summary.json").write_text(json.dumps(s))
-
-
-def test_aggregation_tables_and_figures(tmp_path):
-    out = tmp_path / "r"
-    for seed, (a, b) in enumerate([(50, 70), (60, 80)]):
-        fixture_summary(out, "iql", "hopper-medium-replay-v2", "segMatch", seed, [a] * 4)
-        fixture_summary(out, "iql", "hopper-medium-replay-v2", "ot", seed, [b] * 4)
-        fixture_summary(out, "iql", "hopper-medium-replay-v2", "oracle", seed, [90] * 4)
-        fixture_summary(out / "K5", "iql", "hopper-medium-replay-v2", "ot", seed, [b - 10] * 4, k=5)
-    fixture_summary(out, "iql", "antmaze-umaze-v2", "minDist", 0, [10, 20, 30, 40, 50])
-    unfinished = out / "hopper-medium-v2__iql__ot__0"
-    fixture_summary(out, "iql", "hopper-medium-v2", "ot", 0, [1.0])
-    s = json.loads((unfinished / "summary.json").read_text())
-    (unfinished / "summary.json").write_text(json.dumps(s | {"total_steps": 10**6}))
-    written = results.main(["--out", str(out)])
-    table = (out / "tables" / "iql.md").read_text()
-    row = next(line for line in table.splitlines() if line.startswith("| hopper-medium-replay |"))
-    cells = [c.strip() for c in row.split("|")[2:-1]]
-    assert cells[0:2] == ["90.0 ± 0.0 (2)", "94.66"]  # oracle: ours (seeds) | the paper's Table 2
-    assert cells[2:4] == ["**75.0 ± 5.0 (2)**", "65.59"]  # OT, the row's best: bold
-    assert cells[6:8] == ["55.0 ± 5.0 (2)", "87.69"]  # Seg-match, < 95% of 75: not bold
-    assert "| antmaze-umaze-play |" in table and "35.0 ± 0.0 (1)" in table  # avg4 of the last 4
-    assert "hopper-medium |" not in table  # unfinished runs are left out
-    assert "| MuJoCo-total (1 rows) | 90.0 | 94.66 | 75.0 | 65.59 |" in table
-    with open(out / "tables" / "iql.csv") as f:
-        rows = list(csv.DictReader(f))
-    assert rows[0]["row"] == "hopper-medium-replay" and float(rows[0]["ot_mean"]) == 75.0
-    assert (out / "tables" / "iql_K5.md").exists()
-    for name in ("iql_aggregate.png", "iql_curves.png", "iql_versus_K.png"):
-        path = out / "figures" / name
-        assert path in written and path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-
-
-def test_paper_rows_and_numbers():
-    assert results.paper_row("hopper-medium-replay-local") == "hopper-medium-replay"
-    assert results.paper_row("antmaze-umaze-v2") == "antmaze-umaze-play"
-    assert results.paper_row("D4RL/pen/human-v2") == "pen-human"
-    assert (
-        results.paper_row("door-open-v3") == "door-open-v2"
-        and results.domain("door-open-v2") == "Metaworld"
-    )
-    assert results.paper_row("basketball-v3") == "basketball-v3"
-    paper = results.load_paper()
-    assert paper[("iql", "hopper-medium-replay", "segMatch")][:2] == (87.69, 1.1)  # Table 2
-    assert paper[("rebrac-tuned", "pen-human", "ot")][2] == "7"
-    assert paper[("drqv2", "stick-push-v2", "temporalOT")][0] == 98.19  # Table 12
-    assert paper[("td3bc", "MuJoCo-total", "oracle")][0] == 682.93  # Table 8
-
-
 # ----- --quick, at a CI budget -----
 def test_quick_end_to_end(tmp_path):
     out = tmp_path / "r"
@@ -334,7 +324,9 @@ def test_quick_end_to_end(tmp_path):
         (out / "button-press-topdown-v3__drqv2__segMatch__0" / "summary.json").read_text()
     )
     assert online["algo"] == "drqv2" and online["steps"] >= 60
-    assert (out / "tables" / "iql.md").exists() and (out / "figures" / "iql_curves.png").exists()
+    assert (out / "tables" / "iql_60.md").exists() and (
+        out / "figures" / "iql_60_curves.png"
+    ).exists()
     again = run_all(
         "--quick",
         "--steps",
@@ -500,7 +492,7 @@ def test_slurm_array_of_two_tiny_runs(slurm, tmp_path):
         if not queue.stdout.strip():
             break
         time.sleep(0.5)
-    logs = "".join(p.read_text() for p in (out / "logs").glob("slurm-*.log"))
+    logs = "".join(p.read_text() for p in (out / "logs").rglob("slurm-*.log"))
     summaries = sorted(out.glob("*/summary.json"))
     assert len(summaries) == 2, logs[-3000:]
     for path in summaries:
@@ -532,9 +524,7 @@ def test_stack_seeds_puts_a_cells_seeds_in_one_iql_process(tmp_path):
     assert len(lines) == 1 + 3  # TD3+BC keeps one process per seed, and has no --compile
     assert not any("--compile" in line for line in lines[1:])
     for s in range(3):
-        d = out / f"hopper-medium-v2__iql__ot__{s}"
-        d.mkdir(parents=True)
-        (d / "summary.json").write_text(json.dumps({"steps": 1, "total_steps": 1}))
+        iql_summary(out, "hopper-medium-v2", "ot", s, 10**6, 10**6, seeds=(0, 1, 2), compile=True)
     res = run_all(
         "--dry-run",
         "--stack-seeds",
@@ -548,3 +538,24 @@ def test_stack_seeds_puts_a_cells_seeds_in_one_iql_process(tmp_path):
         str(out),
     )
     assert res.stdout == "" and "skip (finished)" in res.stderr
+
+
+def test_a_submitted_job_list_never_changes(tmp_path):
+    bin_ = tmp_path / "bin"
+    bin_.mkdir()
+    (bin_ / "sbatch").write_text("#!/usr/bin/env bash\necho 4242\n")  # a mock submission
+    (bin_ / "sbatch").chmod(0o755)
+    out = tmp_path / "r"
+    env = {"PATH": f"{bin_}:{os.environ['PATH']}"}
+    flags = ["--launcher", "slurm", "--envs", "hopper-medium-v2", "--out", str(out)]
+    first = run_all(*flags, "--rewards", "oracle", "--seeds", "2", env=env)
+    assert first.returncode == 0 and first.stdout.strip() == "4242", first.stderr
+    (list_1,) = (out / "logs").glob("*/jobs.txt")
+    text_1 = list_1.read_text()
+    script = (list_1.parent / "run_all.sbatch").read_text()
+    assert f"{list_1})" in script and "#SBATCH --array=0-1" in script
+    run_all("--dry-run", *flags, "--rewards", "ot", "--seeds", "3", env=env)
+    second = run_all(*flags, "--rewards", "ot", "--seeds", "3", env=env)
+    assert second.returncode == 0
+    lists = sorted((out / "logs").glob("*/jobs.txt"))
+    assert len(lists) == 2 and list_1.read_text() == text_1  # the queued array reads its own list

@@ -1,0 +1,185 @@
+"""run_all.sh's planner: every job line checked before anything runs, then run, resume or skip.
+
+    python run_plan.py < candidates.txt > jobs.txt      # run_all.sh does this
+
+Reads job lines as run_all.sh writes them (`python <learner>.py --flag value ...`). For each line it
+builds the learner's Args from the flags and resolves them as the learner itself would (presets
+filled, every value checked), then looks at each run folder the line writes:
+- finished with the configuration asked for: skipped;
+- started (checkpoint.pt) with that configuration: resumed (`--resume` added);
+- holding a run of other settings: named in one line and left out, neither reused nor overwritten;
+- empty: run.
+"The configuration" is the resolved Args less the fields that change no result (results.py's
+NOT_RESULT, a superset of the learners' own --resume checks). A bad value anywhere (an unknown
+dataset, task, reward or flag, a value out of range) is one line on stderr and exit code 2, and no
+line is printed: nothing starts.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import importlib
+import json
+import shlex
+import sys
+from pathlib import Path
+
+from results import NOT_RESULT
+
+LEARNERS = ("iql", "rebrac", "drqv2")
+
+
+class PlanError(Exception):
+    """A job line that cannot run: one line, exit code 2."""
+
+
+def parse_flags(module, tokens: list[str]):
+    """`--name value`, `--switch`, `--seeds 0 1 2` -> the learner's Args (run_all's flags only)."""
+    fields = {f.name: f for f in dataclasses.fields(module.Args)}
+    defaults = module.Args()
+    values, i = {}, 0
+    while i < len(tokens):
+        name = tokens[i].removeprefix("--").replace("-", "_")
+        if not tokens[i].startswith("--") or name not in fields:
+            raise PlanError(f"{module.__name__}.py has no flag {tokens[i]}")
+        default = getattr(defaults, name)
+        if isinstance(default, bool):
+            values[name], i = True, i + 1
+            continue
+        end = i + 1
+        while end < len(tokens) and not tokens[end].startswith("--"):
+            end += 1
+        if end == i + 1:
+            raise PlanError(f"{tokens[i]} needs a value")
+        raw = tokens[i + 1 : end]
+        values[name] = tuple(int(v) for v in raw) if name == "seeds" else convert(raw[0], default)
+        i = end
+    return dataclasses.replace(defaults, **values)
+
+
+def convert(raw: str, default):
+    if isinstance(default, str):
+        return raw
+    for kind in (int, float):
+        try:
+            return kind(raw)
+        except ValueError:
+            pass
+    if default is None:
+        return raw
+    raise PlanError(f"not a number: {raw}")
+
+
+def resolve(module, args):
+    """The learner's own resolve (presets, checks); its notes go to stderr, not the job list."""
+    if args.reward not in module.REWARDS:
+        choose = ", ".join(module.REWARDS)
+        raise PlanError(f"unknown reward {args.reward!r} for {module.__name__}.py; choose {choose}")
+    try:
+        with contextlib.redirect_stdout(sys.stderr):
+            return module.resolve(args)
+    except module.UsageError as e:
+        raise PlanError(str(e)) from e
+
+
+def run_folder(module, args) -> Path:
+    name = module.algo_name(args) if hasattr(module, "algo_name") else module.ALGO
+    target = getattr(args, "env", None) or args.task
+    return Path(args.out) / f"{target}__{name}__{args.reward}__{args.seed}"
+
+
+def settings(args) -> dict:
+    """The resolved Args as JSON would record them (tuples as lists)."""
+    return json.loads(json.dumps(dataclasses.asdict(args), default=str))
+
+
+def other_settings(asked: dict, recorded: dict, defaults: dict) -> dict:
+    """Fields whose recorded value differs from the asked one. A field the run did not record
+    (a flag added since) counts as its default, as the learner behaved before it existed."""
+    diff = {}
+    for key, value in asked.items():
+        if key in NOT_RESULT:
+            continue
+        old = recorded.get(key, defaults.get(key))
+        if old != value:
+            diff[key] = (old, value)
+    return diff
+
+
+def folder_state(module, args, folder: Path) -> str:
+    """ "new", "started", "finished" or a one-line reason why the folder must not be used."""
+    summary, ckpt = folder / "summary.json", folder / "checkpoint.pt"
+    if not summary.exists():
+        return "started" if ckpt.exists() else "new"
+    try:
+        s = json.loads(summary.read_text())
+        recorded, done = s["config"], s["steps"] >= s["total_steps"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        return f"{summary} is unreadable ({type(e).__name__}); move it away to rerun this run"
+    defaults = settings(resolve(module, dataclasses.replace(module.Args(), **_ids(args))))
+    diff = other_settings(settings(args), recorded, defaults)
+    if diff:
+        shown = ", ".join(f"{k} {a} (recorded) vs {b}" for k, (a, b) in list(diff.items())[:3])
+        return f"{folder} holds a run of other settings ({shown}): left alone; use another --out"
+    return "finished" if done else ("started" if ckpt.exists() else "new")
+
+
+def _ids(args) -> dict:
+    """What names a run (its dataset or task, reward, seed): the rest of Args at its defaults."""
+    keys = ("env", "task", "reward", "seed", "out")
+    return {k: getattr(args, k) for k in keys if hasattr(args, k)}
+
+
+def plan(line: str, modules: dict) -> tuple[str | None, list[str]]:
+    """One job line -> (the line to run, or None; the notes to print)."""
+    tokens = shlex.split(line)
+    script = Path(tokens[1]).stem
+    if script not in LEARNERS:
+        raise PlanError(f"not a learner: {tokens[1]}")
+    if script not in modules:
+        modules[script] = importlib.import_module(script)
+    module = modules[script]
+    args = parse_flags(module, tokens[2:])
+    seeds = getattr(args, "seeds", None) or (args.seed,)  # iql.py --seeds: one folder per seed
+    states, notes = [], []
+    for seed in seeds:
+        one = resolve(module, dataclasses.replace(args, seed=seed, resume=False))
+        folder = run_folder(module, one)
+        state = folder_state(module, one, folder)
+        states.append(state)
+        if state == "finished":
+            notes.append(f"skip (finished): {folder}")
+        elif state not in ("new", "started"):
+            notes.append(state)
+    if any(s not in ("new", "started", "finished") for s in states) or set(states) == {"finished"}:
+        return None, notes
+    return line + (" --resume" if "started" in states else ""), notes
+
+
+def main() -> int:
+    modules, out, errors, notes = {}, [], [], []
+    for line in sys.stdin:
+        line = line.strip()
+        if not line:
+            continue
+        try:
+            kept, said = plan(line, modules)
+        except PlanError as e:
+            errors.append(str(e))
+            continue
+        notes += said
+        if kept:
+            out.append(kept)
+    for note in notes:
+        print(note, file=sys.stderr)
+    for error in dict.fromkeys(errors):  # once each, not once per seed
+        print(f"run_all.sh: error: {error}", file=sys.stderr)
+    if errors:
+        return 2
+    print("\n".join(out) + ("\n" if out else ""), end="")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

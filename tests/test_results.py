@@ -1,0 +1,207 @@
+"""results.py: which runs make a cell, totals over the same rows, bold for any sign, bad summaries
+left out by name, names outside the paper, and the tables rebuilt byte for byte."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import results
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def fixture_summary(folder: Path, algo, env, reward, seed, scores, k=1, **config):
+    """A finished run's summary.json, as the learners write it (scores at every 1000 steps)."""
+    d = folder / f"{env}__{algo}__{reward}__{seed}"
+    d.mkdir(parents=True)
+    hist = [{"step": 1000 * (i + 1), "normalized_score": s} for i, s in enumerate(scores)]
+    steps = 1000 * len(scores)
+    s = {
+        "algo": algo,
+        "env": env,
+        "reward": reward,
+        "seed": seed,
+        "steps": steps,
+        "total_steps": steps,
+        "normalized_scores": hist,
+        "normalized_score_avg4": sum(scores[-4:]) / len(scores[-4:]),
+        "config": {"n_experts": k, "metric": "cosine", "steps": steps, "gamma": 0.99}
+        | {"seed": seed, "env": env, "reward": reward, "out": str(folder)}
+        | config,
+    }
+    (d / "summary.json").write_text(json.dumps(s))
+    return d
+
+
+def table_row(table: str, label: str) -> list[str]:
+    line = next(x for x in table.splitlines() if x.startswith(f"| {label} |"))
+    return [c.strip() for c in line.split("|")[2:-1]]
+
+
+def test_cells_totals_and_figures(tmp_path):
+    out = tmp_path / "r"
+    for seed, (a, b) in enumerate([(50, 70), (60, 80)]):
+        fixture_summary(out, "iql", "hopper-medium-replay-v2", "segMatch", seed, [a] * 4)
+        fixture_summary(out, "iql", "hopper-medium-replay-v2", "ot", seed, [b] * 4)
+        fixture_summary(out, "iql", "hopper-medium-replay-v2", "oracle", seed, [90] * 4)
+        fixture_summary(out / "K5", "iql", "hopper-medium-replay-v2", "ot", seed, [b - 10] * 4, k=5)
+    fixture_summary(out, "iql", "antmaze-umaze-v2", "minDist", 0, [10, 20, 30, 40, 50])
+    written = results.main(["--out", str(out)])
+    table = (out / "tables" / "iql_4k.md").read_text()
+    cells = table_row(table, "hopper-medium-replay")
+    assert cells[0:2] == ["90.0 ± 0.0 (2)", "94.66"]  # oracle: ours (seeds) | the paper's Table 2
+    assert cells[2:4] == ["**75.0 ± 5.0 (2)**", "65.59"]  # OT, the row's best: bold
+    assert cells[6:8] == ["55.0 ± 5.0 (2)", "87.69"]  # Seg-match, 20 points below: not bold
+    assert "population std" in table and "within 5 normalized points" in table
+    # a single seed has no spread; avg4 is the mean of the last four
+    assert table_row((out / "tables" / "iql_5k.md").read_text(), "antmaze-umaze-play")[8] == (
+        "**35.0 ± n/a (1)**"
+    )
+    with open(out / "tables" / "iql_4k.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert rows[0]["row"] == "hopper-medium-replay" and float(rows[0]["ot_mean"]) == 75.0
+    assert rows[0]["ot_std"] == "5.000" and rows[0]["ot_seeds"] == "2"
+    total = next(r for r in rows if r["row"].startswith("MuJoCo total"))
+    assert float(total["ot_mean"]) == 75.0 and float(total["ot_paper"]) == 65.59  # CSV totals: ours
+    k5 = (out / "tables" / "iql_K5_4k.md").read_text()
+    assert "no paper numbers for K = 5" in k5 and "65.59" not in k5  # not Table 2's K = 1 numbers
+    for name in ("iql_4k_aggregate.png", "iql_4k_curves.png", "iql_4k_versus_K.png"):
+        path = out / "figures" / name
+        assert path in written and path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_a_cell_holds_one_configuration_one_run_per_seed(tmp_path, capsys):
+    out = tmp_path / "r"
+    env = "hopper-medium-replay-v2"
+    for seed, score in enumerate([98, 10, 40]):  # a grid's pairs: never seeds of the Table 6 cell
+        grid = out / f"grid__{env}__rebrac-tuned__ot" / f"pair{seed}"
+        fixture_summary(grid, "rebrac-tuned", env, "ot", 0, [score] * 4)
+    fixture_summary(out, "rebrac-tuned", env, "ot", 0, [60] * 4)
+    fixture_summary(out, "rebrac-tuned", env, "ot", 1, [70] * 4)
+    fixture_summary(out / "copy", "rebrac-tuned", env, "ot", 1, [70] * 4)  # a copied folder
+    fixture_summary(out / "other", "rebrac-tuned", env, "ot", 2, [5] * 4, gamma=0.5)
+    fixture_summary(out / "quick", "rebrac-tuned", env, "ot", 0, [1] * 5)  # another budget
+    results.main(["--out", str(out), "--no-figures"])
+    table = (out / "tables" / "rebrac-tuned_4k.md").read_text()
+    assert table_row(table, "hopper-medium-replay")[2] == "**65.0 ± 5.0 (2)**"
+    assert "Excluded: 5 run(s)" in table
+    assert "1 other settings than the cell's 2 run(s)" in table and "1 seed 1 twice" in table
+    excluded = (out / "tables" / "excluded.md").read_text()
+    assert "gamma 0.5 vs 0.99" in excluded and excluded.count("rebrac.py --grid run") == 3
+    assert table_row((out / "tables" / "rebrac-tuned_5k.md").read_text(), "hopper-medium-replay")[
+        2
+    ].startswith("**1.0 ± n/a (1)")
+    assert capsys.readouterr().err.count("results.py: left out") == 5
+
+
+def test_totals_add_the_same_rows_on_both_sides(tmp_path):
+    out = tmp_path / "r"
+    for reward, score in [("oracle", 90), ("ot", 60), ("segMatch", 70)]:
+        fixture_summary(out, "iql", "hopper-medium-replay-v2", reward, 0, [score] * 4)
+    fixture_summary(out, "iql", "walker2d-medium-v2", "ot", 0, [50] * 4)  # OT only: not a full row
+    results.main(["--out", str(out), "--no-figures"])
+    total = table_row((out / "tables" / "iql_4k.md").read_text(), "MuJoCo total, 1 of 9 rows")
+    assert total[0:6] == ["90.0", "94.66", "60.0", "65.59", "", ""]  # not 110.0 beside 249.20
+    assert total[6:8] == ["70.0", "87.69"]
+
+
+def test_bold_works_on_negative_rows(tmp_path):
+    out = tmp_path / "r"
+    for reward, score in [("ot", -5.0), ("segMatch", -8.0), ("minDist", -20.0), ("oracle", -1)]:
+        fixture_summary(out, "iql", "door-human-v1", reward, 0, [score] * 4)
+    results.main(["--out", str(out), "--no-figures"])
+    cells = table_row((out / "tables" / "iql_4k.md").read_text(), "door-human")
+    assert cells[2].startswith("**-5.0") and cells[6].startswith("**-8.0")
+    assert cells[8].startswith("-20.0") and cells[0].startswith("-1.0")  # oracle is never bold
+
+
+def test_bad_summaries_are_named_and_left_out(tmp_path, capsys):
+    out = tmp_path / "r"
+    fixture_summary(out, "iql", "hopper-medium-v2", "ot", 0, [30.0] * 4)
+    nan = fixture_summary(out, "iql", "hopper-medium-v2", "ot", 1, [1.0] * 4) / "summary.json"
+    nan.write_text(
+        nan.read_text().replace('"normalized_score_avg4": 1.0', '"normalized_score_avg4": NaN')
+    )
+    cut = fixture_summary(out, "iql", "hopper-medium-v2", "ot", 2, [1.0] * 4) / "summary.json"
+    cut.write_text(cut.read_text()[:50])
+    half = fixture_summary(out, "iql", "hopper-medium-v2", "ot", 3, [1.0] * 4) / "summary.json"
+    half.write_text(half.read_text().replace('"steps": 4000,', '"steps": 2000,', 1))
+    only_k = fixture_summary(out / "K5", "rebrac", "hopper-medium-v2", "ot", 0, [1.0] * 4, k=5)
+    assert only_k.exists()  # an algo with K > 1 runs only: no crash
+    results.main(["--out", str(out)])
+    table = (out / "tables" / "iql_4k.md").read_text()
+    assert (
+        table_row(table, "hopper-medium")[2] == "**30.0 ± n/a (1)**" and "nan" not in table.lower()
+    )
+    err = capsys.readouterr().err
+    assert f"left out {cut.parent}: unreadable summary.json (JSONDecodeError" in err
+    assert "no finite score (avg4 = nan)" in err and "unfinished (2000 of 4000 steps)" in err
+    assert (out / "tables" / "rebrac_K5_4k.md").exists()
+
+
+def test_names_outside_the_paper_get_their_own_rows_and_columns(tmp_path):
+    out = tmp_path / "r"
+    fixture_summary(out, "iql", "hopper-medium-replay-local", "ot", 0, [40] * 4)
+    fixture_summary(out, "iql", "hopper-medium-replay-local", "segWindow", 0, [45] * 4)
+    fixture_summary(out, "iql", "hopper-expert-local", "ot", 0, [0.034] * 4)
+    fixture_summary(out, "drqv2", "door-open-v3", "ot", 0, [20] * 4, obs="state")
+    results.main(["--out", str(out), "--no-figures"])
+    table = (out / "tables" / "iql_4k.md").read_text()
+    assert "| dataset | oracle | paper | ot | paper |" in table and "| segWindow | paper |" in table
+    assert table_row(table, "hopper-medium-replay (local data)")[2:4] == [
+        "**40.0 ± n/a (1)**",
+        "65.59",
+    ]
+    assert "D4RL's number for the nearest dataset, not the same experiment" in table
+    assert table_row(table, "hopper-expert (local data)")[2:4] == ["**0.034 ± n/a (1)**", ""]
+    total = table_row(table, "MuJoCo total (local data), 1 of 9 rows")
+    assert total[2:4] == ["40.0", "65.59"] and total[-2:] == ["", ""]  # segWindow: no total
+    state = (out / "tables" / "drqv2_4k.md").read_text()  # states: not Table 12's experiment
+    assert "drqv2's numbers: the paper ran another setting" in state
+    assert results.learner({"algo": "drqv2", "obs": "pixels", "config": {}}) == "drqv2-pixels"
+    assert results.paper_setting("drqv2-pixels-resnet") and not results.paper_setting("iql-bf16")
+    assert results.paper_algo("td3bc-tuned") == "td3bc" and not results.paper_setting("td3bc-tuned")
+
+
+def test_tables_rebuild_byte_for_byte_and_usage_errors(tmp_path):
+    out = tmp_path / "r"
+    for seed in range(2):
+        fixture_summary(out, "iql", "hopper-medium-replay-v2", "ot", seed, [10.0 + seed] * 4)
+    results.main(["--out", str(out)])
+    first = {p.name: p.read_bytes() for p in (out / "tables").iterdir()}
+    first |= {p.name: p.read_bytes() for p in (out / "figures").iterdir()}
+    results.main(["--out", str(out)])
+    again = {p.name: p.read_bytes() for p in (out / "tables").iterdir()}
+    again |= {p.name: p.read_bytes() for p in (out / "figures").iterdir()}
+    assert first == again
+    res = subprocess.run(
+        [sys.executable, str(ROOT / "results.py"), "--out", str(tmp_path / "none")],
+        capture_output=True,
+        text=True,
+    )
+    assert res.returncode == 2 and res.stderr.startswith("results.py: error: --out")
+    assert "Traceback" not in res.stderr
+
+
+def test_paper_rows_and_numbers():
+    assert results.paper_row("hopper-medium-replay-local") == "hopper-medium-replay"
+    assert results.paper_row("antmaze-umaze-v2") == "antmaze-umaze-play"
+    assert results.paper_row("D4RL/pen/human-v2") == "pen-human"
+    assert (
+        results.paper_row("door-open-v3") == "door-open-v2"
+        and results.domain("door-open-v2") == "Metaworld"
+    )
+    assert results.paper_row("basketball-v3") == "basketball-v3"
+    paper = results.load_paper()
+    assert paper[("iql", "hopper-medium-replay", "segMatch")][:2] == (87.69, 1.1)  # Table 2
+    assert paper[("rebrac-tuned", "pen-human", "ot")][2] == "7"
+    assert paper[("drqv2", "stick-push-v2", "temporalOT")][0] == 98.19  # Table 12
+    assert paper[("td3bc", "MuJoCo-total", "oracle")][0] == 682.93  # Table 8
+    assert results.budget(100_000) == "100k" and results.budget(1_000_000) == "1M"
+    assert (
+        results.num(0.3) == "0.3" and results.num(0.034) == "0.034" and results.num(12.34) == "12.3"
+    )
