@@ -1,0 +1,349 @@
+"""Run bookkeeping shared by the learners (iql.py, rebrac.py, drqv2.py). It knows no algorithm:
+a learner hands it flags, state_dicts, losses and scores, and it checks, writes and restores them.
+
+API (in the order a learner meets it)
+- UsageError: bad input, printed in one line with exit code 2 by `one_line_errors`; Diverged, a
+  run whose losses went non-finite, one line with exit code 1.
+- check_flags(args, checks): the CHECKS-table pattern, {flag: (what it must be, test)}; AT_LEAST_1,
+  POSITIVE and NON_NEGATIVE are the common entries. None (a preset not yet filled) is skipped.
+- setup_device(args, keep_freed_memory=False): --threads, then --device checked (one line for
+  `cuda` on a CPU build, `tpu`, nonsense) before any data is loaded; CUDA determinism.
+- seed_everything(seed); rng_state(device, sampler) / set_rng_state(state, device, sampler):
+  torch, numpy, python (and CUDA, and a torch.Generator batch sampler) as checkpoint tensors.
+- claim_run_dir(run_dir, args): the robustness rules of a run folder: one process per folder
+  (an fcntl lock held until the process exits) and one configuration per folder (without
+  --resume an existing run is refused unless --overwrite, which removes its files).
+- atomic_write(path, write): write(tmp) then rename; tmp is `<name>.<pid>.tmp`.
+- save_checkpoint(path, state, args) / load_checkpoint(path, args, unchecked): the state plus
+  the run's config; loading refuses (one line) an unreadable file or other settings, except the
+  flags that change no result (UNCHECKED, plus the learner's own); check_data_hash(ckpt, h, path).
+- check_finite(losses, step): at the log interval, stop with Diverged naming the step and loss.
+- new_progress(label_info), score_summary(...), write_summary(path, payload): what an offline
+  run has done, its summary.json (strict JSON: NaN and inf are written as null).
+- open_writer(run_dir, args, step): the TensorBoard writer (and, with --track, the W&B run that
+  mirrors it, as CleanRL does); progress_bar(total, initial, desc): the tqdm bar.
+- keep_freed_memory(): glibc mallopt, for the learners where a measurement shows it matters.
+
+Every learner's Args carries the flags read here: out, resume, overwrite, device, threads,
+deterministic (optional), track, wandb_project, wandb_entity.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import dataclasses
+import fcntl
+import json
+import math
+import os
+import random
+import shutil
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.tensorboard import SummaryWriter
+from tqdm import tqdm
+
+# Flags that change no result: resuming with other values is allowed (each learner adds its own).
+UNCHECKED = {"out", "resume", "overwrite", "device", "threads", "log_every"}
+UNCHECKED |= {"track", "wandb_project", "wandb_entity"}
+CHECKPOINT, SUMMARY, LOCK = "checkpoint.pt", "summary.json", ".lock"
+
+
+class UsageError(Exception):
+    """A bad flag or a missing file: printed without a traceback by the command line."""
+
+    exit_code = 2
+
+
+class Diverged(UsageError):
+    """A loss became NaN or infinite: the run stops instead of reporting nonsense."""
+
+    exit_code = 1
+
+
+@contextlib.contextmanager
+def one_line_errors(prog: str):
+    """The command line's error handling: a UsageError is one line on stderr, no traceback."""
+    try:
+        yield
+    except UsageError as e:
+        print(f"{prog}: error: {e}", file=sys.stderr)
+        sys.exit(e.exit_code)
+
+
+# ===== Flags =====
+AT_LEAST_1 = (">= 1", lambda v: v >= 1)
+POSITIVE = ("> 0 and finite", lambda v: 0 < v < math.inf)
+NON_NEGATIVE = (">= 0 and finite", lambda v: 0 <= v < math.inf)
+
+
+def check_flags(args, checks: dict) -> None:
+    """Refuse values that would crash later or train on nonsense (NaN fails every test)."""
+    for name, (must, ok) in checks.items():
+        value = getattr(args, name)
+        if value is not None and not ok(value):
+            raise UsageError(f"--{name.replace('_', '-')} must be {must}, got {value}")
+
+
+# ===== Device and seeds =====
+def keep_freed_memory() -> None:
+    """Ask glibc to keep freed blocks instead of returning them to the OS, so that large
+    activations are not fresh mmaps that page-fault on first touch. Each caller states its own
+    measured gain. No effect where libc is not glibc."""
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+    except OSError:
+        return
+    for option in (-1, -2, -3):  # M_TRIM_THRESHOLD, M_TOP_PAD, M_MMAP_THRESHOLD
+        libc.mallopt(option, 1 << 28)
+
+
+def setup_device(args, keep_memory: bool = False) -> None:
+    """--threads and --device, checked in one line before any data is loaded."""
+    torch.set_num_threads(args.threads)
+    if keep_memory:
+        keep_freed_memory()
+    if args.device.startswith("cuda"):
+        # cuBLAS needs this set before CUDA starts for deterministic algorithms.
+        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+    try:
+        torch.empty(1, device=args.device)
+    except (RuntimeError, AssertionError) as e:  # unknown type, or not compiled in / no device
+        why = str(e).strip().splitlines()[0][:160] if str(e).strip() else type(e).__name__
+        raise UsageError(f"--device {args.device} is not usable here ({why})") from e
+    if args.device.startswith("cuda") and getattr(args, "deterministic", False):
+        torch.use_deterministic_algorithms(True)
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)  # noqa: NPY002
+    torch.manual_seed(seed)
+
+
+def rng_state(device: str, sampler: torch.Generator | None = None) -> dict:
+    """Every global RNG (and the batch sampler's) as checkpointable values."""
+    np_name, np_keys, *np_rest = np.random.get_state()  # noqa: NPY002
+    state = {
+        "torch": torch.get_rng_state(),
+        "numpy": (np_name, torch.as_tensor(np_keys.astype(np.int64)), *np_rest),
+        "python": random.getstate(),
+    }
+    if sampler is not None:
+        state["sampler"] = sampler.get_state()
+    if device.startswith("cuda"):  # dropout and noise on the GPU draw from the CUDA generator
+        state["cuda"] = torch.cuda.get_rng_state(device)
+    return state
+
+
+def set_rng_state(state: dict, device: str, sampler: torch.Generator | None = None) -> None:
+    torch.set_rng_state(state["torch"])
+    np_name, np_keys, *np_rest = state["numpy"]
+    np.random.set_state((np_name, np_keys.numpy().astype(np.uint32), *np_rest))  # noqa: NPY002
+    random.setstate(state["python"])
+    if sampler is not None:
+        sampler.set_state(state["sampler"])
+    if "cuda" in state and device.startswith("cuda"):
+        torch.cuda.set_rng_state(state["cuda"].cpu(), device)
+
+
+# ===== The run folder =====
+_LOCKS: dict = {}  # run folder -> its open lock file: held until this process exits
+
+
+def claim_run_dir(run_dir: Path, args) -> None:
+    """Make `run_dir` this process's: lock it (a second process is refused), and refuse to mix
+    two configurations in it (an existing run needs --resume, another --out or --overwrite)."""
+    if getattr(args, "overwrite", False) and args.resume:
+        raise UsageError("--resume continues a run and --overwrite replaces it: give one")
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        key = run_dir.resolve()
+        lock = _LOCKS.get(key) or open(run_dir / LOCK, "a")  # noqa: SIM115  (held open)
+    except OSError as e:
+        raise UsageError(f"--out: cannot use {run_dir} as a run folder ({e.strerror})") from e
+    try:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)  # again in this process: a no-op
+    except OSError as e:
+        lock.close()
+        raise UsageError(
+            f"{run_dir} is in use by another process; wait, or use another --out"
+        ) from e
+    _LOCKS[key] = lock
+    files = [p for p in run_dir.iterdir() if p.name != LOCK]
+    if not files:
+        return
+    if getattr(args, "overwrite", False):
+        for p in files:
+            shutil.rmtree(p) if p.is_dir() else p.unlink()
+    elif not args.resume:
+        raise UsageError(
+            f"{run_dir} already holds a run: continue it with --resume, write to another --out, "
+            "or replace it with --overwrite"
+        )
+    elif not (run_dir / CHECKPOINT).exists():
+        raise UsageError(
+            f"--resume: {run_dir} holds a run but no {CHECKPOINT}; replace it with --overwrite "
+            "or write to another --out"
+        )
+
+
+def release_run_dirs() -> None:
+    """Drop this process's run-folder locks (a process that trains again, e.g. a test)."""
+    while _LOCKS:
+        _LOCKS.popitem()[1].close()
+
+
+def atomic_write(path: Path, write) -> None:
+    """write(tmp), then rename onto path; tmp is per process, so writers never share it."""
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+    write(tmp)
+    os.replace(tmp, path)
+
+
+# ===== Checkpoints =====
+def save_checkpoint(path: Path, state: dict, args) -> None:
+    """`state` (state_dicts, RNG states, progress, ...) plus the run's config, atomically."""
+    state = {**state, "config": dataclasses.asdict(args)}
+    atomic_write(path, lambda tmp: torch.save(state, tmp))
+
+
+def load_checkpoint(path: Path, args, unchecked: set = frozenset()) -> dict:
+    """The checkpoint of a run to resume, refused (one line) if unreadable or made with other
+    settings than `args` (the flags in UNCHECKED and `unchecked` change no result)."""
+    try:
+        ckpt = torch.load(path, weights_only=True, map_location=args.device)
+        config = ckpt["config"]
+    except Exception as e:  # truncated zip, unpickling error, missing keys: all "unreadable"
+        raise UsageError(
+            f"{path} is not a readable checkpoint ({type(e).__name__}: {str(e)[:120]}); "
+            "delete it to start again, or run without --resume"
+        ) from e
+    now, free = dataclasses.asdict(args), UNCHECKED | set(unchecked)
+    same = lambda old, new: old == new or (isinstance(old, list) and tuple(old) == new)  # noqa: E731
+    diff = {
+        k: (v, now.get(k)) for k, v in config.items() if k not in free and not same(v, now.get(k))
+    }
+    if diff:
+        raise UsageError(f"--resume with settings that differ from the checkpoint's: {diff}")
+    return ckpt
+
+
+def check_data_hash(ckpt: dict, data_hash: str, path: Path) -> None:
+    if ckpt.get("data_hash") != data_hash:
+        raise UsageError(
+            f"--resume: the dataset differs from the one {path} was trained on (content "
+            "hash); resume with the same file, or start a new run without --resume"
+        )
+
+
+def check_finite(losses: dict, step: int) -> None:
+    """Stop a diverging run (call at the log interval: each check is a host sync)."""
+    for name, value in losses.items():
+        value = torch.as_tensor(value)
+        if not torch.isfinite(value).all():
+            shown = value.tolist() if value.dim() else value.item()
+            raise Diverged(f"step {step}: {name} is {shown}, not finite; the run diverged")
+
+
+# ===== Progress and summary.json =====
+def new_progress(label_info: dict) -> dict:
+    """What an offline run has done so far; label_info is kept as JSON text (a checkpoint holds
+    no dicts of arbitrary objects)."""
+    times = dict(train_seconds=0.0, eval_seconds=0.0, wall_seconds=0.0)
+    labeling = label_info["labeling_seconds"]
+    text = json.dumps(label_info, default=_jsonable)
+    return dict(step=0, history=[], **times, labeling_seconds=labeling, label_info=text)
+
+
+def score_summary(algo: str, args, progress: dict, **extra) -> dict:
+    """An offline run's summary.json: scores per evaluation, avg4, timings, first losses."""
+    scores = progress["history"]
+    last4 = [s["normalized_score"] for s in scores[-4:]]
+    train_s = progress["train_seconds"]
+    return {
+        "algo": algo,
+        "env": args.env,
+        "reward": args.reward,
+        "seed": args.seed,
+        "steps": progress["step"],
+        "total_steps": args.steps,
+        "normalized_scores": scores,
+        "normalized_score_avg4": float(np.mean(last4)) if last4 else None,  # PAPER: last 4
+        "normalized_score_last": last4[-1] if last4 else None,
+        **extra,
+        "labeling_seconds": progress["labeling_seconds"],
+        "wall_seconds": progress["wall_seconds"],
+        "train_seconds": train_s,
+        "eval_seconds": progress["eval_seconds"],
+        "updates_per_second": progress["step"] / train_s if train_s > 0 else None,
+        "first_losses": progress.get("first_losses"),
+        "label_info": json.loads(progress["label_info"]),
+        "config": dataclasses.asdict(args),
+        "torch": torch.__version__,
+    }
+
+
+def write_summary(path: Path, payload: dict) -> None:
+    """summary.json as strict JSON: a NaN or infinite number is written as null."""
+    text = json.dumps(_finite(payload), indent=2, default=_jsonable, allow_nan=False)
+    atomic_write(path, lambda tmp: tmp.write_text(text))
+
+
+def _finite(x):
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_finite(v) for v in x]
+    return x
+
+
+def _jsonable(x):
+    return _finite(x.tolist()) if hasattr(x, "tolist") else str(x)
+
+
+# ===== TensorBoard, W&B and the progress bar =====
+def open_writer(run_dir: Path, args, step: int) -> SummaryWriter:
+    """The run's TensorBoard writer (events after `step` are dropped on resume); with --track,
+    first a W&B run that mirrors its scalars (CleanRL: wandb.init(sync_tensorboard=True))."""
+    config = dataclasses.asdict(args)
+    if getattr(args, "track", False):
+        import wandb  # optional extra: pip install -e '.[wandb]'
+
+        wandb.init(project=args.wandb_project, entity=args.wandb_entity, config=config,
+                   name=run_dir.name, dir=str(run_dir), sync_tensorboard=True)  # fmt: skip
+    writer = SummaryWriter(str(run_dir), purge_step=step)
+    if step == 0:
+        table = "\n".join(f"|{k}|{v}|" for k, v in config.items())
+        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + table)
+    return writer
+
+
+def close_writer(writer: SummaryWriter, args) -> None:
+    writer.close()
+    if getattr(args, "track", False):
+        import wandb
+
+        wandb.finish()
+
+
+def check_tracking(args) -> None:
+    """--track needs wandb installed (checked before any work)."""
+    if getattr(args, "track", False):
+        try:
+            import wandb  # noqa: F401
+        except ImportError as e:
+            raise UsageError("--track needs wandb: pip install -e '.[wandb]'") from e
+
+
+def progress_bar(total: int, initial: int, desc: str) -> tqdm:
+    """tqdm, refreshed every second on a terminal and every minute in a log file."""
+    return tqdm(
+        total=total, initial=initial, desc=desc, mininterval=1 if sys.stderr.isatty() else 60
+    )

@@ -1,0 +1,171 @@
+"""Tests of bookkeeping.py, the learners' shared run bookkeeping: flag checks, device set-up, RNG
+state, the run folder's rules (one configuration, one process), atomic writes, checkpoints and
+their config check, non-finite losses, strict summary.json and --track (W&B, offline)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import random
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import bookkeeping as bk
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@dataclass
+class Args:
+    out: str = "results"
+    resume: bool = False
+    overwrite: bool = False
+    device: str = "cpu"
+    threads: int = 1
+    log_every: int = 10
+    lr: float = 1e-3
+    hidden: tuple[int, ...] = (4, 4)
+    track: bool = False
+    wandb_project: str = "otirl-min"
+    wandb_entity: str | None = None
+
+
+def test_check_flags_names_the_flag():
+    checks = {"lr": bk.POSITIVE, "threads": bk.AT_LEAST_1}
+    bk.check_flags(Args(), checks)
+    with pytest.raises(bk.UsageError, match=r"^--lr must be > 0 and finite, got nan$"):
+        bk.check_flags(Args(lr=math.nan), checks)
+
+
+@pytest.mark.parametrize("device", ["tpu", "nonsense", "cuda:0"])
+def test_unusable_devices_are_one_line_errors(device):
+    if device.startswith("cuda") and torch.cuda.is_available():
+        pytest.skip("CUDA is available here")
+    with pytest.raises(bk.UsageError, match=f"--device {device} is not usable") as e:
+        bk.setup_device(Args(device=device))
+    assert "\n" not in str(e.value)
+
+
+def test_one_line_errors_exit_codes(capsys):
+    for error, code in ((bk.UsageError("bad flag"), 2), (bk.Diverged("step 3: x is nan"), 1)):
+        with pytest.raises(SystemExit) as exit_info, bk.one_line_errors("prog.py"):
+            raise error
+        assert exit_info.value.code == code
+        assert capsys.readouterr().err == f"prog.py: error: {error}\n"
+
+
+def test_rng_state_round_trip():
+    gen = torch.Generator().manual_seed(3)
+    bk.seed_everything(1)
+    state = bk.rng_state("cpu", gen)
+    first = (torch.rand(2), np.random.rand(2), random.random(), torch.rand(2, generator=gen))  # noqa: NPY002
+    bk.seed_everything(2)
+    gen.manual_seed(5)
+    bk.set_rng_state(state, "cpu", gen)
+    again = (torch.rand(2), np.random.rand(2), random.random(), torch.rand(2, generator=gen))  # noqa: NPY002
+    for a, b in zip(first, again, strict=True):
+        assert np.array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_atomic_write_uses_a_per_process_temporary(tmp_path, monkeypatch):
+    seen = []
+    real = os.replace
+    monkeypatch.setattr(
+        os, "replace", lambda src, dst: (seen.append(Path(src).name), real(src, dst))
+    )
+    bk.atomic_write(tmp_path / "f.json", lambda tmp: tmp.write_text("{}"))
+    assert seen == [f"f.json.{os.getpid()}.tmp"] and (tmp_path / "f.json").read_text() == "{}"
+
+
+def test_a_run_folder_holds_one_configuration(tmp_path):
+    run = tmp_path / "env__algo__ot__0"
+    bk.claim_run_dir(run, Args())  # a fresh folder
+    (run / "summary.json").write_text("{}")
+    (run / "events.out.tfevents.1").write_text("")
+    with pytest.raises(bk.UsageError, match="already holds a run") as e:
+        bk.claim_run_dir(run, Args())
+    assert all(w in str(e.value) for w in ("--resume", "--out", "--overwrite"))
+    with pytest.raises(bk.UsageError, match="no checkpoint.pt"):
+        bk.claim_run_dir(run, Args(resume=True))
+    (run / "checkpoint.pt").write_text("")
+    bk.claim_run_dir(run, Args(resume=True))  # resuming is what the folder is for
+    bk.claim_run_dir(run, Args(overwrite=True))
+    assert sorted(p.name for p in run.iterdir()) == [bk.LOCK]
+    with pytest.raises(bk.UsageError, match="give one"):
+        bk.claim_run_dir(run, Args(resume=True, overwrite=True))
+    (tmp_path / "a-file").write_text("")
+    with pytest.raises(bk.UsageError, match="cannot use"):
+        bk.claim_run_dir(tmp_path / "a-file" / "run", Args())
+    bk.release_run_dirs()
+
+
+def test_one_process_per_run_folder(tmp_path):
+    run = tmp_path / "run"
+    bk.claim_run_dir(run, Args())
+    code = (
+        "import sys, bookkeeping as bk\n"
+        "from tests.test_bookkeeping import Args\n"
+        "with bk.one_line_errors('x.py'):\n"
+        f"    bk.claim_run_dir(bk.Path({str(run)!r}), Args(resume=True))\n"
+    )
+    other = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
+    assert other.returncode == 2 and "in use by another process" in other.stderr
+    assert len(other.stderr.strip().splitlines()) == 1
+    bk.release_run_dirs()
+    other = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
+    assert other.returncode == 0, other.stderr
+
+
+def test_checkpoint_config_check(tmp_path):
+    path, args = tmp_path / "checkpoint.pt", Args()
+    bk.save_checkpoint(path, {"w": torch.ones(2)}, args)
+    assert (
+        bk.load_checkpoint(path, dataclasses.replace(args, threads=2, track=True))["w"].sum() == 2
+    )
+    with pytest.raises(bk.UsageError, match="differ from the checkpoint's.*'lr'"):
+        bk.load_checkpoint(path, dataclasses.replace(args, lr=1.0))
+    assert bk.load_checkpoint(path, dataclasses.replace(args, lr=1.0), unchecked={"lr"})
+    path.write_bytes(path.read_bytes()[:100])
+    with pytest.raises(bk.UsageError, match="not a readable checkpoint"):
+        bk.load_checkpoint(path, args)
+    with pytest.raises(bk.UsageError, match="dataset differs"):
+        bk.check_data_hash({"data_hash": "a"}, "b", path)
+
+
+def test_non_finite_losses_stop_the_run():
+    bk.check_finite({"loss": torch.tensor([1.0, 2.0]), "other": 3.0}, 10)
+    with pytest.raises(bk.Diverged, match=r"^step 20: critic_loss is \[1.0, nan\], not finite"):
+        bk.check_finite(
+            {"actor_loss": torch.zeros(2), "critic_loss": torch.tensor([1, math.nan])}, 20
+        )
+    with pytest.raises(bk.Diverged, match="step 5: v is inf"):
+        bk.check_finite({"v": math.inf}, 5)
+
+
+def test_summary_is_strict_json(tmp_path):
+    path = tmp_path / "summary.json"
+    bk.write_summary(path, {"avg": math.nan, "s": [1.5, math.inf], "t": torch.tensor([math.nan])})
+    assert json.loads(path.read_text()) == {"avg": None, "s": [1.5, None], "t": [None]}
+    assert "NaN" not in path.read_text()
+
+
+def test_track_mirrors_tensorboard_to_wandb_offline(tmp_path, monkeypatch):
+    pytest.importorskip("wandb")
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    monkeypatch.setenv("WANDB_SILENT", "true")
+    args = Args(track=True)
+    bk.check_tracking(args)
+    writer = bk.open_writer(tmp_path, args, 0)
+    writer.add_scalar("losses/x", 1.0, 1)
+    bk.close_writer(writer, args)
+    runs = list((tmp_path / "wandb").glob("offline-run-*"))
+    assert len(runs) == 1 and list(runs[0].glob("*.wandb"))
+    assert list(tmp_path.glob("events.out.tfevents.*"))
