@@ -29,10 +29,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 import tyro
 
-from offline_data import (
-    LOCAL_IDS,
-    dataset_dir,
-)  # dataset_dir: $D4RL_DATASET_DIR or ~/.d4rl/datasets
+from offline_data import LOCAL_IDS, dataset_dir
 
 ENVS = {"hopper": "Hopper-v5", "halfcheetah": "HalfCheetah-v5", "walker2d": "Walker2d-v5"}
 RECIPES = ("random", "medium", "medium-replay", "expert", "medium-expert")
@@ -233,13 +230,51 @@ def open_buffer(out_dir: Path, env: gym.Env, n: int, mode: str) -> dict[str, np.
     }
 
 
+def write_atomic(path: Path, write) -> None:
+    """write(tmp) to a temporary file of this process, then rename it to `path`; the temporary
+    file never stays behind, and a reader never sees a half-written `path`."""
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")  # concurrent writers never share it
+    try:
+        write(tmp)
+        tmp.replace(path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
 def write_json(path: Path, obj) -> None:
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(obj, indent=1))
-    tmp.replace(path)
+    write_atomic(path, lambda tmp: tmp.write_text(json.dumps(obj, indent=1)))
+
+
+def check_limits(limits: list[tuple[str, bool, str]], args) -> None:
+    """The first (flag, holds, requirement) that does not hold, as a ValueError naming the flag."""
+    for name, holds, requirement in limits:
+        if not holds:  # `not` also catches NaN, for which every comparison is False
+            flag = f"--{name.replace('_', '-')}"
+            raise ValueError(f"{flag} must be {requirement}, got {getattr(args, name)}")
+
+
+def check_train_args(args: TrainArgs) -> None:
+    """Refuse out-of-range flags before any work (one line, exit code 2 from cli)."""
+    limits = [
+        ("total_steps", args.total_steps >= 1, ">= 1"),
+        ("learning_starts", args.learning_starts >= 0, ">= 0"),
+        ("batch_size", args.batch_size >= 1, ">= 1"),
+        ("lr", args.lr > 0, "> 0"),
+        ("gamma", 0 <= args.gamma <= 1, "in [0, 1]"),
+        ("tau", 0 < args.tau <= 1, "in (0, 1]"),
+        ("hidden", args.hidden >= 1, ">= 1"),
+        ("eval_every", args.eval_every >= 1, ">= 1"),
+        ("eval_episodes", args.eval_episodes >= 1, ">= 1"),
+        ("time_budget_min", args.time_budget_min >= 0, ">= 0 (0 = no budget)"),
+        ("seed", args.seed >= 0, ">= 0"),
+    ]
+    check_limits(limits, args)
+    if args.out_dir is not None and Path(args.out_dir).is_file():
+        raise ValueError(f"--out-dir {args.out_dir} is a file; give a folder")
 
 
 def train(args: TrainArgs) -> None:
+    check_train_args(args)
     torch.set_num_threads(1)
     out_dir = Path(args.out_dir or f"data/behaviour/{args.env.split('-')[0].lower()}")
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -521,23 +556,46 @@ def episode_returns(data: dict) -> np.ndarray:
 def write_hdf5(path: Path, data: dict, metadata: dict) -> None:
     """D4RL layout; no timestamps so that equal inputs give byte-identical files."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")  # concurrent builders never share it
-    with h5py.File(tmp, "w", track_order=False) as f:
-        for k in BUFFER_KEYS:
-            name = f"infos/{k}" if k in ("qpos", "qvel") else k
-            v = data[k].astype(bool) if k in ("terminals", "timeouts") else data[k]
-            f.create_dataset(name, data=v, track_times=False)
-        meta = f.create_group("metadata", track_order=False)
-        for k, v in metadata.items():
-            meta.attrs[k] = v
-    tmp.replace(path)
+
+    def write(tmp: Path) -> None:
+        with h5py.File(tmp, "w", track_order=False) as f:
+            for k in BUFFER_KEYS:
+                name = f"infos/{k}" if k in ("qpos", "qvel") else k
+                v = data[k].astype(bool) if k in ("terminals", "timeouts") else data[k]
+                f.create_dataset(name, data=v, track_times=False)
+            meta = f.create_group("metadata", track_order=False)
+            for k, v in metadata.items():
+                meta.attrs[k] = v
+
+    write_atomic(path, write)
+
+
+def output_path(args: BuildArgs) -> Path:
+    """--out, else <dataset_dir>/<env>.hdf5; refused if it is a folder or lies under a file."""
+    out = Path(args.out) if args.out else dataset_dir() / f"{args.env}.hdf5"
+    if out.is_dir():
+        raise ValueError(f"--out {out} is a folder; give a file, e.g. {out / args.env}.hdf5")
+    above = next(p for p in out.parents if p.exists())  # the nearest existing folder above
+    if not above.is_dir():
+        raise ValueError(f"cannot write {out}: {above} is a file, not a folder")
+    return out
+
+
+def check_build_args(args: BuildArgs) -> None:
+    """Refuse out-of-range flags before any work (one line, exit code 2 from cli)."""
+    limits = [
+        ("size", args.size is None or args.size >= 1, ">= 1 transitions"),
+        ("seed", args.seed >= 0, ">= 0"),
+        ("num_envs", args.num_envs >= 1, ">= 1 sub-envs"),
+    ]
+    check_limits(limits, args)
 
 
 def build(args: BuildArgs) -> Path:
     short, recipe = parse_id(args.env)
+    check_build_args(args)
+    out = output_path(args)
     env_name, t0 = ENVS[short], time.monotonic()
-    if args.size is not None and args.size < 1:
-        raise ValueError(f"--size must be >= 1 transitions, got {args.size}")
     size = args.size or 1_000_000  # PAPER: D4RL MuJoCo sets hold 1M transitions
     meta = dict(
         env_id=args.env, gym_env=env_name, recipe=recipe, seed=args.seed, num_envs=args.num_envs
@@ -572,7 +630,6 @@ def build(args: BuildArgs) -> Path:
     returns = episode_returns(data)
     meta |= dict(size=len(data["rewards"]), n_episodes=len(returns))
     meta |= dict(return_mean=float(returns.mean()), return_std=float(returns.std()))
-    out = Path(args.out) if args.out else dataset_dir() / f"{args.env}.hdf5"
     write_hdf5(out, data, meta)
     print(
         f"{out}: {meta['size']} transitions, {len(returns)} episodes, return "
@@ -592,8 +649,14 @@ def main(argv: list[str] | None = None) -> None:
         build(tyro.cli(BuildArgs, args=argv))
 
 
-if __name__ == "__main__":
+def cli(argv: list[str] | None = None) -> None:
+    """main, with a user error printed as one line and exit code 2 (as tyro and the learners)."""
     try:
-        main()
+        main(argv)
     except (ValueError, FileNotFoundError) as e:  # a user error: the message, not a traceback
-        sys.exit(f"make_dataset.py: error: {e}")
+        print(f"make_dataset.py: error: {e}", file=sys.stderr)
+        sys.exit(2)
+
+
+if __name__ == "__main__":
+    cli()

@@ -22,6 +22,8 @@ import difflib
 import hashlib
 import json
 import os
+import subprocess
+import sys
 import tempfile
 import xml.etree.ElementTree as ET
 from pathlib import Path
@@ -289,7 +291,7 @@ def _download(url: str, dest: Path, timeout: float = 5.0) -> str | None:
     """Try once to fetch `url` to `dest`; return None on success, else the reason it failed."""
     import urllib.request
 
-    tmp = dest.with_name(dest.name + ".part")
+    tmp = dest.with_name(f"{dest.name}.{os.getpid()}.part")  # concurrent runs never share it
     try:
         dest.parent.mkdir(parents=True, exist_ok=True)
         with (
@@ -333,10 +335,17 @@ LOCAL_BUILD_SECONDS = {"random": 92, "medium": 147, "medium-replay": 1, "expert"
 LOCAL_BUILD_SECONDS["medium-expert"] = 249
 
 
-def _build_local(name: str) -> Path:
-    """Build a missing "-local" dataset with make_dataset.py (imported here: it needs torch)."""
-    import make_dataset
+MAKE_DATASET = Path(__file__).resolve().with_name("make_dataset.py")
 
+
+def build_command(name: str, out: Path) -> list[str]:
+    """The make_dataset.py command line that builds the "-local" dataset `name` into `out`."""
+    return [sys.executable, str(MAKE_DATASET), "--env", name, "--out", str(out)]
+
+
+def _build_local(name: str) -> Path:
+    """Build a missing "-local" dataset by running make_dataset.py as a command (it imports this
+    module, not the other way round: the data layer stays below the builder, which needs torch)."""
     recipe = name.split("-", 1)[1].rsplit("-", 1)[0]
     out = dataset_dir() / f"{name}.hdf5"
     print(
@@ -345,12 +354,15 @@ def _build_local(name: str) -> Path:
         f"`python make_dataset.py --env {name}` does the same)",
         flush=True,
     )
-    try:
-        return make_dataset.build(make_dataset.BuildArgs(env=name))
-    except FileNotFoundError as e:
-        raise FileNotFoundError(
-            f"{out} is missing and cannot be built here: {e} (or pass --dataset PATH)"
-        ) from e
+    done = subprocess.run(build_command(name, out), stderr=subprocess.PIPE, text=True)
+    if done.returncode == 0:
+        sys.stderr.write(done.stderr)  # its warnings, if any
+        return out
+    reason = (done.stderr.strip().splitlines() or [f"exit code {done.returncode}"])[-1]
+    raise FileNotFoundError(
+        f"{out} is missing and cannot be built here: "
+        f"{reason.removeprefix('make_dataset.py: error: ')} (or pass --dataset PATH)"
+    )
 
 
 _REQUIRED = ("observations", "actions", "rewards", "terminals")
@@ -370,16 +382,19 @@ def _read_hdf5(file: Path, info: DatasetInfo) -> dict[str, np.ndarray]:
                 raise ValueError(
                     f"{file}: missing D4RL keys {missing} (needs {list(need)}, has {sorted(keys)})"
                 )
-            raw = {k: f[k][()] for k in (*need, "timeouts") if k in keys}
+            raw = {k: np.asarray(f[k][()]) for k in (*need, "timeouts") if k in keys}
     except OSError as e:
         raise ValueError(
             f"{file} is not a readable HDF5 file ({e}): truncated or corrupt, e.g. an interrupted "
             "download. Delete it and download or build it again."
         ) from e
+    for k, v in raw.items():
+        if v.dtype.kind not in "biuf":  # bool, int, float
+            raise ValueError(f"{file}: {k} must be numbers, got dtype {v.dtype}")
     obs, act = raw["observations"], raw["actions"]
-    n = len(obs)
-    if obs.ndim != 2 or n < 2:
+    if obs.ndim != 2 or len(obs) < 2:
         raise ValueError(f"{file}: observations must be (N >= 2, obs_dim), got {obs.shape}")
+    n = len(obs)
     if obs.shape[1] != info.obs_dim:
         raise ValueError(
             f"{file}: observations have {obs.shape[1]} dims but {info.name} (env {info.env_name}) "
@@ -396,9 +411,9 @@ def _read_hdf5(file: Path, info: DatasetInfo) -> dict[str, np.ndarray]:
                 raise ValueError(f"{file}: {k} must have shape ({n},), got {raw[k].shape}")
     if "infos/goal" in raw and raw["infos/goal"].shape != (n, 2):
         raise ValueError(f"{file}: infos/goal must be ({n}, 2), got {raw['infos/goal'].shape}")
-    for k in ("observations", "actions", "rewards"):
-        bad = int((~np.isfinite(raw[k])).sum())
-        if bad:
+    for k in ("observations", "actions", "rewards", "terminals", "timeouts"):
+        bad = int((~np.isfinite(raw[k])).sum()) if k in raw else 0
+        if bad:  # a NaN flag would read as True
             raise ValueError(f"{file}: {k} has {bad} NaN/inf entries")
     return raw
 

@@ -1,8 +1,10 @@
 """Offline data path (offline_data.py): the registry, D4RL/Minari loading, local builds, envs."""
 
-import functools
+import ast
 import json
 import os
+import re
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -12,6 +14,7 @@ from d4rl_fixtures import reference_qlearning, write_tiny_d4rl
 import offline_data as od
 
 REAL_DOWNLOAD = od._download
+ROOT = Path(__file__).resolve().parent.parent
 KEYS = ("observations", "actions", "next_observations", "next_actions", "rewards", "terminals")
 
 
@@ -165,10 +168,10 @@ def test_missing_file_message(tmp_path, monkeypatch):
         "--dataset PATH",
     ):
         assert part in msg, part
-    import make_dataset  # a local id is built if its policy is shipped: here none is
-
-    no_policies = functools.partial(make_dataset.BuildArgs, policy_dir=str(tmp_path / "none"))
-    monkeypatch.setattr(make_dataset, "BuildArgs", no_policies)
+    # a local id is built if its policy is shipped: here none is
+    no_policies = [*od.build_command("walker2d-expert-local", tmp_path / "w.hdf5")]
+    no_policies += ["--policy-dir", str(tmp_path / "none")]
+    monkeypatch.setattr(od, "build_command", lambda name, out: no_policies)
     with pytest.raises(FileNotFoundError, match="cannot be built here: .* train and export a"):
         od.load_dataset("walker2d-expert-local")
     with pytest.raises(FileNotFoundError, match="no such file"):
@@ -194,6 +197,17 @@ def test_real_download_helper_reports_failure(tmp_path):
     # The unpatched helper on a file:// URL (no network): a failure comes back as a reason.
     reason = REAL_DOWNLOAD((tmp_path / "absent").as_uri(), tmp_path / "out.hdf5", timeout=1.0)
     assert reason is not None and not (tmp_path / "out.hdf5").exists()
+
+
+def test_download_part_file_is_per_process(tmp_path):
+    """Two runs downloading one file at once never write (or rename) each other's partial file."""
+    (tmp_path / "src.hdf5").write_bytes(b"d4rl bytes")
+    other = tmp_path / "out.hdf5.part"  # the partial file of another process (old fixed name)
+    other.write_bytes(b"someone else's half")
+    assert REAL_DOWNLOAD((tmp_path / "src.hdf5").as_uri(), tmp_path / "out.hdf5") is None
+    assert (tmp_path / "out.hdf5").read_bytes() == b"d4rl bytes"
+    assert other.read_bytes() == b"someone else's half"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.hdf5", "out.hdf5.part", "src.hdf5"]
 
 
 def test_missing_keys(tmp_path):
@@ -240,6 +254,31 @@ def test_non_finite_values(tmp_path):
     with pytest.raises(ValueError, match="observations has 1 NaN/inf"):
         od.load_dataset("hopper-medium-v2", path=str(tmp_path / "a.hdf5"))
     assert exp["n_transitions"] == 12
+
+
+@pytest.mark.parametrize("key", ["terminals", "timeouts"])
+def test_nan_flags_are_refused(tmp_path, key):
+    """A NaN flag would read as True (an episode end); the loader names the file and the key."""
+    path = tmp_path / "a.hdf5"
+    exp = write_tiny_d4rl(path)
+    flags = exp["raw"][key].astype(np.float32)
+    flags[[3, 7]] = [np.nan, np.inf]
+    with h5py.File(path, "r+") as f:
+        del f[key]
+        f[key] = flags
+    with pytest.raises(ValueError, match=f"^{re.escape(str(path))}: {key} has 2 NaN/inf entries"):
+        od.load_dataset("hopper-medium-v2", path=str(path))
+
+
+@pytest.mark.parametrize("value", [np.float32(1.5), b"not numbers", np.array([b"a", b"b"])])
+def test_scalar_or_text_observations_are_refused(tmp_path, value):
+    path = tmp_path / "a.hdf5"
+    write_tiny_d4rl(path)
+    with h5py.File(path, "r+") as f:
+        del f["observations"]
+        f["observations"] = value
+    with pytest.raises(ValueError, match=f"^{re.escape(str(path))}: observations must be"):
+        od.load_dataset("hopper-medium-v2", path=str(path))
 
 
 # ----- Minari -----
@@ -343,6 +382,33 @@ def test_missing_local_dataset_is_built_on_the_spot(tmp_path, capsys):
     assert len(data["rewards"]) > 100_000 and data["traj_bounds"][-1] == len(data["rewards"])
     od.load_dataset("hopper-medium-replay-local")  # now from the file, without building
     assert "building" not in capsys.readouterr().out
+    import make_dataset  # the same data as make_dataset.py's own build
+
+    direct = make_dataset.build(
+        make_dataset.BuildArgs(env="hopper-medium-replay-local", out=str(tmp_path / "m.hdf5"))
+    )
+    same = od.load_dataset("hopper-medium-replay-local", path=str(direct))
+    assert od.dataset_hash(same) == od.dataset_hash(data)
+
+
+def module_imports(module: str) -> set[str]:
+    """Every module name `module`.py imports, at module level or inside any function."""
+    tree = ast.parse((ROOT / f"{module}.py").read_text())
+    names = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            names |= {a.name.split(".")[0] for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            names.add(node.module.split(".")[0])
+    return names
+
+
+def test_data_modules_form_layers():
+    """labelers (otirl_min) -> data (offline_data) -> builder (make_dataset): no import circle,
+    not even one deferred into a function."""
+    ours = {"otirl_min", "offline_data", "make_dataset"}
+    below = {m: module_imports(m) & ours for m in ours}
+    assert below == {"otirl_min": set(), "offline_data": set(), "make_dataset": {"offline_data"}}
 
 
 def test_dataset_hash_sees_any_change():

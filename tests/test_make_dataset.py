@@ -187,3 +187,65 @@ def test_export_writes_the_manifest_row(tmp_path):
         assert row[name] | md.policy_returns(actor, "Hopper-v5") == row[name]  # reproducible
         assert row[name]["stochastic_return_mean"] != row[name]["deterministic_return_mean"]
     assert row["medium_replay_buffer"]["size"] == row["medium"]["step"]
+
+
+@pytest.mark.parametrize(
+    "flags, message",
+    [
+        (dict(num_envs=0), "--num-envs must be >= 1"),
+        (dict(num_envs=-3), "--num-envs must be >= 1"),
+        (dict(seed=-1), "--seed must be >= 0"),
+    ],
+)
+@pytest.mark.parametrize("env", ["hopper-random-local", "hopper-medium-replay-local"])
+def test_out_of_range_build_flags_are_refused_before_any_work(tmp_path, env, flags, message):
+    args = md.BuildArgs(env=env, size=100, out=str(tmp_path / "x.hdf5"), **flags)
+    with pytest.raises(ValueError, match=f"^{message}"):
+        md.build(args)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_out_of_range_train_flags_are_refused_before_any_work(tmp_path):
+    common = dict(env="Hopper-v5", total_steps=10, out_dir=str(tmp_path / "run"))
+    for flags, message in [
+        (dict(eval_every=0), "--eval-every must be >= 1, got 0"),
+        (dict(batch_size=0), "--batch-size must be >= 1"),
+        (dict(tau=float("nan")), r"--tau must be in \(0, 1\], got nan"),
+        (dict(total_steps=0), "--total-steps must be >= 1"),
+    ]:
+        with pytest.raises(ValueError, match=message):
+            md.train(md.TrainArgs(**common | flags))
+    assert not (tmp_path / "run").exists()
+
+
+def test_usage_errors_are_one_line_with_exit_code_2(tmp_path, capsys):
+    folder = tmp_path / "folder"
+    folder.mkdir()
+    (tmp_path / "file").write_text("")
+    for argv, message in [
+        (["--num-envs", "0"], "--num-envs must be >= 1 sub-envs, got 0"),
+        (["--out", str(folder)], f"--out {folder} is a folder; give a file"),
+        (["--out", str(tmp_path / "file" / "x.hdf5")], f"{tmp_path / 'file'} is a file"),
+    ]:
+        with pytest.raises(SystemExit) as e:
+            md.cli(["--env", "hopper-medium-replay-local", *argv])
+        assert e.value.code == 2
+        err = capsys.readouterr().err
+        assert err.startswith("make_dataset.py: error: ") and message in err, err
+        assert err.count("\n") == 1
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["file", "folder"]
+    assert list(folder.iterdir()) == []  # nothing written, no temporary file left behind
+
+
+def test_temporary_files_are_per_process_and_never_left_behind(tmp_path):
+    other = tmp_path / "log.tmp"  # another writer's temporary file (the old fixed name)
+    other.write_text("theirs")
+    md.write_json(tmp_path / "log.json", {"a": 1})
+    assert json.loads((tmp_path / "log.json").read_text()) == {"a": 1}
+    assert other.read_text() == "theirs"
+    data = md.rollout("Hopper-v5", None, size=10, seed=0, num_envs=1)
+    folder = tmp_path / "folder"
+    folder.mkdir()
+    with pytest.raises(OSError):  # the final rename onto a folder fails
+        md.write_hdf5(folder, data, {})
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["folder", "log.json", "log.tmp"]
