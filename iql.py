@@ -6,19 +6,22 @@ init, a Gaussian policy with tanh mean and state-independent log-std, the expect
 policy extraction and twin Q critics regressed onto r + γ·mask·V(s'). The paper's one change to
 OTR's IQL, state normalization on MuJoCo and Adroit, is part of the domain presets below.
 
+Reading order: Args and the presets, the data, the networks, the pure losses, `update` (one IQL
+step), the training loop. A single seed is the plain case: every network has a leading member axis
+of size 1 (2 for the twin critics); `--seeds s_1 .. s_S` stacks S seeds on that axis in one process,
+each with its own batches, run folder, summary.json and checkpoint.pt, as its single-seed run.
+
 IMPL NOTES
 - Update order as in OTR / original IQL: V on min(Q_target) → actor with the *new* V → Q onto
   r + γ·mask·V_new(s') → Polyak on Q_target. CORL (algorithms/offline/iql.py) instead updates V,
   then Q with V(s') from *before* the V step, then the actor with the old advantage; it also uses
   PyTorch default init, log-std in [−20, 2] and per-dataset configs (ALGO_FACTS §1.4).
-- Speed: Adam is fused; the actor and Q steps share one backward and one optimizer call (disjoint
-  parameters and losses, so this equals two separate steps); batches are gathered on-device with a
-  torch.Generator; losses are read back only every --log-every steps. The twin critics are one
-  ensemble ([2, in, out] weights, one batched matmul per layer): as fast as two separate MLPs
-  here (2.0-2.2 ms fwd+bwd either way at batch 256), and it stacks further: `--seeds s_1 .. s_S`
-  trains S seeds on that member axis in one process (each seed as its single-seed run would
-  start, with its own batches, run folder, summary.json and checkpoint.pt). --precision bf16 and
-  --compile are opt-in speed-ups. See benchmarks/iql_update.py for measurements.
+- Speed (benchmarks/iql_update.py): fused Adam; the actor and Q steps share one backward and one
+  optimizer call (disjoint parameters, so this equals two steps); batches gathered on-device;
+  losses read back every --log-every steps; the twin critics are one batched matmul per layer.
+  --precision bf16 and --compile are opt-in.
+- The run's bookkeeping (flag checks, checkpoints, resume checks, summary.json, TensorBoard, W&B,
+  the run-folder lock) is bookkeeping.py's.
 
 Outputs in <out>/<env>__iql__<reward>__<seed>/: TensorBoard events, summary.json (scores per
 evaluation, avg4 = mean of the last four, timings) and checkpoint.pt (overwritten at every
@@ -29,13 +32,10 @@ Example: python iql.py --env hopper-medium-replay-local --reward segMatch --seed
 
 from __future__ import annotations
 
-import ctypes
 import dataclasses
 import functools
 import json
 import math
-import os
-import random
 import sys
 import time
 from dataclasses import dataclass
@@ -48,8 +48,8 @@ import torch.nn as nn
 import torch.nn.functional as F
 import tyro
 from torch.utils.tensorboard import SummaryWriter
-from tqdm import tqdm
 
+import bookkeeping as bk
 import offline_data
 import otirl_min
 
@@ -87,9 +87,13 @@ class Args:
     out: str = "results"  # results root: the run writes <out>/<env>__iql__<reward>__<seed>/
     device: str = "cpu"  # torch device
     resume: bool = False  # continue from the run's checkpoint (weights, optimizers, RNGs, step)
+    overwrite: bool = False  # replace the run already in the run folder (default: refuse)
     threads: int = 1  # torch CPU threads (1 is fastest when the other cores are busy)
     deterministic: bool = True  # torch deterministic algorithms on CUDA (CPU kernels already are)
     log_every: int = 1000  # updates between loss logs (each read of a loss is a host sync)
+    track: bool = False  # mirror the TensorBoard scalars to Weights & Biases (pip extra 'wandb')
+    wandb_project: str = "otirl-min"  # W&B project of --track
+    wandb_entity: str | None = None  # W&B team or user of --track (None: your default)
     # Algorithm (PAPER: Table 3 / OTR's IQL); None = the domain preset
     temperature: float | None = None  # inverse temperature β of the AWR weights exp(β·adv)
     expectile: float | None = None  # expectile τ of the value loss, in (0, 1)
@@ -106,32 +110,21 @@ class Args:
     compile: bool = False  # torch.compile the loss computations (needs a C++ compiler; ~1 min)
 
 
-class UsageError(Exception):
-    """A bad flag or a missing file: printed without a traceback by the command line."""
-
-
+UsageError = bk.UsageError
 # flag: (what it must be, the test); None (a preset not yet filled) is not checked.
-_AT_LEAST_1 = (">= 1", lambda v: v >= 1)
-_POSITIVE = ("> 0 and finite", lambda v: 0 < v < math.inf)
 CHECKS = {
-    **dict.fromkeys(["steps", "eval_every", "eval_episodes", "eval_max_steps"], _AT_LEAST_1),
-    **dict.fromkeys(["batch_size", "n_experts", "threads", "log_every"], _AT_LEAST_1),
-    **dict.fromkeys(["actor_lr", "critic_lr", "value_lr"], _POSITIVE),
+    **dict.fromkeys(["steps", "eval_every", "eval_episodes", "eval_max_steps"], bk.AT_LEAST_1),
+    **dict.fromkeys(["batch_size", "n_experts", "threads", "log_every"], bk.AT_LEAST_1),
+    **dict.fromkeys(["actor_lr", "critic_lr", "value_lr"], bk.POSITIVE),
     "hidden_dims": ("one or more sizes >= 1", lambda v: len(v) > 0 and min(v) >= 1),
     "expectile": ("in (0, 1)", lambda v: 0 < v < 1),
     "gamma": ("in [0, 1)", lambda v: 0 <= v < 1),
     "tau": ("in (0, 1]", lambda v: 0 < v <= 1),
     "actor_dropout": ("in [0, 1)", lambda v: 0 <= v < 1),
     "temperature": (">= 0 and finite", lambda v: 0 <= v < math.inf),
+    "seeds": ("one or more distinct seeds", lambda v: len(v) == len(set(v)) > 0),
 }
-
-
-def check_args(args: Args) -> None:
-    """Refuse values that would crash later or train on nonsense (NaN fails every test)."""
-    for name, (must, ok) in CHECKS.items():
-        value = getattr(args, name)
-        if value is not None and not ok(value):
-            raise UsageError(f"--{name.replace('_', '-')} must be {must}, got {value}")
+UNCHECKED = {"dataset", "seeds", "compile"}  # with bookkeeping's: resuming may change these
 
 
 def resolve(args: Args) -> Args:
@@ -145,7 +138,10 @@ def resolve(args: Args) -> Args:
     preset = {**PRESETS[info.domain], "eval_episodes": EVAL_EPISODES[info.domain]}
     filled = {k: v for k, v in preset.items() if getattr(args, k) is None}
     args = dataclasses.replace(args, **filled)
-    check_args(args)
+    bk.check_flags(args, CHECKS)
+    if args.track and args.seeds and len(args.seeds) > 1:
+        raise UsageError("--track follows one run per process: use it without stacked --seeds")
+    bk.check_tracking(args)
     return args
 
 
@@ -165,13 +161,8 @@ class Buffer:
 def split_batch(batch: torch.Tensor, obs_dim: int, act_dim: int):
     """Buffer rows -> obs, act, reward, mask, next_obs."""
     d, a = obs_dim, act_dim
-    obs, act, reward, mask = (
-        batch[..., :d],
-        batch[..., d : d + a],
-        batch[..., d + a],
-        batch[..., d + a + 1],
-    )
-    return obs, act, reward, mask, batch[..., -d:]
+    obs, act = batch[..., :d], batch[..., d : d + a]
+    return obs, act, batch[..., d + a], batch[..., d + a + 1], batch[..., -d:]
 
 
 def load_buffer(args: Args, info, rewards: np.ndarray | None = None) -> Buffer:
@@ -456,16 +447,7 @@ def evaluate(actor: GaussianPolicy, env, buffer: Buffer, args: Args, step: int, 
     return float(np.mean(returns))
 
 
-# ===== Checkpoints and summary (one checkpoint per seed, as a single-seed run writes it) =====
-UNCHECKED = {"out", "dataset", "device", "resume", "threads", "log_every", "seeds", "compile"}
-
-
-def atomic_write(path: Path, write) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    write(tmp)
-    os.replace(tmp, path)
-
-
+# ===== Checkpoints (one per seed, as a single-seed run writes it) =====
 def seed_slice(state, k: int, n_seeds: int):
     """Seed k's part of a state_dict (modules, Adam, scheduler): every tensor with a member axis
     of n_seeds·m rows keeps its m rows of seed k; scalars (Adam's step) and non-tensors stay."""
@@ -487,100 +469,23 @@ def seed_stack(states: list):
     return first
 
 
-def rng_state(gen: torch.Generator, device: str) -> dict:
-    np_name, np_keys, *np_rest = np.random.get_state()  # noqa: NPY002
-    state = {
-        "torch": torch.get_rng_state(),
-        "sampler": gen.get_state(),
-        "numpy": (np_name, torch.as_tensor(np_keys.astype(np.int64)), *np_rest),
-        "python": random.getstate(),
-    }
-    if device.startswith("cuda"):  # dropout on the GPU draws from the CUDA generator
-        state["cuda"] = torch.cuda.get_rng_state(device)
-    return state
-
-
-def set_rng_state(gen: torch.Generator, state: dict, device: str) -> None:
-    torch.set_rng_state(state["torch"])
-    gen.set_state(state["sampler"])
-    np_name, np_keys, *np_rest = state["numpy"]
-    np.random.set_state((np_name, np_keys.numpy().astype(np.uint32), *np_rest))  # noqa: NPY002
-    random.setstate(state["python"])
-    if "cuda" in state and device.startswith("cuda"):
-        torch.cuda.set_rng_state(state["cuda"].cpu(), device)
-
-
-def save_checkpoint(path: Path, agent: Agent, k: int, gen, buffer: Buffer, progress, args) -> None:
-    """Seed k's checkpoint (`args` with that seed): the same file a single-seed run writes."""
-    state = {n: seed_slice(getattr(agent, n).state_dict(), k, agent.n_seeds) for n in Agent.STATE}
-    state["rng"] = rng_state(gen, args.device)
-    state.update(progress=progress, rewards=buffer.rewards, data_hash=buffer.data_hash)
-    state["config"] = dataclasses.asdict(args)
-    atomic_write(path, lambda tmp: torch.save(state, tmp))
-
-
-def load_checkpoint(path: Path, args: Args) -> dict:
-    """The checkpoint of a run to resume, refused (one line) if unreadable or made otherwise."""
-    try:
-        ckpt = torch.load(path, weights_only=True, map_location=args.device)
-        config = ckpt["config"]
-    except Exception as e:  # truncated zip, unpickling error, missing keys: all "unreadable"
-        raise UsageError(
-            f"{path} is not a readable checkpoint ({type(e).__name__}: {str(e)[:120]}); "
-            "delete it to start again, or run without --resume"
-        ) from e
-    now = dataclasses.asdict(args)
-    diff = {
-        k: (v, now[k])
-        for k, v in config.items()
-        if k not in UNCHECKED and now[k] != v and not (isinstance(v, list) and tuple(v) == now[k])
-    }
-    if diff:
-        raise UsageError(f"--resume with settings that differ from the checkpoint's: {diff}")
-    return ckpt
-
-
-def restore(agent: Agent, gens: list, ckpts: list[dict], device: str) -> None:
-    """Stack the seeds' checkpoints back into the agent; each sampler gets its own RNG state."""
-    for name in Agent.STATE:
-        getattr(agent, name).load_state_dict(seed_stack([c[name] for c in ckpts]))
-    for gen, ckpt in zip(gens, ckpts, strict=True):
-        set_rng_state(gen, ckpt["rng"], device)
-
-
-def summary(args: Args, progress: dict, label_info: dict) -> dict:
-    scores = progress["history"]
-    last4 = [s["normalized_score"] for s in scores[-4:]]
-    train_s = progress["train_seconds"]
-    return {
-        "algo": ALGO,
-        "env": args.env,
-        "reward": args.reward,
-        "seed": args.seed,
-        "steps": progress["step"],
-        "total_steps": args.steps,
-        "normalized_scores": scores,
-        "normalized_score_avg4": float(np.mean(last4)) if last4 else None,  # PAPER: last 4
-        "normalized_score_last": last4[-1] if last4 else None,
-        "labeling_seconds": progress["labeling_seconds"],
-        "wall_seconds": progress["wall_seconds"],
-        "train_seconds": train_s,
-        "eval_seconds": progress["eval_seconds"],
-        "updates_per_second": progress["step"] / train_s if train_s > 0 else None,
-        "first_losses": progress.get("first_losses"),
-        "label_info": label_info,
-        "config": dataclasses.asdict(args),
-        "torch": torch.__version__,
-    }
-
-
-def write_summary(path: Path, payload: dict) -> None:
-    text = json.dumps(payload, indent=2, default=_jsonable)
-    atomic_write(path, lambda tmp: tmp.write_text(text))
-
-
-def _jsonable(x):
-    return x.tolist() if hasattr(x, "tolist") else str(x)
+def resume_checkpoints(per_seed: list[Args], dirs: list[Path]) -> list[dict] | None:
+    """Every seed's checkpoint at one common step, or None for a fresh start."""
+    paths = [d / bk.CHECKPOINT for d in dirs]
+    found = [p.exists() for p in paths]
+    if not per_seed[0].resume or not any(found):
+        if per_seed[0].resume:
+            print(f"iql.py: no checkpoint in {', '.join(map(str, dirs))}: starting afresh",
+                  file=sys.stderr)  # fmt: skip
+        return None
+    if not all(found):
+        missing = [str(d) for d, f in zip(dirs, found, strict=True) if not f]
+        raise UsageError(f"--resume: no checkpoint in {missing}; resume those seeds on their own")
+    ckpts = [bk.load_checkpoint(p, a, UNCHECKED) for p, a in zip(paths, per_seed, strict=True)]
+    steps = {c["progress"]["step"] for c in ckpts}
+    if len(steps) > 1:
+        raise UsageError(f"--resume: the seeds' checkpoints are at different steps {sorted(steps)}")
+    return ckpts
 
 
 # ===== Training =====
@@ -612,30 +517,20 @@ class Run:
         for k, s in enumerate(self.seeds):
             p = s.progress
             p["wall_seconds"] = p["wall_before"] + time.perf_counter() - self.started
-            save_checkpoint(s.dir / "checkpoint.pt", self.agent, k, s.gen, self.buffer, p, s.args)
-            write_summary(s.dir / "summary.json", self.summary(k))
+            nets = {n: seed_slice(getattr(self.agent, n).state_dict(), k, len(self.seeds))
+                    for n in Agent.STATE}  # fmt: skip
+            b = self.buffer
+            state = dict(nets, rng=bk.rng_state(s.args.device, s.gen), progress=p,
+                         rewards=b.rewards, data_hash=b.data_hash)  # fmt: skip
+            bk.save_checkpoint(s.dir / bk.CHECKPOINT, state, s.args)
+            bk.write_summary(s.dir / bk.SUMMARY, self.summary(k))
 
     def summary(self, k: int = 0) -> dict:
-        s = self.seeds[k]
-        return summary(s.args, s.progress, json.loads(s.progress["label_info"]))
-
-
-def new_progress(label_info: dict) -> dict:
-    """What a run has done so far; label_info is kept as JSON text (a checkpoint holds no dicts
-    of arbitrary objects)."""
-    times = dict(train_seconds=0.0, eval_seconds=0.0, wall_seconds=0.0)
-    labeling = label_info["labeling_seconds"]
-    text = json.dumps(label_info, default=_jsonable)
-    return dict(step=0, history=[], **times, labeling_seconds=labeling, label_info=text)
-
-
-def seed_everything(seed: int) -> None:
-    random.seed(seed)
-    np.random.seed(seed)  # noqa: NPY002
-    torch.manual_seed(seed)
+        return bk.score_summary(ALGO, self.seeds[k].args, self.seeds[k].progress)
 
 
 def log_losses(run: Run, losses: dict, step: int, sps: float) -> None:
+    bk.check_finite(losses, step)
     for k, s in enumerate(run.seeds):
         for name, v in losses.items():
             s.writer.add_scalar(f"losses/{name}", v[k].item(), step)
@@ -670,10 +565,8 @@ def sample_batch(run: Run) -> torch.Tensor:
 
 def train(run: Run) -> None:
     args, start = run.args, run.seeds[0].progress["step"]
-    interactive = sys.stderr.isatty()
     seeds = ",".join(str(s.args.seed) for s in run.seeds)
-    desc, every = f"{args.env} {args.reward} seed {seeds}", 1 if interactive else 60
-    bar = tqdm(total=args.steps, initial=start, desc=desc, mininterval=every)
+    bar = bk.progress_bar(args.steps, start, f"{args.env} {args.reward} seed {seeds}")
     t0, n0, sps = time.perf_counter(), start, 0.0
     for step in range(start + 1, args.steps + 1):
         losses = update(run.agent, sample_batch(run), args)
@@ -692,97 +585,38 @@ def train(run: Run) -> None:
     bar.close()
 
 
-def keep_freed_memory() -> None:
-    """Ask glibc to keep freed blocks instead of returning them to the OS: otherwise stacked-seed
-    activations (S x 256 x 256 floats, > 1 MB at S = 5) are fresh mmaps that page-fault on first
-    touch. Measured at S = 5: ~1200 minor page faults per update without it, none with it; the
-    time gain (8.1 -> 7.6 ms per seed-update before the bias and slicing fixes) is now within
-    noise (6.3-6.5 vs 6.2-6.8 ms, one short A/B). No effect where libc is not glibc."""
-    try:
-        libc = ctypes.CDLL("libc.so.6")
-    except OSError:
-        return
-    for option in (-1, -2, -3):  # M_TRIM_THRESHOLD, M_TOP_PAD, M_MMAP_THRESHOLD
-        libc.mallopt(option, 1 << 28)
-
-
-def setup_device(args: Args) -> None:
-    torch.set_num_threads(args.threads)
-    keep_freed_memory()
-    if args.device.startswith("cuda"):
-        # cuBLAS needs this set before CUDA starts for deterministic algorithms; the CPU kernels
-        # used here are deterministic already (tests check bitwise equality).
-        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
-        if not torch.cuda.is_available():
-            raise UsageError(f"--device {args.device}: CUDA is not available in this torch build")
-        if args.deterministic:
-            torch.use_deterministic_algorithms(True)
-
-
-def run_seeds(args: Args) -> list[Args]:
-    """The flags of each seed: --seeds s_1 .. s_S, else --seed."""
-    seeds = args.seeds if args.seeds else (args.seed,)
-    if len(set(seeds)) != len(seeds):
-        raise UsageError(f"--seeds must be distinct, got {list(seeds)}")
-    return [dataclasses.replace(args, seed=s, seeds=None) for s in seeds]
-
-
-def resume_checkpoints(per_seed: list[Args], dirs: list[Path]) -> list[dict] | None:
-    """Every seed's checkpoint at one common step, or None for a fresh start."""
-    paths = [d / "checkpoint.pt" for d in dirs]
-    found = [p.exists() for p in paths]
-    if not per_seed[0].resume or not any(found):
-        if per_seed[0].resume:
-            print(
-                f"iql.py: no checkpoint in {', '.join(map(str, dirs))}: starting afresh",
-                file=sys.stderr,
-            )
-        return None
-    if not all(found):
-        missing = [str(d) for d, f in zip(dirs, found, strict=True) if not f]
-        raise UsageError(f"--resume: no checkpoint in {missing}; resume those seeds on their own")
-    ckpts = [load_checkpoint(p, a) for p, a in zip(paths, per_seed, strict=True)]
-    steps = {c["progress"]["step"] for c in ckpts}
-    if len(steps) > 1:
-        raise UsageError(f"--resume: the seeds' checkpoints are at different steps {sorted(steps)}")
-    return ckpts
-
-
 def start_run(args: Args) -> Run:
     """Resolve flags, load (or resume) everything a run needs and open each seed's outputs."""
     started = time.perf_counter()
     args = resolve(args)
-    setup_device(args)
+    bk.setup_device(args)
     info = offline_data.dataset_info(args.env)
-    per_seed = run_seeds(args)
+    per_seed = [dataclasses.replace(args, seed=s, seeds=None) for s in args.seeds or (args.seed,)]
     dirs = [Path(args.out) / f"{args.env}__{ALGO}__{args.reward}__{a.seed}" for a in per_seed]
+    for d in dirs:
+        bk.claim_run_dir(d, args)
     ckpts = resume_checkpoints(per_seed, dirs)
-    seed_everything(per_seed[0].seed)
+    bk.seed_everything(per_seed[0].seed)
     buffer = load_buffer(args, info, None if ckpts is None else ckpts[0]["rewards"].numpy())
-    if ckpts is not None and any(c.get("data_hash") != buffer.data_hash for c in ckpts):
-        raise UsageError(
-            f"--resume: the dataset differs from the one in {dirs[0]} was trained on (content "
-            "hash); resume with the same file, or start a new run without --resume"
-        )
+    for c, d in zip(ckpts or [], dirs, strict=False):
+        bk.check_data_hash(c, buffer.data_hash, d)
     seeds = tuple(a.seed for a in per_seed)
     agent = make_agent(info.obs_dim, info.act_dim, args, seeds)
     gens = [torch.Generator(device=args.device).manual_seed(s) for s in seeds]
-    progress = [new_progress(buffer.label_info) for _ in seeds]
+    progress = [bk.new_progress(buffer.label_info) for _ in seeds]
     if ckpts is not None:
-        restore(agent, gens, ckpts, args.device)
+        for name in Agent.STATE:
+            getattr(agent, name).load_state_dict(seed_stack([c[name] for c in ckpts]))
+        for gen, ckpt in zip(gens, ckpts, strict=True):
+            bk.set_rng_state(ckpt["rng"], args.device, gen)
         progress = [c["progress"] for c in ckpts]
     else:
-        seed_everything(seeds[0])  # dropout draws from here, as in a single-seed run
+        bk.seed_everything(seeds[0])  # dropout draws from here, as in a single-seed run
     outputs = []
     for a, d, gen, p in zip(per_seed, dirs, gens, progress, strict=True):
         p["wall_before"] = p["wall_seconds"]
-        d.mkdir(parents=True, exist_ok=True)
-        writer = SummaryWriter(str(d), purge_step=p["step"])
-        if p["step"] == 0:
-            table = "\n".join(f"|{k}|{v}|" for k, v in dataclasses.asdict(a).items())
-            writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + table)
-        env = offline_data.make_env(info, seed=a.seed)
-        outputs.append(SeedRun(a, d, gen, env, writer, p))
+        writer = bk.open_writer(d, a, p["step"])
+        outputs.append(SeedRun(a, d, gen, offline_data.make_env(info, seed=a.seed), writer, p))
     return Run(args, info, agent, buffer, outputs, started)
 
 
@@ -792,7 +626,7 @@ def main(args: Args) -> dict | list[dict]:
     run = start_run(args)
     train(run)
     for s in run.seeds:
-        s.writer.close()
+        bk.close_writer(s.writer, s.args)
         s.env.close()
     run.save()
     summaries = [run.summary(k) for k in range(len(run.seeds))]
@@ -800,14 +634,10 @@ def main(args: Args) -> dict | list[dict]:
 
 
 def cli() -> None:
-    try:
+    with bk.one_line_errors("iql.py"):
         result = main(tyro.cli(Args))
-        result = result if isinstance(result, list) else [result]
-    except UsageError as e:
-        print(f"iql.py: error: {e}", file=sys.stderr)
-        sys.exit(2)
     keys = ("env", "reward", "seed", "steps", "normalized_score_avg4")
-    for summary_k in result:
+    for summary_k in result if isinstance(result, list) else [result]:
         print(json.dumps({k: summary_k[k] for k in keys}))
 
 
