@@ -42,9 +42,10 @@ METHODS = ("oracle", "ot", "temporalOT", "segMatch", "minDist")  # the paper's c
 NOT_IRL = ("oracle", "bc")  # never highlighted
 BOLD_POINTS = 5.0  # PAPER: bold marks the best; we bold within 5 points of it (works for any sign)
 # Config fields that change no result: where a run writes, how fast it runs, how it was started.
-# The learners' --resume checks skip the same fields (iql.py, rebrac.py and drqv2.py UNCHECKED).
+# The learners' --resume checks skip the same fields (bookkeeping.UNCHECKED and their own).
 NOT_RESULT = {"out", "dataset", "device", "resume", "threads", "log_every", "seed", "seeds"}
 NOT_RESULT |= {"compile", "grid", "grid_seeds", "capture_video", "demo_dir", "deterministic"}
+NOT_RESULT |= {"overwrite", "track", "wandb_project", "wandb_entity"}
 DOMAINS = {"hopper": "MuJoCo", "halfcheetah": "MuJoCo", "walker2d": "MuJoCo", "pen": "Adroit"}
 DOMAINS |= {"door": "Adroit", "hammer": "Adroit", "relocate": "Adroit", "antmaze": "Antmaze"}
 # MetaWorld task -> the paper's row name (Table 12 writes the v2 names, basketball v3).
