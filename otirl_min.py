@@ -292,6 +292,20 @@ def temporal_ot_reward(
     return _transport_reward(C, mask, epsilon, n_iters, tol, return_error)
 
 
+def ot_plan(states, expert, metric="cosine", epsilon=0.01, n_iters=100):
+    """(mu*, C), both (T, T_e): the plan and cost of `ot_reward`, r_i = -sum_j C_ij mu*_ij."""
+    C = cost_matrix(states, expert, metric)
+    return sinkhorn(C, epsilon, n_iters), C
+
+
+def temporal_ot_plan(
+    states, expert, metric="cosine", context=3, mask_width=10, epsilon=0.01, n_iters=100
+):
+    """(mu*, C~): the band-masked plan and context cost of `temporal_ot_reward`."""
+    C = context_cost(cost_matrix(states, expert, metric), context)
+    return sinkhorn(C, epsilon, n_iters, mask=band_mask(*C.shape, mask_width)), C
+
+
 # ===== 4. Optimisation-free labelers: Min-Dist, Seg-match, windows =====
 def min_dist_reward(states, expert, metric="cosine", method="brute") -> np.ndarray:
     """Min-Dist (paper §4.1): r_t = -min_{s^e in tau^e} Dist(s_t, s^e).
@@ -350,6 +364,18 @@ def seg_match_reward(states, expert, metric="cosine") -> np.ndarray:
     """Seg-match (paper §4.2): r_t = -min_{s^e in Gamma_t} Dist(s_t, s^e), O(T d) overall."""
     states, expert = _checked_unit(states, expert, metric)
     return -_window_min_dist(states, expert, segment_bounds(len(states), len(expert)), metric)
+
+
+def matched_expert_index(states, expert, metric="cosine", bounds=None) -> np.ndarray:
+    """(T,) index j of the expert state whose distance Min-Dist (bounds None: all of tau^e) or
+    Seg-match (bounds = segment_bounds(T, T_e): j in [start_t, end_t)) takes as r_t = -Dist."""
+    C = cost_matrix(states, expert, metric)  # T x T_e in memory: for one trajectory, not a dataset
+    if bounds is not None:
+        bounds, j = np.asarray(bounds), np.arange(C.shape[1])
+        if bounds.shape != (len(C), 2):
+            raise ValueError(f"bounds must be ({len(C)}, 2) [start, end) pairs, got {bounds.shape}")
+        C = np.where((j >= bounds[:, :1]) & (j < bounds[:, 1:]), C, np.inf)
+    return C.argmin(axis=1)
 
 
 def window_reward(states, expert, a: int, b: float, c: int, metric="cosine") -> np.ndarray:
