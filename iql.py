@@ -568,21 +568,21 @@ def train(run: Run) -> None:
     seeds = ",".join(str(s.args.seed) for s in run.seeds)
     bar = bk.progress_bar(args.steps, start, f"{args.env} {args.reward} seed {seeds}")
     t0, n0, sps = time.perf_counter(), start, 0.0
-    for step in range(start + 1, args.steps + 1):
-        losses = update(run.agent, sample_batch(run), args)
-        if step == 1:  # kept in summary.json: same seed -> same first losses
-            for k, s in enumerate(run.seeds):
-                s.progress["first_losses"] = {name: v[k].item() for name, v in losses.items()}
-        if step % args.log_every == 0 or step == args.steps:
-            sps = (step - n0) / (time.perf_counter() - t0)
-            log_losses(run, losses, step, sps)
-            bar.update(step - bar.n)
-            bar.set_postfix(SPS=f"{sps:.0f}", refresh=False)
-        if step % args.eval_every == 0 or step == args.steps:
-            scores = evaluate_and_save(run, step, time.perf_counter() - t0)
-            bar.set_postfix(SPS=f"{sps:.0f}", score=" ".join(f"{x:.1f}" for x in scores))
-            t0, n0 = time.perf_counter(), step
-    bar.close()
+    with bar:  # closed (its line ended) also when a check stops the run
+        for step in range(start + 1, args.steps + 1):
+            losses = update(run.agent, sample_batch(run), args)
+            if step == 1:  # kept in summary.json: same seed -> same first losses
+                for k, s in enumerate(run.seeds):
+                    s.progress["first_losses"] = {name: v[k].item() for name, v in losses.items()}
+            if step % args.log_every == 0 or step == args.steps:
+                sps = (step - n0) / (time.perf_counter() - t0)
+                log_losses(run, losses, step, sps)
+                bar.update(step - bar.n)
+                bar.set_postfix(SPS=f"{sps:.0f}", refresh=False)
+            if step % args.eval_every == 0 or step == args.steps:
+                scores = evaluate_and_save(run, step, time.perf_counter() - t0)
+                bar.set_postfix(SPS=f"{sps:.0f}", score=" ".join(f"{x:.1f}" for x in scores))
+                t0, n0 = time.perf_counter(), step
 
 
 def start_run(args: Args) -> Run:

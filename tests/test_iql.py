@@ -367,3 +367,84 @@ def test_compiled_losses_equal_eager_ones():
         got = iql.update(compiled, batch, dataclasses.replace(args, compile=True))
         for name, v in expected.items():
             torch.testing.assert_close(got[name], v, rtol=1e-5, atol=1e-6)
+
+
+# ----- the numbers and the run folder's rules (issue 21: the bookkeeping moved, no number moved)
+# A tiny stacked run's first losses and scores, recorded bit for bit from iql.py before it moved
+# onto bookkeeping.py (commit 1a3e4b4); a reshaping of the file must reproduce them exactly.
+OLD_CODE_NUMBERS = [
+    ({"value_loss": 0.051752179861068726, "actor_loss": 2.0756123065948486,
+      "critic_loss": 71287.6484375, "advantage": -0.3179381489753723},
+     [0.7506498443876665, 0.7519853909636711]),
+    ({"value_loss": 1.140984296798706, "actor_loss": 2.2000811100006104,
+      "critic_loss": 70310.265625, "advantage": -1.354037880897522},
+     [0.7315679507265873, 0.7339573118018001]),
+]  # fmt: skip
+
+
+def tiny_args(tiny: Path, out: Path, **kw) -> iql.Args:
+    base = dict(env=ENV, dataset=str(tiny), out=str(out), steps=40, eval_every=20, eval_episodes=1,
+                eval_max_steps=20, hidden_dims=(32, 32), batch_size=32, log_every=20)  # fmt: skip
+    return iql.Args(**{**base, **kw})
+
+
+def test_numbers_equal_the_old_codes_bit_for_bit(tiny, tmp_path):
+    result = iql.main(tiny_args(tiny, tmp_path, reward="segMatch", seeds=(0, 1)))
+    got = [(r["first_losses"], [s["normalized_score"] for s in r["normalized_scores"]])
+           for r in result]  # fmt: skip
+    assert got == OLD_CODE_NUMBERS
+
+
+def test_a_run_folder_holds_one_configuration(tiny, tmp_path):
+    iql.main(tiny_args(tiny, tmp_path, steps=20))
+    with pytest.raises(iql.UsageError, match="already holds a run.*--resume.*--out.*--overwrite"):
+        iql.main(tiny_args(tiny, tmp_path, steps=20, gamma=0.5))
+    again = iql.main(tiny_args(tiny, tmp_path, steps=20, gamma=0.5, overwrite=True))
+    assert again["config"]["gamma"] == 0.5
+    assert len(list(run_dir(tmp_path, "oracle").glob("events.out.tfevents.*"))) == 1
+
+
+def test_one_process_per_run_folder(tiny, tmp_path):
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import bookkeeping as bk, sys, time; from pathlib import Path; "
+         "from types import SimpleNamespace as A; "
+         f"bk.claim_run_dir(Path({str(run_dir(tmp_path, 'oracle'))!r}), A(resume=False)); "
+         "print('locked', flush=True); time.sleep(60)"],
+        cwd=ROOT, stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        with pytest.raises(iql.UsageError, match="in use by another process"):
+            iql.main(tiny_args(tiny, tmp_path))
+    finally:
+        holder.kill()
+        holder.wait()
+
+
+def test_a_diverging_run_stops_with_one_line(tiny, tmp_path, monkeypatch, capsys):
+    flags = ["--env", ENV, "--dataset", str(tiny), "--out", str(tmp_path), "--critic-lr", "1e30",
+             *SMALL[:5], "--steps", "40", "--eval-every", "20", "--log-every", "10",
+             "--eval-episodes", "1", "--eval-max-steps", "5"]  # fmt: skip
+    monkeypatch.setattr(sys, "argv", ["iql.py", *flags])
+    with pytest.raises(SystemExit) as exit_info:
+        iql.cli()
+    err = capsys.readouterr().err.replace("\r", "\n").splitlines()  # tqdm's bar ends in \r
+    assert exit_info.value.code == 1 and "Traceback" not in "\n".join(err)
+    assert any(line.startswith("iql.py: error: step ") and "not finite" in line for line in err)
+    summary = run_dir(tmp_path, "oracle") / "summary.json"
+    assert not summary.exists() or "NaN" not in summary.read_text()
+
+
+@pytest.mark.parametrize(
+    "flags, message",
+    [(["--seeds"], "--seeds must be one or more distinct seeds"),
+     (["--device", "tpu"], "--device tpu is not usable"),
+     (["--device", "nonsense"], "--device nonsense is not usable")],
+)  # fmt: skip
+def test_seeds_without_values_and_unusable_devices(flags, message, tmp_path, monkeypatch, capsys):
+    argv = ["iql.py", "--env", ENV, "--dataset", "/nonexistent.hdf5", "--out", str(tmp_path)]
+    monkeypatch.setattr(sys, "argv", [*argv, *flags])
+    with pytest.raises(SystemExit) as exit_info:
+        iql.cli()
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2 and message in err and len(err.strip().splitlines()) == 1
