@@ -371,7 +371,7 @@ def test_compiled_losses_equal_eager_ones():
 
 # ----- the numbers and the run folder's rules (issue 21: the bookkeeping moved, no number moved)
 # A tiny stacked run's first losses and scores, recorded bit for bit from iql.py before it moved
-# onto bookkeeping.py (commit 1a3e4b4); a reshaping of the file must reproduce them exactly.
+# onto bookkeeping.py (commit 217688c); a reshaping of the file must reproduce them exactly.
 OLD_CODE_NUMBERS = [
     ({"value_loss": 0.051752179861068726, "actor_loss": 2.0756123065948486,
       "critic_loss": 71287.6484375, "advantage": -0.3179381489753723},
