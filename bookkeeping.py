@@ -175,12 +175,14 @@ def claim_run_dir(run_dir: Path, args) -> None:
         ) from e
     _LOCKS[key] = lock
     files = [p for p in run_dir.iterdir() if p.name != LOCK]
-    if not files:
-        return
     if getattr(args, "overwrite", False):
         for p in files:
             shutil.rmtree(p) if p.is_dir() else p.unlink()
-    elif not args.resume:
+    # A run is there once it saved (checkpoint.pt or summary.json); events alone are a run killed
+    # before its first save, which a fresh start's purge_step=0 hides in TensorBoard.
+    if getattr(args, "overwrite", False) or not any(p.name in (CHECKPOINT, SUMMARY) for p in files):
+        return
+    if not args.resume:
         raise UsageError(
             f"{run_dir} already holds a run: continue it with --resume, write to another --out, "
             "or replace it with --overwrite"

@@ -88,8 +88,9 @@ def test_atomic_write_uses_a_per_process_temporary(tmp_path, monkeypatch):
 def test_a_run_folder_holds_one_configuration(tmp_path):
     run = tmp_path / "env__algo__ot__0"
     bk.claim_run_dir(run, Args())  # a fresh folder
-    (run / "summary.json").write_text("{}")
     (run / "events.out.tfevents.1").write_text("")
+    bk.claim_run_dir(run, Args())  # killed before its first save: nothing to resume
+    (run / "summary.json").write_text("{}")
     with pytest.raises(bk.UsageError, match="already holds a run") as e:
         bk.claim_run_dir(run, Args())
     assert all(w in str(e.value) for w in ("--resume", "--out", "--overwrite"))
