@@ -16,7 +16,10 @@ API (in the order a learner meets it)
 - atomic_write(path, write): write(tmp) then rename; tmp is `<name>.<pid>.tmp`.
 - save_checkpoint(path, state, args) / load_checkpoint(path, args, unchecked): the state plus
   the run's config; loading refuses (one line) an unreadable file or other settings, except the
-  flags that change no result (UNCHECKED, plus the learner's own); check_data_hash(ckpt, h, path).
+  flags that change no result (UNCHECKED, plus the learner's own); check_data_hash(ckpt, h, path);
+  resume_checkpoints(dirs, args, unchecked, prog): every run folder's checkpoint at one step (a
+  run of S stacked seeds writes S single-seed folders); seed_slice / seed_stack: seed k's part of
+  a stacked state_dict, and back.
 - check_finite(losses, step): at the log interval, stop with Diverged naming the step and loss.
 - new_progress(label_info), score_summary(...), write_summary(path, payload): what an offline
   run has done, its summary.json (strict JSON: NaN and inf are written as null).
@@ -233,6 +236,47 @@ def load_checkpoint(path: Path, args, unchecked: set = frozenset()) -> dict:
     if diff:
         raise UsageError(f"--resume with settings that differ from the checkpoint's: {diff}")
     return ckpt
+
+
+def resume_checkpoints(dirs: list[Path], args: list, unchecked: set, prog: str) -> list | None:
+    """With --resume, the checkpoint of every run folder (one per stacked seed, with that seed's
+    `args`), all at one step; None for a fresh start."""
+    paths = [d / CHECKPOINT for d in dirs]
+    found = [p.exists() for p in paths]
+    if not args[0].resume or not any(found):
+        if args[0].resume:
+            shown = ", ".join(map(str, dirs))
+            print(f"{prog}: no checkpoint in {shown}: starting afresh", file=sys.stderr)
+        return None
+    if not all(found):
+        missing = [str(d) for d, f in zip(dirs, found, strict=True) if not f]
+        raise UsageError(f"--resume: no checkpoint in {missing}; resume those seeds on their own")
+    ckpts = [load_checkpoint(p, a, unchecked) for p, a in zip(paths, args, strict=True)]
+    steps = {c["progress"]["step"] for c in ckpts}
+    if len(steps) > 1:
+        raise UsageError(f"--resume: the seeds' checkpoints are at different steps {sorted(steps)}")
+    return ckpts
+
+
+def seed_slice(state, k: int, n_seeds: int):
+    """Seed k's part of a stacked run's state_dict (modules, Adam, scheduler): every tensor with a
+    member axis of n_seeds·m rows keeps its m rows of seed k; scalars (Adam's step) stay."""
+    if isinstance(state, dict):
+        return {key: seed_slice(v, k, n_seeds) for key, v in state.items()}
+    if isinstance(state, torch.Tensor) and state.dim() > 0:
+        m = state.shape[0] // n_seeds
+        return state[k * m : (k + 1) * m].clone()
+    return state
+
+
+def seed_stack(states: list):
+    """The inverse of seed_slice: per-seed state_dicts -> one stacked state_dict."""
+    first = states[0]
+    if isinstance(first, dict):
+        return {key: seed_stack([s[key] for s in states]) for key in first}
+    if isinstance(first, torch.Tensor) and first.dim() > 0:
+        return torch.cat(states)
+    return first
 
 
 def check_data_hash(ckpt: dict, data_hash: str, path: Path) -> None:

@@ -36,7 +36,6 @@ import dataclasses
 import functools
 import json
 import math
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -447,47 +446,6 @@ def evaluate(actor: GaussianPolicy, env, buffer: Buffer, args: Args, step: int, 
     return float(np.mean(returns))
 
 
-# ===== Checkpoints (one per seed, as a single-seed run writes it) =====
-def seed_slice(state, k: int, n_seeds: int):
-    """Seed k's part of a state_dict (modules, Adam, scheduler): every tensor with a member axis
-    of n_seeds·m rows keeps its m rows of seed k; scalars (Adam's step) and non-tensors stay."""
-    if isinstance(state, dict):
-        return {key: seed_slice(v, k, n_seeds) for key, v in state.items()}
-    if isinstance(state, torch.Tensor) and state.dim() > 0:
-        m = state.shape[0] // n_seeds
-        return state[k * m : (k + 1) * m].clone()
-    return state
-
-
-def seed_stack(states: list):
-    """The inverse of seed_slice: per-seed state_dicts -> one stacked state_dict."""
-    first = states[0]
-    if isinstance(first, dict):
-        return {key: seed_stack([s[key] for s in states]) for key in first}
-    if isinstance(first, torch.Tensor) and first.dim() > 0:
-        return torch.cat(states)
-    return first
-
-
-def resume_checkpoints(per_seed: list[Args], dirs: list[Path]) -> list[dict] | None:
-    """Every seed's checkpoint at one common step, or None for a fresh start."""
-    paths = [d / bk.CHECKPOINT for d in dirs]
-    found = [p.exists() for p in paths]
-    if not per_seed[0].resume or not any(found):
-        if per_seed[0].resume:
-            print(f"iql.py: no checkpoint in {', '.join(map(str, dirs))}: starting afresh",
-                  file=sys.stderr)  # fmt: skip
-        return None
-    if not all(found):
-        missing = [str(d) for d, f in zip(dirs, found, strict=True) if not f]
-        raise UsageError(f"--resume: no checkpoint in {missing}; resume those seeds on their own")
-    ckpts = [bk.load_checkpoint(p, a, UNCHECKED) for p, a in zip(paths, per_seed, strict=True)]
-    steps = {c["progress"]["step"] for c in ckpts}
-    if len(steps) > 1:
-        raise UsageError(f"--resume: the seeds' checkpoints are at different steps {sorted(steps)}")
-    return ckpts
-
-
 # ===== Training =====
 @dataclass
 class SeedRun:
@@ -517,7 +475,7 @@ class Run:
         for k, s in enumerate(self.seeds):
             p = s.progress
             p["wall_seconds"] = p["wall_before"] + time.perf_counter() - self.started
-            nets = {n: seed_slice(getattr(self.agent, n).state_dict(), k, len(self.seeds))
+            nets = {n: bk.seed_slice(getattr(self.agent, n).state_dict(), k, len(self.seeds))
                     for n in Agent.STATE}  # fmt: skip
             b = self.buffer
             state = dict(nets, rng=bk.rng_state(s.args.device, s.gen), progress=p,
@@ -595,7 +553,7 @@ def start_run(args: Args) -> Run:
     dirs = [Path(args.out) / f"{args.env}__{ALGO}__{args.reward}__{a.seed}" for a in per_seed]
     for d in dirs:
         bk.claim_run_dir(d, args)
-    ckpts = resume_checkpoints(per_seed, dirs)
+    ckpts = bk.resume_checkpoints(dirs, per_seed, UNCHECKED, "iql.py")
     bk.seed_everything(per_seed[0].seed)
     buffer = load_buffer(args, info, None if ckpts is None else ckpts[0]["rewards"].numpy())
     for c, d in zip(ckpts or [], dirs, strict=False):
@@ -606,7 +564,7 @@ def start_run(args: Args) -> Run:
     progress = [bk.new_progress(buffer.label_info) for _ in seeds]
     if ckpts is not None:
         for name in Agent.STATE:
-            getattr(agent, name).load_state_dict(seed_stack([c[name] for c in ckpts]))
+            getattr(agent, name).load_state_dict(bk.seed_stack([c[name] for c in ckpts]))
         for gen, ckpt in zip(gens, ckpts, strict=True):
             bk.set_rng_state(ckpt["rng"], args.device, gen)
         progress = [c["progress"] for c in ckpts]

@@ -18,6 +18,7 @@ from pathlib import Path
 import pytest
 import torch
 
+import bookkeeping as bk
 import iql
 from tests.d4rl_fixtures import write_tiny_d4rl
 
@@ -134,7 +135,7 @@ def test_stacked_seeds_start_and_update_as_their_single_seed_runs():
     singles = [iql.make_agent(11, 3, args, (s,)) for s in seeds]
     for name in ("vf", "actor", "qf", "q_target"):
         for k, single in enumerate(singles):
-            part = iql.seed_slice(getattr(stacked, name).state_dict(), k, 3)
+            part = bk.seed_slice(getattr(stacked, name).state_dict(), k, 3)
             for key, v in getattr(single, name).state_dict().items():
                 assert torch.equal(part[key], v), (name, key, k)
     batches = torch.randn(5, 3, 64, 2 * 11 + 3 + 2)
@@ -146,13 +147,11 @@ def test_stacked_seeds_start_and_update_as_their_single_seed_runs():
             for name, v in single_losses.items():
                 torch.testing.assert_close(losses[name][k : k + 1], v, rtol=1e-4, atol=1e-6)
     for k, single in enumerate(singles):
-        part = iql.seed_slice(stacked.actor.state_dict(), k, 3)
+        part = bk.seed_slice(stacked.actor.state_dict(), k, 3)
         for key, v in single.actor.state_dict().items():
             torch.testing.assert_close(part[key], v, rtol=1e-4, atol=1e-6)
-    opt_part = iql.seed_slice(stacked.aq_opt.state_dict(), 1, 3)
-    restacked = iql.seed_stack(
-        [iql.seed_slice(stacked.aq_opt.state_dict(), k, 3) for k in range(3)]
-    )
+    opt_part = bk.seed_slice(stacked.aq_opt.state_dict(), 1, 3)
+    restacked = bk.seed_stack([bk.seed_slice(stacked.aq_opt.state_dict(), k, 3) for k in range(3)])
     assert torch.equal(
         restacked["state"][0]["exp_avg"], stacked.aq_opt.state_dict()["state"][0]["exp_avg"]
     )
