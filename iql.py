@@ -7,21 +7,18 @@ policy extraction and twin Q critics regressed onto r + γ·mask·V(s'). The pap
 OTR's IQL, state normalization on MuJoCo and Adroit, is part of the domain presets below.
 
 Reading order: Args and the presets, the data, the networks, the pure losses, `update` (one IQL
-step), the training loop. A single seed is the plain case: every network has a leading member axis
-of size 1 (2 for the twin critics); `--seeds s_1 .. s_S` stacks S seeds on that axis in one process,
-each with its own batches, run folder, summary.json and checkpoint.pt, as its single-seed run.
+step), the training loop; the run's bookkeeping (checks, checkpoints, summary.json, TensorBoard)
+is bookkeeping.py's. One seed is the plain case: every network has a member axis of size 1 (2 for
+the twin critics); `--seeds s_1 .. s_S` stacks S seeds on it in one process, each writing the run
+folder, summary.json and checkpoint.pt of its single-seed run.
 
 IMPL NOTES
 - Update order as in OTR / original IQL: V on min(Q_target) → actor with the *new* V → Q onto
   r + γ·mask·V_new(s') → Polyak on Q_target. CORL (algorithms/offline/iql.py) instead updates V,
   then Q with V(s') from *before* the V step, then the actor with the old advantage; it also uses
   PyTorch default init, log-std in [−20, 2] and per-dataset configs (ALGO_FACTS §1.4).
-- Speed (benchmarks/iql_update.py): fused Adam; the actor and Q steps share one backward and one
-  optimizer call (disjoint parameters, so this equals two steps); batches gathered on-device;
-  losses read back every --log-every steps; the twin critics are one batched matmul per layer.
-  --precision bf16 and --compile are opt-in.
-- The run's bookkeeping (flag checks, checkpoints, resume checks, summary.json, TensorBoard, W&B,
-  the run-folder lock) is bookkeeping.py's.
+- Speed (benchmarks/iql_update.py): fused Adam; one backward and optimizer call for the actor and
+  Q (disjoint parameters: equal to two steps); on-device batches; losses read every --log-every.
 
 Outputs in <out>/<env>__iql__<reward>__<seed>/: TensorBoard events, summary.json (scores per
 evaluation, avg4 = mean of the last four, timings) and checkpoint.pt (overwritten at every

@@ -66,6 +66,8 @@ class Config:
     threads: int = 1
     compile: bool = True
     """also time stacked S with --compile (needs a C++ compiler, ~1 min to compile)"""
+    func: bool = False
+    """only compare iql.py's EnsembleMLP with torch.func over nn.Sequential (S = 1 and --seeds)"""
 
 
 # ----- (b) CORL-style update (structure of CORL's algorithms/offline/iql.py) -----
@@ -268,7 +270,6 @@ def update_gemms(b: int, d: int, a: int, h: int) -> list[tuple[int, int, int]]:
 
 def main(cfg: Config) -> dict:
     torch.set_num_threads(cfg.threads)
-    iql.keep_freed_memory()  # as iql.py runs (the same allocator for every variant)
     torch.manual_seed(0)
     d, a, b = cfg.obs_dim, cfg.act_dim, cfg.batch_size
     args = iql.resolve(iql.Args(env="hopper-medium-v2", hidden_dims=(cfg.hidden, cfg.hidden)))
@@ -350,5 +351,114 @@ def main(cfg: Config) -> dict:
     return {"median_ms": med, "min_ms": best, "gflop": flops / 1e9}
 
 
+# ----- (f) torch.func: plain nn.Sequential MLPs, stacked by stack_module_state + vmap -----
+class FuncIQL:
+    """iql.update's maths on ordinary `iql.mlp` networks, S seeds (2S critics) stacked the way
+    the library stacks models: torch.func.stack_module_state, functional_call, vmap; the same
+    fused Adams (actor + Q in one), cosine schedule and Polyak as iql.update."""
+
+    def __init__(self, d: int, a: int, h: tuple, n_seeds: int, args: iql.Args):
+        def stacked(make, n):
+            models = [make() for _ in range(n)]
+            params, _ = torch.func.stack_module_state(models)
+            base = copy.deepcopy(models[0]).to("meta")
+            call = lambda p, x: torch.func.functional_call(base, p, (x,))  # noqa: E731
+            return params, torch.vmap(call)
+
+        self.v, self.v_fn = stacked(lambda: iql.mlp(d, 1, h), n_seeds)
+        self.pi, self.pi_fn = stacked(lambda: iql.mlp(d, a, h), n_seeds)
+        self.q, self.q_fn = stacked(lambda: iql.mlp(d + a, 1, h), 2 * n_seeds)
+        self.q_t = {k: v.detach().clone() for k, v in self.q.items()}
+        self.log_std = torch.zeros(n_seeds, 1, a, requires_grad=True)
+        self.d, self.a, self.args = d, a, args
+        self.v_opt = torch.optim.Adam(self.v.values(), lr=args.value_lr, fused=True)
+        groups = [{"params": [*self.pi.values(), self.log_std], "lr": args.actor_lr},
+                  {"params": list(self.q.values()), "lr": args.critic_lr}]  # fmt: skip
+        self.aq_opt = torch.optim.Adam(groups, fused=True)
+        cosine = lambda t: 0.5 * (1 + math.cos(math.pi * min(t, args.steps) / args.steps))  # noqa: E731
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(self.aq_opt, [cosine, lambda t: 1.0])
+        self.losses = (self.value_losses, self.policy_and_q_losses)
+
+    def twin_q(self, params, obs, act):
+        x = torch.cat([obs, act], -1).repeat_interleave(2, dim=0)
+        return self.q_fn(params, x).squeeze(-1).unflatten(0, (-1, 2))
+
+    def value_losses(self, obs, act):
+        with torch.no_grad():
+            q = self.twin_q(self.q_t, obs, act).min(-2).values
+        v_pred = self.v_fn(self.v, obs).squeeze(-1)
+        return q, iql.expectile_loss(q - v_pred, self.args.expectile)
+
+    def policy_and_q_losses(self, obs, act, reward, mask, next_obs, q):
+        args = self.args
+        with torch.no_grad():
+            v, next_v = self.v_fn(self.v, torch.cat([obs, next_obs], -2)).squeeze(-1).chunk(2, -1)
+        weights = iql.awr_weights(q - v, args.temperature)
+        target = iql.td_target(reward, mask, next_v, args.gamma)
+        mean = torch.tanh(self.pi_fn(self.pi, obs))
+        log_std = self.log_std.clamp(iql.LOG_STD_MIN, iql.LOG_STD_MAX)
+        a_loss = iql.actor_loss(weights, iql.gaussian_log_prob(act, mean, log_std))
+        return a_loss, iql.critic_loss(self.twin_q(self.q, obs, act), target)
+
+    def compile(self) -> FuncIQL:
+        self.losses = tuple(torch.compile(f) for f in self.losses)
+        return self
+
+    def update(self, batch: torch.Tensor) -> dict:
+        obs, act, reward, mask, next_obs = iql.split_batch(batch, self.d, self.a)
+        value_fn, policy_and_q_fn = self.losses
+        q, v_loss = value_fn(obs, act)
+        iql.optimizer_step(self.v_opt, v_loss.sum())
+        a_loss, q_loss = policy_and_q_fn(obs, act, reward, mask, next_obs, q)
+        iql.optimizer_step(self.aq_opt, (a_loss + q_loss).sum())
+        self.scheduler.step()
+        with torch.no_grad():
+            for k, t in self.q_t.items():
+                t.lerp_(self.q[k], self.args.tau)
+        return {"value_loss": v_loss.detach(), "actor_loss": a_loss.detach(),
+                "critic_loss": q_loss.detach()}  # fmt: skip
+
+
+def func_comparison(cfg: Config) -> dict:
+    """Median ms per seed-update of iql.update (EnsembleMLP) and FuncIQL at S = 1 and S =
+    cfg.seeds, eager and (cfg.compile) compiled, interleaved in rounds on the same batches."""
+    torch.set_num_threads(cfg.threads)
+    d, a, b, h = cfg.obs_dim, cfg.act_dim, cfg.batch_size, (cfg.hidden, cfg.hidden)
+    args = iql.resolve(iql.Args(env="hopper-medium-v2", hidden_dims=h))
+    packed = torch.randn(cfg.n_transitions, 2 * d + a + 2)
+    packed[:, d + a + 1] = (torch.rand(cfg.n_transitions) > 0.01).float()
+    gen = torch.Generator().manual_seed(0)
+    fns, per = {}, {}
+    for S in sorted({1, cfg.seeds}):
+        idx = [torch.randint(cfg.n_transitions, (S, b), generator=gen)
+               for _ in range(cfg.updates_per_round)]  # fmt: skip
+        for compiled in (False, True) if cfg.compile else (False,):
+            tag = f"S{S}{'_compiled' if compiled else ''}"
+            ours = iql.make_agent(d, a, args, tuple(range(S)))
+            run_args = dataclasses.replace(args, compile=compiled)
+            func = FuncIQL(d, a, h, S, args)
+            func = func.compile() if compiled else func
+            fns[f"ensemble_{tag}"] = lambda o=ours, r=run_args, ix=idx: [
+                iql.update(o, packed[i], r) for i in ix]  # fmt: skip
+            fns[f"func_{tag}"] = lambda f=func, ix=idx: [f.update(packed[i]) for i in ix]
+            per[f"ensemble_{tag}"] = per[f"func_{tag}"] = S * cfg.updates_per_round
+    times = {k: [] for k in fns}
+    for fn in fns.values():  # warm-up (and compilation)
+        fn()
+    for _ in range(cfg.rounds):
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            times[name].append((time.perf_counter() - t0) / per[name] * 1e3)
+    med = {k: statistics.median(v) for k, v in times.items()}
+    for k in fns:
+        print(f"{k:>22}: median {med[k]:6.2f} ms per seed-update (min {min(times[k]):6.2f})")
+    for k in (k for k in fns if k.startswith("func_")):
+        ens = k.replace("func_", "ensemble_")
+        print(f"{k:>22}: {med[k] / med[ens]:.3f}x the EnsembleMLP's time")
+    return {"median_ms": med}
+
+
 if __name__ == "__main__":
-    main(tyro.cli(Config))
+    config = tyro.cli(Config)
+    func_comparison(config) if config.func else main(config)

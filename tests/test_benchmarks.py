@@ -8,6 +8,8 @@ import math
 import sys
 from pathlib import Path
 
+import torch
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -28,6 +30,30 @@ def test_iql_update_benchmark_runs_and_its_hand_written_backward_matches_autogra
     assert set(result["median_ms"]) == variants
     assert all(0 < t < math.inf for t in result["median_ms"].values())
     assert result["gflop"] > 0
+
+
+def test_iql_torch_func_variant_runs_the_same_maths():
+    """benchmarks/iql_update.py --func: torch.func over nn.Sequential vs iql.py's EnsembleMLP."""
+    bench = load("iql_update")
+    cfg = bench.Config(hidden=16, n_transitions=300, rounds=1, seeds=2, updates_per_round=2,
+                       compile=False, func=True)  # fmt: skip
+    result = bench.func_comparison(cfg)
+    assert set(result["median_ms"]) == {"ensemble_S1", "func_S1", "ensemble_S2", "func_S2"}
+    import iql
+
+    args = iql.resolve(iql.Args(hidden_dims=(16, 16), steps=4))
+    ours, func = iql.make_agent(11, 3, args, (0, 1)), bench.FuncIQL(11, 3, (16, 16), 2, args)
+    with torch.no_grad():  # the same initial weights
+        for params, ens in ((func.v, ours.vf), (func.pi, ours.actor.net), (func.q, ours.qf.net)):
+            names = [k for k in params if k.endswith("weight")]
+            for i, k in enumerate(names):
+                params[k].copy_(ens.weights[i].transpose(1, 2))
+                params[k.replace("weight", "bias")].copy_(ens.biases[i][:, 0])
+        func.q_t = {k: v.clone() for k, v in func.q.items()}
+    for batch in torch.randn(3, 2, 32, 2 * 11 + 3 + 2):
+        expected, got = iql.update(ours, batch, args), func.update(batch)
+        for name, v in got.items():
+            torch.testing.assert_close(v, expected[name], rtol=1e-5, atol=1e-6)
 
 
 def test_rebrac_update_benchmark_runs_and_its_port_matches_rebrac():
