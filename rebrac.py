@@ -19,15 +19,17 @@ ReBRAC to β_c = 0, β_a = 1 with 2-layer nets, no LayerNorm, batch 256; --td3bc
 the ReBRAC repo's tuned per-dataset β_a instead (see TD3BC below); --grid: the tuning grid of
 App. A.3 for one dataset.
 
-IMPL NOTES
-- Speed: Adam is fused; the actor's loss is backpropagated only into the actor's weights
-  (`backward(inputs=...)`), so the critic weight gradients that a plain port computes and throws
-  away are skipped; batches are gathered on-device from one packed tensor; glibc is told to keep
-  freed memory (`keep_freed_memory`), as a batch-1024 activation is otherwise page-faulted anew on
-  every use. See benchmarks/rebrac_update.py.
+Reading order: the presets (data), Args, the data, the networks, the pure losses, `update` (one
+ReBRAC step), the training loop, the grid. The run's bookkeeping (flag checks, the run-folder
+lock, checkpoints and resume checks, summary.json, TensorBoard, W&B) is bookkeeping.py's.
 
-Outputs in <out>/<env>__<algo>__<reward>__<seed>/ (algo: rebrac, rebrac-tuned or td3bc), exactly
-as iql.py: TensorBoard events, summary.json, checkpoint.pt (at every evaluation; --resume ends
+IMPL NOTES
+- Speed (benchmarks/rebrac_update.py): fused Adam; the actor's loss is backpropagated only into
+  the actor's weights (`backward(inputs=...)`), so the critic weight gradients that a plain port
+  computes and throws away are skipped; batches are gathered on-device from one packed tensor.
+
+Outputs in <out>/<env>__<algo>__<reward>__<seed>/ (algo: rebrac, rebrac-tuned or td3bc), as
+iql.py: TensorBoard events, summary.json, checkpoint.pt (at every evaluation; --resume ends
 bitwise equal to an uninterrupted run).
 
 Example: python rebrac.py --env hopper-medium-replay-local --reward segMatch --preset tuned
@@ -36,12 +38,10 @@ Example: python rebrac.py --env hopper-medium-replay-local --reward segMatch --p
 from __future__ import annotations
 
 import csv
-import ctypes
 import dataclasses
+import io
 import json
 import math
-import os
-import random
 import sys
 import time
 from dataclasses import dataclass
@@ -53,8 +53,8 @@ import torch
 import torch.nn as nn
 import tyro
 from torch.utils.tensorboard import SummaryWriter
-from tqdm import tqdm
 
+import bookkeeping as bk
 import offline_data
 import otirl_min
 
@@ -166,9 +166,13 @@ class Args:
     out: str = "results"  # results root: the run writes <out>/<env>__<algo>__<reward>__<seed>/
     device: str = "cpu"  # torch device
     resume: bool = False  # continue from the run's checkpoint (weights, optimizers, RNGs, step)
+    overwrite: bool = False  # replace the run already in the run folder (default: refuse)
     threads: int = 1  # torch CPU threads (1 is fastest when the other cores are busy)
     deterministic: bool = True  # torch deterministic algorithms on CUDA (CPU kernels already are)
     log_every: int = 1000  # updates between loss logs (each read of a loss is a host sync)
+    track: bool = False  # mirror the TensorBoard scalars to Weights & Biases (pip extra 'wandb')
+    wandb_project: str = "otirl-min"  # W&B project of --track
+    wandb_entity: str | None = None  # W&B team or user of --track (None: your default)
     preset: Literal["default", "tuned"] = "default"  # CORL's configs, or the paper's Tables 9-10
     td3bc: bool = False  # TD3+BC (Table 8): β_c 0, β_a 1 (--preset tuned: the repo's tuned β_a)
     grid: bool = False  # run App. A.3's actor_bc x critic_bc grid and write its avg4 table
@@ -192,8 +196,18 @@ class Args:
     precision: Literal["fp32", "bf16"] = "fp32"  # bf16: autocast matmuls (see README evidence)
 
 
-class UsageError(Exception):
-    """A bad flag or a missing file: printed without a traceback by the command line."""
+UsageError = bk.UsageError
+# flag: (what it must be, the test); None (a preset not yet filled) is not checked.
+AT_LEAST_1 = ["steps", "eval_every", "eval_episodes", "eval_max_steps", "batch_size", "n_experts"]
+AT_LEAST_1 += ["threads", "log_every", "hidden_dim", "n_layers", "policy_freq", "grid_seeds"]
+CHECKS = {
+    **dict.fromkeys(AT_LEAST_1, bk.AT_LEAST_1),
+    **dict.fromkeys(["actor_lr", "critic_lr", "reward_scale"], bk.POSITIVE),
+    **dict.fromkeys(["actor_bc", "critic_bc", "policy_noise", "noise_clip"], bk.NON_NEGATIVE),
+    "gamma": ("in [0, 1)", lambda v: 0 <= v < 1),
+    "tau": ("in (0, 1]", lambda v: 0 < v <= 1),
+}
+UNCHECKED = {"dataset", "grid", "grid_seeds"}  # with bookkeeping's: resuming may change these
 
 
 def algo_name(args: Args) -> str:
@@ -277,7 +291,8 @@ def resolve(args: Args) -> Args:
         )
     filled = {k: v for k, v in preset.items() if getattr(args, k) is None}
     args = dataclasses.replace(args, **filled)
-    check_args(args)
+    bk.check_flags(args, CHECKS)
+    bk.check_tracking(args)
     if source == FALLBACK:
         print(
             f"rebrac.py: Tables 9-10 have no {args.reward} entry for {preset_key(info)}: CORL's "
@@ -287,29 +302,6 @@ def resolve(args: Args) -> Args:
             file=sys.stderr,
         )
     return args
-
-
-# flag: (what it must be, the test)
-_AT_LEAST_1 = (">= 1", lambda v: v >= 1)
-_POSITIVE = ("> 0 and finite", lambda v: 0 < v < math.inf)
-_NON_NEGATIVE = (">= 0 and finite", lambda v: 0 <= v < math.inf)
-CHECKS = {
-    **dict.fromkeys(["steps", "eval_every", "eval_episodes", "eval_max_steps"], _AT_LEAST_1),
-    **dict.fromkeys(["batch_size", "n_experts", "threads", "log_every", "hidden_dim"], _AT_LEAST_1),
-    **dict.fromkeys(["n_layers", "policy_freq", "grid_seeds"], _AT_LEAST_1),
-    **dict.fromkeys(["actor_lr", "critic_lr", "reward_scale"], _POSITIVE),
-    **dict.fromkeys(["actor_bc", "critic_bc", "policy_noise", "noise_clip"], _NON_NEGATIVE),
-    "gamma": ("in [0, 1)", lambda v: 0 <= v < 1),
-    "tau": ("in (0, 1]", lambda v: 0 < v <= 1),
-}
-
-
-def check_args(args: Args) -> None:
-    """Refuse values that would crash later or train on nonsense (NaN fails every test)."""
-    for name, (must, ok) in CHECKS.items():
-        value = getattr(args, name)
-        if value is not None and not ok(value):
-            raise UsageError(f"--{name.replace('_', '-')} must be {must}, got {value}")
 
 
 # ===== Data =====
@@ -437,6 +429,13 @@ class TwinCritic(nn.Module):
         return torch.stack([q(x).squeeze(-1) for q in self.qs]).float()  # as Actor.forward
 
 
+def autocast(args: Args):
+    """--precision bf16: the networks' matmuls in bfloat16 (AMX on this CPU), with float32 master
+    weights, outputs, losses and optimizer; float32: a no-op context."""
+    device = args.device.split(":")[0]
+    return torch.autocast(device, dtype=torch.bfloat16, enabled=args.precision == "bf16")
+
+
 # ===== Losses (pure) =====
 def bc_penalty(action: torch.Tensor, data_action: torch.Tensor) -> torch.Tensor:
     """PAPER/ReBRAC: Σ over action dimensions of the squared difference (not a mean)."""
@@ -497,13 +496,6 @@ def polyak_update(target: nn.Module, online: nn.Module, tau: float) -> None:
         t.lerp_(p, tau)
 
 
-def autocast(args: Args):
-    """--precision bf16: the networks' matmuls in bfloat16 (AMX on this CPU), with float32 master
-    weights, outputs, losses and optimizer; float32: a no-op context."""
-    device = args.device.split(":")[0]
-    return torch.autocast(device, dtype=torch.bfloat16, enabled=args.precision == "bf16")
-
-
 def critic_step(agent: Agent, obs, act, reward, mask, next_obs, next_act, args) -> torch.Tensor:
     with torch.no_grad():
         noise = (torch.randn_like(act) * args.policy_noise).clamp(-args.noise_clip, args.noise_clip)
@@ -556,100 +548,6 @@ def evaluate(actor: Actor, env, buffer: Buffer, args: Args, step: int) -> float:
     return float(np.mean(returns))
 
 
-# ===== Checkpoints and summary (the same as iql.py's: each learner stays one readable file) =====
-UNCHECKED = {"out", "dataset", "device", "resume", "threads", "log_every", "grid", "grid_seeds"}
-
-
-def atomic_write(path: Path, write) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    write(tmp)
-    os.replace(tmp, path)
-
-
-def rng_state(gen: torch.Generator, device: str) -> dict:
-    np_name, np_keys, *np_rest = np.random.get_state()  # noqa: NPY002
-    state = {
-        "torch": torch.get_rng_state(),
-        "sampler": gen.get_state(),
-        "numpy": (np_name, torch.as_tensor(np_keys.astype(np.int64)), *np_rest),
-        "python": random.getstate(),
-    }
-    if device.startswith("cuda"):  # the target-policy noise draws from the CUDA generator
-        state["cuda"] = torch.cuda.get_rng_state(device)
-    return state
-
-
-def set_rng_state(gen: torch.Generator, state: dict, device: str) -> None:
-    torch.set_rng_state(state["torch"])
-    gen.set_state(state["sampler"])
-    np_name, np_keys, *np_rest = state["numpy"]
-    np.random.set_state((np_name, np_keys.numpy().astype(np.uint32), *np_rest))  # noqa: NPY002
-    random.setstate(state["python"])
-    if "cuda" in state and device.startswith("cuda"):
-        torch.cuda.set_rng_state(state["cuda"].cpu(), device)
-
-
-def save_checkpoint(path: Path, agent: Agent, gen, buffer: Buffer, progress: dict, args) -> None:
-    state = {name: getattr(agent, name).state_dict() for name in Agent.STATE}
-    state["rng"] = rng_state(gen, args.device)
-    state.update(progress=progress, rewards=buffer.rewards, data_hash=buffer.data_hash)
-    state["config"] = dataclasses.asdict(args)
-    atomic_write(path, lambda tmp: torch.save(state, tmp))
-
-
-def load_checkpoint(path: Path, args: Args) -> dict:
-    """The checkpoint of a run to resume, refused (one line) if unreadable or made otherwise."""
-    try:
-        ckpt = torch.load(path, weights_only=True, map_location=args.device)
-        config = ckpt["config"]
-    except Exception as e:  # truncated zip, unpickling error, missing keys: all "unreadable"
-        raise UsageError(
-            f"{path} is not a readable checkpoint ({type(e).__name__}: {str(e)[:120]}); "
-            "delete it to start again, or run without --resume"
-        ) from e
-    now = dataclasses.asdict(args)
-    diff = {k: (v, now[k]) for k, v in config.items() if k not in UNCHECKED and now[k] != v}
-    if diff:
-        raise UsageError(f"--resume with settings that differ from the checkpoint's: {diff}")
-    return ckpt
-
-
-def summary(args: Args, progress: dict, label_info: dict) -> dict:
-    scores = progress["history"]
-    last4 = [s["normalized_score"] for s in scores[-4:]]
-    train_s = progress["train_seconds"]
-    return {
-        "algo": algo_name(args),
-        "env": args.env,
-        "reward": args.reward,
-        "seed": args.seed,
-        "steps": progress["step"],
-        "total_steps": args.steps,
-        "normalized_scores": scores,
-        "normalized_score_avg4": float(np.mean(last4)) if last4 else None,  # PAPER: last 4
-        "normalized_score_last": last4[-1] if last4 else None,
-        "coefficients_source": coefficients_source(args),  # Tables 9-10, CORL, the flags, ...
-        "labeling_seconds": progress["labeling_seconds"],
-        "wall_seconds": progress["wall_seconds"],
-        "train_seconds": train_s,
-        "eval_seconds": progress["eval_seconds"],
-        "updates_per_second": progress["step"] / train_s if train_s > 0 else None,
-        "first_losses": progress.get("first_losses"),
-        "label_info": label_info,
-        "config": dataclasses.asdict(args),
-        "torch": torch.__version__,
-    }
-
-
-def write_summary(path: Path, payload: dict) -> None:
-    text = json.dumps(payload, indent=2, default=_jsonable)
-    atomic_write(path, lambda tmp: tmp.write_text(text))
-
-
-def _jsonable(x):
-    return x.tolist() if hasattr(x, "tolist") else str(x)
-
-
 # ===== Training =====
 @dataclass
 class Run:
@@ -668,26 +566,18 @@ class Run:
 
     def save(self) -> None:
         """Checkpoint and summary.json, both written atomically."""
-        p = self.progress
+        p, b = self.progress, self.buffer
         p["wall_seconds"] = p["wall_before"] + time.perf_counter() - self.started
-        save_checkpoint(self.dir / "checkpoint.pt", self.agent, self.gen, self.buffer, p, self.args)
-        write_summary(self.dir / "summary.json", self.summary())
+        state = {name: getattr(self.agent, name).state_dict() for name in Agent.STATE}
+        state.update(rng=bk.rng_state(self.args.device, self.gen), progress=p)
+        state.update(rewards=b.rewards, data_hash=b.data_hash)
+        bk.save_checkpoint(self.dir / bk.CHECKPOINT, state, self.args)
+        bk.write_summary(self.dir / bk.SUMMARY, self.summary())
 
     def summary(self) -> dict:
-        return summary(self.args, self.progress, json.loads(self.progress["label_info"]))
-
-
-def new_progress(label_info: dict) -> dict:
-    times = dict(train_seconds=0.0, eval_seconds=0.0, wall_seconds=0.0)
-    labeling = label_info["labeling_seconds"]
-    text = json.dumps(label_info, default=_jsonable)
-    return dict(step=0, history=[], **times, labeling_seconds=labeling, label_info=text)
-
-
-def seed_everything(seed: int) -> None:
-    random.seed(seed)
-    np.random.seed(seed)  # noqa: NPY002
-    torch.manual_seed(seed)
+        source = coefficients_source(self.args)  # Tables 9-10, CORL, the flags, ...
+        return bk.score_summary(algo_name(self.args), self.args, self.progress,
+                                coefficients_source=source)  # fmt: skip
 
 
 def evaluate_and_save(run: Run, step: int) -> float:
@@ -705,95 +595,67 @@ def evaluate_and_save(run: Run, step: int) -> float:
 
 def train(run: Run) -> None:
     args, progress, rows = run.args, run.progress, run.buffer.rows
-    desc, every = f"{args.env} {algo_name(args)} {args.reward}", 1 if sys.stderr.isatty() else 60
-    bar = tqdm(total=args.steps, initial=progress["step"], desc=desc, mininterval=every)
+    desc = f"{args.env} {algo_name(args)} {args.reward}"
     t0, n0, sps, losses = time.perf_counter(), progress["step"], 0.0, {}
-    for step in range(progress["step"] + 1, args.steps + 1):
-        idx = torch.randint(len(rows), (args.batch_size,), generator=run.gen, device=rows.device)
-        losses.update(update(run.agent, rows.index_select(0, idx), args, step))
-        if step == 1:  # kept in summary.json: same seed -> same first losses
-            progress["first_losses"] = {k: v.item() for k, v in losses.items()}
-        if step % args.log_every == 0 or step == args.steps:
-            sps = (step - n0) / (time.perf_counter() - t0)
-            for k, v in losses.items():
-                run.writer.add_scalar(f"losses/{k}", v.item(), step)
-            run.writer.add_scalar("charts/SPS", sps, step)
-            bar.update(step - bar.n)
-            bar.set_postfix(SPS=f"{sps:.0f}", refresh=False)
-        if step % args.eval_every == 0 or step == args.steps:
-            progress["train_seconds"] += time.perf_counter() - t0
-            score = evaluate_and_save(run, step)
-            bar.set_postfix(SPS=f"{sps:.0f}", score=f"{score:.1f}")
-            t0, n0 = time.perf_counter(), step
-    bar.close()
-
-
-def keep_freed_memory() -> None:
-    """Ask glibc to keep freed blocks instead of returning them to the OS: otherwise each batch-1024
-    activation (1 MB) is a fresh mmap that page-faults on first touch. Measured: 80 -> 66 ms per
-    update at batch 1024 (benchmarks/rebrac_update.py). No effect where libc is not glibc."""
-    try:
-        libc = ctypes.CDLL("libc.so.6")
-    except OSError:
-        return
-    for option in (-1, -2, -3):  # M_TRIM_THRESHOLD, M_TOP_PAD, M_MMAP_THRESHOLD
-        libc.mallopt(option, 1 << 28)
-
-
-def setup_device(args: Args) -> None:
-    torch.set_num_threads(args.threads)
-    keep_freed_memory()
-    if args.device.startswith("cuda"):
-        # cuBLAS needs this set before CUDA starts for deterministic algorithms.
-        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
-        if not torch.cuda.is_available():
-            raise UsageError(f"--device {args.device}: CUDA is not available in this torch build")
-        if args.deterministic:
-            torch.use_deterministic_algorithms(True)
+    with bk.progress_bar(args.steps, progress["step"], desc) as bar:
+        for step in range(progress["step"] + 1, args.steps + 1):
+            idx = torch.randint(
+                len(rows), (args.batch_size,), generator=run.gen, device=rows.device
+            )
+            losses.update(update(run.agent, rows.index_select(0, idx), args, step))
+            if step == 1:  # kept in summary.json: same seed -> same first losses
+                progress["first_losses"] = {k: v.item() for k, v in losses.items()}
+            if step % args.log_every == 0 or step == args.steps:
+                bk.check_finite(losses, step)
+                sps = (step - n0) / (time.perf_counter() - t0)
+                for k, v in losses.items():
+                    run.writer.add_scalar(f"losses/{k}", v.item(), step)
+                run.writer.add_scalar("charts/SPS", sps, step)
+                bar.update(step - bar.n)
+                bar.set_postfix(SPS=f"{sps:.0f}", refresh=False)
+            if step % args.eval_every == 0 or step == args.steps:
+                bk.check_finite(losses, step)  # a diverged run writes no checkpoint
+                progress["train_seconds"] += time.perf_counter() - t0
+                score = evaluate_and_save(run, step)
+                bar.set_postfix(SPS=f"{sps:.0f}", score=f"{score:.1f}")
+                t0, n0 = time.perf_counter(), step
 
 
 def start_run(args: Args) -> Run:
-    """Resolve flags, load (or resume) everything a run needs and open its outputs."""
+    """Resolve flags, claim the run folder, load (or resume) everything and open the outputs."""
     started = time.perf_counter()
     args = resolve(args)
-    setup_device(args)
+    bk.setup_device(args)  # keep_freed_memory: no gain here (0 page faults either way)
     info = offline_data.dataset_info(args.env)
-    run_dir = Path(args.out) / f"{args.env}__{algo_name(args)}__{args.reward}__{args.seed}"
-    ckpt_path = run_dir / "checkpoint.pt"
-    ckpt = load_checkpoint(ckpt_path, args) if args.resume and ckpt_path.exists() else None
+    folder = run_dir(args)
+    bk.claim_run_dir(folder, args)
+    path = folder / bk.CHECKPOINT
+    ckpt = bk.load_checkpoint(path, args, UNCHECKED) if args.resume and path.exists() else None
     if args.resume and ckpt is None:
-        print(f"rebrac.py: no checkpoint in {run_dir}, starting from scratch", file=sys.stderr)
-    seed_everything(args.seed)
+        print(f"rebrac.py: no checkpoint in {folder}, starting from scratch", file=sys.stderr)
+    bk.seed_everything(args.seed)
     buffer = load_buffer(args, info, None if ckpt is None else ckpt["rewards"].numpy())
-    if ckpt is not None and ckpt.get("data_hash") != buffer.data_hash:
-        raise UsageError(
-            f"--resume: the dataset differs from the one {ckpt_path} was trained on (content "
-            "hash); resume with the same file, or start a new run without --resume"
-        )
-    progress = new_progress(buffer.label_info)
-    seed_everything(args.seed)
+    progress = bk.new_progress(buffer.label_info)
+    bk.seed_everything(args.seed)
     agent = make_agent(info.obs_dim, info.act_dim, args)
     gen = torch.Generator(device=args.device).manual_seed(args.seed)
     if ckpt is not None:
+        bk.check_data_hash(ckpt, buffer.data_hash, path)
         for name in Agent.STATE:
             getattr(agent, name).load_state_dict(ckpt[name])
-        set_rng_state(gen, ckpt["rng"], args.device)
+        bk.set_rng_state(ckpt["rng"], args.device, gen)
         progress = ckpt["progress"]
     progress["wall_before"] = progress["wall_seconds"]
     env = offline_data.make_env(info, seed=args.seed)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    writer = SummaryWriter(str(run_dir), purge_step=progress["step"])
-    if progress["step"] == 0:
-        table = "\n".join(f"|{k}|{v}|" for k, v in dataclasses.asdict(args).items())
-        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + table)
-    return Run(args, info, agent, buffer, gen, env, writer, progress, run_dir, started)
+    writer = bk.open_writer(folder, args, progress["step"])
+    return Run(args, info, agent, buffer, gen, env, writer, progress, folder, started)
 
 
 def main(args: Args) -> dict:
     """Train as configured by `args`; return the summary (also written to summary.json)."""
     run = start_run(args)
     train(run)
-    run.writer.close()
+    bk.close_writer(run.writer, run.args)
     run.env.close()
     run.save()
     return run.summary()
@@ -810,71 +672,59 @@ def grid(args: Args) -> dict:
     base = resolve(dataclasses.replace(args, actor_bc=0.0, critic_bc=0.0))  # check the flags first
     actors, critics = GRIDS[offline_data.dataset_info(args.env).domain]
     root = Path(args.out) / f"grid__{args.env}__{algo_name(args)}__{args.reward}"
-    runs = [
-        (a, c, grid_run_dir(root, a, c, seed, args), seed)
-        for a in actors
-        for c in critics
-        for seed in range(args.grid_seeds)
-    ]
-    for a, c, run_dir, seed in runs:
-        check_grid_run(run_dir, grid_pair(args, a, c, seed, run_dir))
+    pairs = [(a, c) for a in actors for c in critics]
+    runs = {
+        (a, c, s): grid_pair(root, args, a, c, s) for a, c in pairs for s in range(args.grid_seeds)
+    }
+    for run_args in runs.values():
+        check_grid_run(run_args)
     rows = []
-    for a in actors:
-        for c in critics:
-            scores = [
-                grid_run(grid_pair(args, a, c, seed, run_dir), run_dir)
-                for aa, cc, run_dir, seed in runs
-                if (aa, cc) == (a, c)
-            ]
-            mean, std = float(np.mean(scores)), float(np.std(scores))
-            rows.append(dict(actor_bc=a, critic_bc=c, avg4_mean=mean, avg4_std=std))
+    for a, c in pairs:
+        scores = [grid_run(runs[(a, c, s)]) for s in range(args.grid_seeds)]
+        mean, std = float(np.mean(scores)), float(np.std(scores))
+        rows.append(dict(actor_bc=a, critic_bc=c, avg4_mean=mean, avg4_std=std))
     best = max(rows, key=lambda r: r["avg4_mean"])
     write_grid_tables(root, rows, best, base)
     return best
 
 
-def grid_run_dir(root: Path, actor_bc: float, critic_bc: float, seed: int, args: Args) -> Path:
-    folder = root / f"actor{actor_bc:g}_critic{critic_bc:g}"
-    return folder / f"{args.env}__{algo_name(args)}__{args.reward}__{seed}"
-
-
-def grid_pair(args: Args, actor_bc: float, critic_bc: float, seed: int, run_dir: Path) -> Args:
-    """The resolved settings of one grid run (writing to run_dir, resumed if it has started)."""
-    resume = (run_dir / "checkpoint.pt").exists()
+def grid_pair(root: Path, args: Args, actor_bc: float, critic_bc: float, seed: int) -> Args:
+    """The resolved settings of one grid run, resumed if it has a checkpoint (a folder without
+    one holds no training to keep: it is started afresh)."""
     pair = dataclasses.replace(args, actor_bc=actor_bc, critic_bc=critic_bc, seed=seed)
-    return resolve(dataclasses.replace(pair, out=str(run_dir.parent), resume=resume))
+    out = root / f"actor{actor_bc:g}_critic{critic_bc:g}"
+    resume = (run_dir(dataclasses.replace(pair, out=str(out))) / bk.CHECKPOINT).exists()
+    return resolve(dataclasses.replace(pair, out=str(out), resume=resume, overwrite=not resume))
 
 
-def recorded_config(run_dir: Path) -> dict | None:
-    """The config a grid run recorded in its summary.json (written with every checkpoint)."""
-    try:
-        return json.loads((run_dir / "summary.json").read_text())["config"]
-    except FileNotFoundError:
-        return None
-    except (ValueError, KeyError, TypeError) as e:
-        raise UsageError(f"{run_dir / 'summary.json'} is unreadable ({e}); delete it") from e
+def run_dir(args: Args) -> Path:
+    return Path(args.out) / f"{args.env}__{algo_name(args)}__{args.reward}__{args.seed}"
 
 
-def check_grid_run(run_dir: Path, args: Args) -> None:
+def check_grid_run(args: Args) -> None:
     """Refuse (one line) a grid run recorded with other settings: it is neither reused nor
     overwritten, so a rerun with another --batch-size, --gamma, --steps, ... needs another --out."""
-    config = recorded_config(run_dir)
-    if config is None:
+    path = run_dir(args) / bk.SUMMARY
+    try:
+        config = json.loads(path.read_text())["config"]
+    except FileNotFoundError:
         return
+    except (ValueError, KeyError, TypeError) as e:
+        raise UsageError(f"{path} is unreadable ({e}); delete it") from e
     now = dataclasses.asdict(args)
-    keys = sorted((set(config) | set(now)) - UNCHECKED)
+    keys = sorted((set(config) | set(now)) - UNCHECKED - bk.UNCHECKED)
     diff = {k: (config.get(k), now.get(k)) for k in keys if config.get(k) != now.get(k)}
     if diff:
         raise UsageError(
-            f"{run_dir} holds a grid run of other settings (recorded, asked: {diff}); it is "
-            "neither reused nor overwritten: pass another --out"
+            f"{run_dir(args)} holds a grid run of other settings (recorded, asked: {diff}); it "
+            "is neither reused nor overwritten: pass another --out"
         )
 
 
-def grid_run(args: Args, run_dir: Path) -> float:
-    """avg4 of one grid run (its settings already checked against run_dir's): read from its
-    finished summary, or trained (resumed if started)."""
-    done = run_dir / "summary.json"
+def grid_run(args: Args) -> float:
+    """avg4 of one grid run (its settings already checked): read from its finished summary, or
+    trained (resumed if started)."""
+    done = run_dir(args) / bk.SUMMARY
     finished = json.loads(done.read_text()) if done.exists() else {}
     if finished.get("steps") == args.steps:
         return finished["normalized_score_avg4"]
@@ -883,28 +733,25 @@ def grid_run(args: Args, run_dir: Path) -> float:
 
 def write_grid_tables(root: Path, rows: list, best: dict, args: Args) -> None:
     root.mkdir(parents=True, exist_ok=True)
-    with open(root / "grid.csv.tmp", "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
-    os.replace(root / "grid.csv.tmp", root / "grid.csv")
+    text = io.StringIO()
+    writer = csv.DictWriter(text, fieldnames=list(rows[0]))
+    writer.writeheader()
+    writer.writerows(rows)
+    bk.atomic_write(root / "grid.csv", lambda tmp: tmp.write_text(text.getvalue()))
     title = f"# {args.env} {args.reward}: avg4 over {args.grid_seeds} seed(s), {args.steps} steps"
     title += f", batch {args.batch_size}, γ {args.gamma:g}, lr {args.actor_lr:g}/{args.critic_lr:g}"
     lines = [title, "", "| actor_bc | critic_bc | avg4 |", "|---|---|---|"]
     for r in rows:
         cell = f"{r['avg4_mean']:.1f} ± {r['avg4_std']:.1f}" + (" (chosen)" if r is best else "")
         lines.append(f"| {r['actor_bc']:g} | {r['critic_bc']:g} | {cell} |")
-    atomic_write(root / "grid.md", lambda tmp: tmp.write_text("\n".join(lines) + "\n"))
+    bk.atomic_write(root / "grid.md", lambda tmp: tmp.write_text("\n".join(lines) + "\n"))
     print(f"rebrac.py: grid table in {root / 'grid.md'}; chosen {best}")
 
 
 def cli() -> None:
-    try:
+    with bk.one_line_errors("rebrac.py"):
         args = tyro.cli(Args)
         result = grid(args) if args.grid else main(args)
-    except UsageError as e:
-        print(f"rebrac.py: error: {e}", file=sys.stderr)
-        sys.exit(2)
     keys = ("algo", "env", "reward", "seed", "steps", "normalized_score_avg4")
     print(json.dumps(result if args.grid else {k: result[k] for k in keys}))
 

@@ -3,7 +3,7 @@
 All three run in one process on the same batch indices and shapes, interleaved in rounds (the
 machine is shared, so the median over rounds is reported, and the minimum too):
   (a) ours: rebrac.update on rebrac.make_agent (fused Adam, the actor's backward into the actor
-      only, glibc keeping freed memory), batches gathered from one packed tensor;
+      only), batches gathered from one packed tensor;
   (b) port: the same networks (same initial weights) in a straightforward port of CORL's JAX
       update: PyTorch's default (single-tensor) Adam, six per-field gathers, F.mse_loss, a plain
       `actor_loss.backward()` (which also fills the critics' gradients), `.item()` logging every
@@ -157,7 +157,6 @@ def update_gemms(b, d, a, h, n_layers) -> tuple[list, list]:
 
 def main(cfg: Config) -> dict:
     torch.set_num_threads(cfg.threads)
-    rebrac.keep_freed_memory()  # as rebrac.py runs (the same allocator for every variant)
     torch.manual_seed(0)
     d, a, b = cfg.obs_dim, cfg.act_dim, cfg.batch_size
     args = rebrac.resolve(rebrac.Args(env="hopper-medium-v2", batch_size=b, hidden_dim=cfg.hidden))

@@ -17,6 +17,7 @@ from pathlib import Path
 import pytest
 import torch
 
+import bookkeeping as bk
 import iql
 import rebrac
 from tests.d4rl_fixtures import write_tiny_d4rl
@@ -313,13 +314,9 @@ def test_smoke_runs_in_process(tiny, tmp_path, kw, algo, source):
     summary = check_summary(d, kw["reward"], 100, 50, algo)
     assert result["normalized_scores"] == summary["normalized_scores"]
     extra = {"coefficients_source"}  # where (actor_bc, critic_bc) came from
-    assert set(summary) == set(iql.summary(iql.resolve(iql.Args()), _progress(), {})) | extra
+    progress = bk.new_progress({"labeling_seconds": 0})
+    assert set(summary) == set(bk.score_summary("iql", iql.resolve(iql.Args()), progress)) | extra
     assert summary["coefficients_source"] == source
-
-
-def _progress() -> dict:
-    return {"step": 0, "history": [], "train_seconds": 0, "eval_seconds": 0, "wall_seconds": 0,
-            "labeling_seconds": 0}  # fmt: skip
 
 
 def test_oracle_rewards_are_the_datasets_own(tiny, tmp_path):
@@ -442,3 +439,125 @@ def test_resume_refuses_other_settings(tiny, tmp_path):
         rebrac.main(
             dataclasses.replace(small_args(tiny, tmp_path, steps=20, eval_every=10), resume=True)
         )
+
+
+# ----- the same numbers as before bookkeeping.py (issue 21) -----
+# Recorded from the code before the move to bookkeeping.py (commit 217688c) on the tiny dataset,
+# 40 updates, evaluations at 20 and 40 (this CPU and torch build; rel 1e-6 allows for another's
+# rounding, a changed update moves them far more). The full-size comparison (summary.json of a
+# 600-update hopper-medium-replay-local run, and resuming the old code's checkpoint) was bitwise.
+OLD_CODE = {
+    "ot": ({"critic_loss": 116321.046875, "actor_loss": -0.055380187928676605},
+           [1.2546904854931566, 1.273851852290312]),
+    "td3bc": ({"critic_loss": 6.185678958892822, "actor_loss": -0.1732623279094696},
+              [1.24073305238446, 1.2513451320124245]),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("name, kw", [("ot", {"reward": "ot"}),
+                                      ("td3bc", {"reward": "oracle", "td3bc": True})])  # fmt: skip
+def test_first_losses_and_scores_are_the_old_codes(tiny, tmp_path, name, kw):
+    summary = rebrac.main(small_args(tiny, tmp_path, steps=40, eval_every=20, **kw))
+    losses, scores = OLD_CODE[name]
+    assert summary["first_losses"] == pytest.approx(losses, rel=1e-6)
+    assert [s["normalized_score"] for s in summary["normalized_scores"]] == pytest.approx(
+        scores, rel=1e-6
+    )
+
+
+# ----- the run folder, divergence, summary.json and the device (bookkeeping.py) -----
+def run_cli(monkeypatch, capsys, *flags: str) -> tuple[int, str]:
+    monkeypatch.setattr(sys, "argv", ["rebrac.py", *flags])
+    capsys.readouterr()  # what ran before
+    with pytest.raises(SystemExit) as exit_info:
+        rebrac.cli()
+    return exit_info.value.code, capsys.readouterr().err
+
+
+def test_a_second_process_on_a_run_folder_is_refused(tiny, tmp_path):
+    """Two identical runs into one --out collided on a fixed checkpoint.pt.tmp: now the second
+    is refused in one line while the first holds the folder's lock."""
+    import fcntl
+
+    d = tmp_path / f"{ENV}__rebrac__oracle__0"
+    d.mkdir()
+    with open(d / ".lock", "a") as other:  # another process's lock (another open file)
+        fcntl.flock(other, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        with pytest.raises(rebrac.UsageError, match="in use by another process"):
+            rebrac.main(small_args(tiny, tmp_path, steps=20, eval_every=10))
+    assert not (d / "checkpoint.pt").exists()
+
+
+def test_temporary_files_are_named_per_process(tiny, tmp_path, monkeypatch):
+    renamed = []
+    real = os.replace
+    monkeypatch.setattr(os, "replace", lambda src, dst: (renamed.append(Path(src)), real(src, dst)))
+    rebrac.main(small_args(tiny, tmp_path, steps=20, eval_every=10))
+    names = {p.name for p in renamed}
+    assert {n.rsplit(".", 2)[0] for n in names} >= {"checkpoint.pt", "summary.json"}
+    assert all(n.endswith(f".{os.getpid()}.tmp") for n in names), names
+
+
+def test_a_run_folder_holds_one_configuration(tiny, tmp_path, monkeypatch, capsys):
+    """Without --resume, a run of other settings over an existing run is refused (it silently
+    replaced summary.json and checkpoint.pt and mixed TensorBoard events); --overwrite replaces."""
+    rebrac.main(small_args(tiny, tmp_path, steps=20, eval_every=10))
+    d = tmp_path / f"{ENV}__rebrac__oracle__0"
+    before = (d / "summary.json").read_text()
+    flags = ["--env", ENV, "--dataset", str(tiny), "--out", str(tmp_path), *SMALL]
+    flags += ["--steps", "20", "--eval-every", "10", "--gamma", "0.5"]
+    code, err = run_cli(monkeypatch, capsys, *flags)
+    assert code == 2 and err.count("\n") == 1 and "already holds a run" in err, err
+    assert "--resume" in err and "--overwrite" in err and "another --out" in err
+    assert (d / "summary.json").read_text() == before
+    with pytest.raises(rebrac.UsageError, match="--resume continues a run"):
+        rebrac.main(
+            small_args(tiny, tmp_path, steps=20, eval_every=10, resume=True, overwrite=True)
+        )
+    rebrac.main(small_args(tiny, tmp_path, steps=20, eval_every=10, gamma=0.5, overwrite=True))
+    assert json.loads((d / "summary.json").read_text())["config"]["gamma"] == 0.5
+    assert len(list(d.glob("events.out.tfevents.*"))) == 1  # the old run's events went with it
+
+
+def strict_json(path: Path):
+    def refuse(constant):
+        raise ValueError(f"{path}: bare {constant}")
+
+    return json.loads(path.read_text(), parse_constant=refuse)
+
+
+def test_a_diverging_run_stops_naming_the_step_and_the_loss(tiny, tmp_path, monkeypatch, capsys):
+    """--reward-scale 1e300 wrote "normalized_score_avg4": NaN with exit 0: now one line, exit 1."""
+    flags = ["--env", ENV, "--dataset", str(tiny), "--out", str(tmp_path), *SMALL]
+    code, err = run_cli(monkeypatch, capsys, *flags, "--steps", "100", "--eval-every", "20",
+                        "--reward-scale", "1e300")  # fmt: skip
+    last = err.strip().splitlines()[-1]
+    assert code == 1 and "Traceback" not in err, err
+    assert last.startswith("rebrac.py: error: step 20: critic_loss is ") and "not finite" in last
+    for summary in tmp_path.rglob("summary.json"):
+        strict_json(summary)
+
+
+def test_summary_json_is_strict_json(tiny, tmp_path, monkeypatch):
+    monkeypatch.setattr(rebrac.offline_data, "normalized_score", lambda info, ret: math.nan)
+    rebrac.main(small_args(tiny, tmp_path, steps=20, eval_every=10))
+    summary = strict_json(tmp_path / f"{ENV}__rebrac__oracle__0" / "summary.json")
+    assert summary["normalized_score_avg4"] is None
+    assert [s["normalized_score"] for s in summary["normalized_scores"]] == [None, None]
+
+
+@pytest.mark.parametrize("device", ["tpu", "cuda"])
+def test_an_unusable_device_is_refused_before_the_data_are_loaded(
+    device, tiny, tmp_path, monkeypatch, capsys
+):
+    if device == "cuda" and torch.cuda.is_available():
+        pytest.skip("this torch build has CUDA")
+
+    def no_loading(*a, **kw):
+        raise AssertionError("the data were loaded")
+
+    monkeypatch.setattr(rebrac.offline_data, "load_dataset", no_loading)
+    flags = ["--env", ENV, "--dataset", str(tiny), "--out", str(tmp_path), "--device", device]
+    code, err = run_cli(monkeypatch, capsys, *flags)
+    assert code == 2 and err.count("\n") == 1, err
+    assert f"--device {device} is not usable here" in err
