@@ -5,10 +5,6 @@ The paper's online half (Dong, Omori & Ross 2025, §5.2, App. B, Tables 12-13) f
 against each of 2 scripted-expert demos and the best-matching demo's rewards kept
 (otirl_min.online_episode_rewards), scaled by 10 / sum|r| of the first episode (App. B.1).
 
-- Env (TemporalOT's setup, ANCHOR_FACTS §2.3): goal-observable MetaWorld v3 task, object and goal
-  positions randomised per reset, horizon 125 raw steps (175 for basketball and lever-pull),
-  action repeat 2 (63 / 88 agent steps), success = the success flag at the final step; pixels:
-  84x84 RGB from TemporalOT's camera per task (corner images flipped upright), frame stack 3.
 - Agent (DrQ-v2 as TemporalOT ran it, ALGO_FACTS §4): --obs pixels: 4 x 32 conv encoder with
   random-shift augmentation (pad 4); --obs state: the 39-dim state, no encoder (TemporalOT's
   default policy input). Trunk Linear -> LayerNorm -> Tanh to 50, actor and twin critics 1024
@@ -17,13 +13,10 @@ against each of 2 scripted-expert demos and the best-matching demo's rewards kep
   clipped at 0.3 for the sampled actions of both updates (the critic target's and the actor
   loss's; DrQ-v2 uses its exploration schedule in all three places), 2000 random agent steps,
   updates from agent step 6000 on, one per 2 agent steps.
-- Tasks: MetaWorld 3.1's v3 envs; the paper's -v2 names are aliases in name only (TemporalOT ran
-  its vendored MetaWorld v2 envs, and its own basketball-v3). The reset ranges are TemporalOT's:
-  basketball's basket x is narrowed to TemporalOT's [-0.025, 0.025] here (MetaWorld 3.1 draws it
-  in [-0.1, 0.1]); door-open-v3's ranges, goal offset and success test equal MetaWorld v2's. What
-  still differs: MetaWorld 3's MuJoCo 3 physics and assets and its V3 scripted policies.
-- Demos: 2 per task, collected once with --demo-seed (default 0, the same for every training
-  seed: PAPER App. B.2 fixes the demos per task, TemporalOT loads one demo file for all seeds).
+- Env and tasks (TemporalOT's setup, ANCHOR_FACTS §2.3): online_data.py's docstring.
+- Demos (online_data.py): 2 per task, collected once with --demo-seed (default 0, the same for
+  every training seed: PAPER App. B.2 fixes the demos per task, TemporalOT loads one demo file
+  for all seeds).
 - Evaluation: every --eval-every environment steps (PAPER Table 13: "every 5e4 steps", listed
   beside "total environment steps 1e6", so env steps: 20 evaluations per run) x 10 episodes.
   TemporalOT evaluates every 10k agent steps (20k env steps) x 100 episodes.
@@ -40,20 +33,20 @@ against each of 2 scripted-expert demos and the best-matching demo's rewards kep
   their folders and table cells never mix with the state runs.
 
 Outputs in <out>/<task>__<algo>__<reward>__<seed>/ (algo: drqv2, or tagged as above):
-TensorBoard events, summary.json, checkpoint.pt and replay.npz (compressed replay buffer),
-written at every evaluation, at an episode boundary; --resume continues exactly from there.
+TensorBoard events, summary.json, checkpoint.pt and replay_<env step>.npz (the compressed replay
+buffer), written at every evaluation, at an episode boundary: the replay file first, then the
+checkpoint that names it (and the demos' content hash), so a kill between the two leaves the older
+pair intact; --resume continues exactly from there. Flag checks, the run-folder lock, checkpoints,
+summary.json, TensorBoard / --track and the progress bar are bookkeeping.py's.
 
 Example: python drqv2.py --task button-press-topdown-v3 --reward segMatch --steps 100000
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
-import math
-import os
-import random
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -65,11 +58,12 @@ import torch.nn as nn
 import torch.nn.functional as F
 import tyro
 from torch.utils.tensorboard import SummaryWriter
-from tqdm import tqdm
 
+import bookkeeping as bk
+import online_data
 import otirl_min
+from online_data import FRAME_STACK, IMAGE, TASKS, MetaWorld, agent_horizon
 
-os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering (before mujoco is imported)
 # Table 12's "Seg-Match" column is `segMatch`: Seg-match smoothed by gaussian_smooth (std 0.5), as
 # its header, §5.2's discussion of it and App. B.1 ("for Segment-matching, we apply Gaussian
 # smoothing") say; §5.2's one "Segment-window" is read as a slip. `segWindow` is Table 13's
@@ -77,24 +71,6 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering (before mujoco i
 # (5, T_e/T, 4), i.e. exactly 10 expert states, [floor(bt) - 5, floor(bt) + 4], around the
 # time-aligned one (App. C.2's window; an even size cannot be centred, so one more behind).
 REWARDS = ("oracle", "ot", "temporalOT", "segMatch", "segWindow", "minDist")
-# task -> (raw-step horizon, camera); PAPER/TemporalOT: 175 steps for basketball and lever-pull,
-# corner3 for door-open, push, window-open, corner4 for lever-pull, corner for the others.
-TASKS = {
-    "window-open-v3": (125, "corner3"),
-    "door-open-v3": (125, "corner3"),
-    "door-lock-v3": (125, "corner"),
-    "push-v3": (125, "corner3"),
-    "stick-push-v3": (125, "corner"),
-    "basketball-v3": (175, "corner"),  # basket x narrowed to TemporalOT's (MetaWorld.__init__)
-    "button-press-topdown-v3": (125, "corner"),
-    "hand-insert-v3": (125, "corner"),
-    "lever-pull-v3": (175, "corner4"),
-}
-ACTION_REPEAT, FRAME_STACK, IMAGE = 2, 3, 84
-GOAL_DIMS = slice(36, 39)  # the goal position in MetaWorld's 39-dim goal-observable state
-# PAPER/TemporalOT: its custom basketball-v3 draws the basket (goal) x in [-0.025, 0.025];
-# MetaWorld 3.1's draws it in [-0.1, 0.1].
-BASKETBALL_GOAL_X = 0.025
 
 
 def algo_name(args: Args) -> str:
@@ -117,12 +93,16 @@ class Args:
     eval_episodes: int = 10  # deterministic evaluation episodes (PAPER: 10)
     out: str = "results"  # the run writes <out>/<task>__drqv2__<reward>__<seed>/
     resume: bool = False  # continue from the run's checkpoint and replay buffer
+    overwrite: bool = False  # replace the run already in the run folder (default: refuse)
     threads: int = 1  # torch CPU threads
     device: str = "cpu"  # torch device
     capture_video: bool = False  # write the last evaluation's first episode as a GIF
     demo_dir: str = "data/demos"  # cache of the scripted-expert demos (.npz)
     n_demos: int = 2  # PAPER: 2 expert demos per task
-    log_every: int = 1000  # environment steps between TensorBoard logs
+    log_every: int = 1000  # environment steps between TensorBoard logs (and the NaN check)
+    track: bool = False  # mirror the TensorBoard scalars to Weights & Biases (pip extra 'wandb')
+    wandb_project: str = "otirl-min"  # W&B project of --track
+    wandb_entity: str | None = None  # W&B team or user of --track (None: your default)
     # Algorithm (PAPER Table 13 / TemporalOT's DrQ-v2)
     batch_size: int = 512
     buffer_size: int = 150_000  # transitions (agent steps)
@@ -143,8 +123,18 @@ class Args:
     update_every: int = 2  # agent steps per update
 
 
-class UsageError(Exception):
-    """A bad flag or a missing file: printed without a traceback by the command line."""
+UsageError = bk.UsageError
+_AT_LEAST_1 = "steps eval_every eval_episodes threads n_demos log_every batch_size buffer_size"
+CHECKS = {  # flag: (what it must be, the test); NaN fails every test
+    **dict.fromkeys(_AT_LEAST_1.split(), bk.AT_LEAST_1),
+    **dict.fromkeys("nstep feature_dim hidden_dim update_every std_steps".split(), bk.AT_LEAST_1),
+    **dict.fromkeys("seed demo_seed random_steps update_after".split(), bk.NON_NEGATIVE),
+    **dict.fromkeys("std_start std_end update_std std_clip".split(), bk.NON_NEGATIVE),
+    "gamma": ("in [0, 1)", lambda v: 0 <= v < 1),
+    "tau": ("in (0, 1]", lambda v: 0 < v <= 1),
+    "lr": bk.POSITIVE,
+}
+UNCHECKED = {"capture_video", "demo_dir"}  # with bookkeeping's: resuming may change these
 
 
 def resolve(args: Args) -> Args:
@@ -155,196 +145,20 @@ def resolve(args: Args) -> Args:
         task = f"{task[:-3]}-v3"
     if task not in TASKS:
         raise UsageError(f"unknown task {args.task!r}; choose one of {', '.join(TASKS)}")
-    at_least_1 = "steps eval_every eval_episodes threads n_demos log_every batch_size buffer_size"
-    for name in (at_least_1 + " nstep feature_dim hidden_dim update_every").split():
-        if getattr(args, name) < 1:
-            raise UsageError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
-    if not (0 <= args.gamma < 1 and 0 < args.tau <= 1 and 0 < args.lr < math.inf):
+    bk.check_flags(args, CHECKS)
+    if args.nstep > agent_horizon(task):
         raise UsageError(
-            f"need 0 <= gamma < 1, 0 < tau <= 1, lr > 0 (got {args.gamma}, {args.tau}, {args.lr})"
+            f"--nstep must be <= {agent_horizon(task)} (the episode), got {args.nstep}"
         )
     if args.reward == "oracle" and args.cost_features != "state":
         raise UsageError("--cost-features only matters for the labelers, not --reward oracle")
+    for flag in ("out", "demo_dir"):  # the first existing folder on the way must be a folder
+        path = Path(getattr(args, flag))
+        there = next(p for p in (path, *path.parents) if p.exists())
+        if not there.is_dir():
+            raise UsageError(f"--{flag.replace('_', '-')} {path}: {there} is a file, not a folder")
+    bk.check_tracking(args)
     return dataclasses.replace(args, task=task)
-
-
-# ===== Environment =====
-class MetaWorld:
-    """One MetaWorld v3 task as TemporalOT set it up: goal observable, object and goal randomised
-    per reset, `horizon` raw steps, action repeat 2; pixels: 84x84 frames, stack of 3."""
-
-    def __init__(self, task: str, pixels: bool, large_frames: bool = False, video: bool = False):
-        import metaworld  # noqa: F401  (registers the envs)
-        from gymnasium.envs.mujoco.mujoco_rendering import MujocoRenderer
-        from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE as GOAL_OBSERVABLE
-
-        self.task, self.pixels, self.large_frames = task, pixels, large_frames
-        self.horizon, camera = TASKS[task]
-        render = "rgb_array" if pixels or large_frames or video else None
-        self.env = GOAL_OBSERVABLE[f"{task}-goal-observable"](render_mode=render)
-        self.env._freeze_rand_vec = False  # PAPER/TemporalOT: new object and goal every reset
-        self.env.seeded_rand_vec = True  # drawn from the env's own RNG (seed()), not np.random
-        self.env.max_path_length = max(self.env.max_path_length, self.horizon)
-        if task == "basketball-v3":  # the reset vector's basket x, and the goal space's x
-            reset, goal = self.env._random_reset_space, self.env.goal_space
-            reset.low[3], reset.high[3] = -BASKETBALL_GOAL_X, BASKETBALL_GOAL_X
-            goal.low[0], goal.high[0] = -BASKETBALL_GOAL_X, BASKETBALL_GOAL_X
-        self.flip = camera.startswith("corner")  # MetaWorld's corner cameras render upside down
-        if render:
-            model = self.env.model  # fast software rendering (MACHINE_FEASIBILITY §4)
-            model.vis.quality.offsamples = 0
-            model.light_castshadow[:] = 0
-            model.mat_reflectance[:] = 0
-            self.renderers = {
-                size: MujocoRenderer(
-                    model, self.env.data, width=size, height=size, camera_name=camera
-                )
-                for size in ((IMAGE,) if pixels or video else ()) + ((224,) if large_frames else ())
-            }
-        self.frames: list[np.ndarray] = []
-        self.t = 0
-
-    def frame(self, size: int = IMAGE) -> np.ndarray:
-        """The current camera image, channels first (3, size, size) uint8, upright."""
-        img = self.renderers[size].render("rgb_array")
-        img = img[::-1] if self.flip else img
-        return np.ascontiguousarray(img.transpose(2, 0, 1))
-
-    def observation(self, state: np.ndarray) -> np.ndarray:
-        return np.concatenate(self.frames) if self.pixels else state.astype(np.float32)
-
-    def reset(self, seed: int) -> tuple[np.ndarray, np.ndarray]:
-        """(policy observation, state) of a new episode."""
-        self.env.seed(seed)  # MetaWorld ignores reset(seed=...); seed() drives its object draws
-        state, _ = self.env.reset()
-        self.t = 0
-        if self.pixels:
-            self.frames = [self.frame()] * FRAME_STACK
-        return self.observation(state), state
-
-    def step(self, action: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, bool, bool]:
-        """One agent step (ACTION_REPEAT raw steps, fewer at the horizon): observation, state,
-        success flag after the step (the sparse oracle reward), done, success at the final step."""
-        for _ in range(ACTION_REPEAT):
-            state, _, _, _, info = self.env.step(np.clip(action, -1.0, 1.0))
-            self.t += 1
-            if self.t == self.horizon:
-                break
-        if self.pixels:
-            self.frames = self.frames[1:] + [self.frame()]
-        success, done = float(info["success"]), self.t >= self.horizon
-        return self.observation(state), state, success, done, bool(done and success)
-
-    def close(self) -> None:
-        for renderer in getattr(self, "renderers", {}).values():
-            renderer.close()
-        self.env.close()
-
-
-def agent_horizon(task: str) -> int:
-    """Agent steps per episode: ceil(raw horizon / 2) (TemporalOT's env_horizon)."""
-    return math.ceil(TASKS[task][0] / ACTION_REPEAT)
-
-
-# ===== Expert demos =====
-def scripted_policy(task: str):
-    import metaworld.policies as policies
-
-    name = "Sawyer" + "".join(w.capitalize() for w in task[:-3].split("-")) + "V3Policy"
-    return getattr(policies, name)()
-
-
-def collect_demo(env: MetaWorld, seed: int) -> dict | None:
-    """One scripted-expert episode of `horizon` raw steps, kept only if successful at the final
-    step (PAPER/TemporalOT). Every other state (and frame) before each action, from the reset
-    one: ceil(horizon / 2) of them, matching action repeat 2."""
-    policy = scripted_policy(env.task)
-    env.env.seed(seed)
-    state, _ = env.env.reset()
-    states, actions, frames = [], [], []
-    for _ in range(env.horizon):
-        action = np.clip(policy.get_action(state), -1.0, 1.0)
-        states.append(state)
-        actions.append(action)
-        if env.large_frames or env.pixels:
-            frames.append(env.frame(224 if env.large_frames else IMAGE))
-        state, _, _, _, info = env.env.step(action)
-    if not info["success"]:
-        return None
-    demo = {"states": np.array(states[::2], np.float32), "actions": np.array(actions, np.float32)}
-    return demo | ({"frames": np.array(frames[::2])} if frames else {})
-
-
-def load_demos(args: Args) -> list[dict]:
-    """The task's n_demos demos: from the .npz cache, or collected with --demo-seed and cached.
-    The training --seed plays no part: every seed of a task learns from the same demos."""
-    from importlib.metadata import version
-
-    kind = "frames" if args.cost_features == "resnet" else "states"
-    path = Path(args.demo_dir) / f"{args.task}__seed{args.demo_seed}__{args.n_demos}__{kind}.npz"
-    if path.exists():
-        with np.load(path) as z:  # data, never code: no pickle
-            return [
-                {k[len(f"{i}_") :]: z[k] for k in z.files if k.startswith(f"{i}_")}
-                for i in range(args.n_demos)
-            ]
-    env = MetaWorld(args.task, pixels=False, large_frames=args.cost_features == "resnet")
-    demos, attempt = [], 0
-    while len(demos) < args.n_demos:
-        if attempt >= 50 * args.n_demos:
-            raise UsageError(
-                f"the scripted {args.task} policy succeeded {len(demos)} of {attempt} times"
-            )
-        demo = collect_demo(
-            env, seed=int(np.random.SeedSequence([args.demo_seed, 7, attempt]).generate_state(1)[0])
-        )
-        demos += [demo] if demo is not None else []
-        attempt += 1
-    env.close()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    arrays = {f"{i}_{k}": v for i, d in enumerate(demos) for k, v in d.items()}
-    versions = {p: version(p) for p in ("metaworld", "mujoco", "gymnasium")}
-    versions |= {"seed": args.demo_seed, "attempts": attempt}
-    arrays["meta"] = np.array(json.dumps(versions))
-    atomic_write(path, lambda tmp: save_npz(tmp, arrays))
-    print(f"drqv2.py: {len(demos)} demos of {args.task} ({attempt} attempts) cached in {path}")
-    return demos
-
-
-# ===== Cost features =====
-def state_features(states: np.ndarray) -> np.ndarray:
-    """The 39-dim states with the goal zeroed (TemporalOT recorded demo states so): the goal is
-    random per reset and says nothing about how close the agent is to the expert."""
-    x = np.array(states, dtype=np.float64)
-    x[:, GOAL_DIMS] = 0.0
-    return x
-
-
-class ResNetFeatures:
-    """PAPER/TemporalOT: frozen ImageNet ResNet-50 (conv1 .. layer4, eval mode) on 224x224 frames,
-    ImageNet-normalised, flattened to 2048 x 7 x 7 = 100352 dims. Only when torchvision and the
-    IMAGENET1K_V1 weights are already on disk: nothing is downloaded."""
-
-    def __init__(self):
-        try:
-            import torchvision
-            from torchvision.models import ResNet50_Weights
-        except Exception as e:  # noqa: BLE001  (ImportError, or torchvision built for another torch)
-            raise UsageError(f"--cost-features resnet needs a working torchvision ({e})") from e
-        weights = ResNet50_Weights.IMAGENET1K_V1
-        file = Path(torch.hub.get_dir()) / "checkpoints" / Path(weights.url).name
-        if not file.exists():
-            raise UsageError(f"--cost-features resnet needs the ResNet-50 weights at {file}")
-        net = torchvision.models.resnet50()
-        net.load_state_dict(torch.load(file, weights_only=True))
-        self.trunk = nn.Sequential(*list(net.children())[:-2]).eval()
-        self.mean = torch.tensor([0.485, 0.456, 0.406])[:, None, None]
-        self.std = torch.tensor([0.229, 0.224, 0.225])[:, None, None]
-
-    @torch.no_grad()
-    def __call__(self, frames: np.ndarray) -> np.ndarray:
-        x = (torch.as_tensor(frames, dtype=torch.float32) / 255.0 - self.mean) / self.std
-        return self.trunk(x).flatten(1).double().numpy()
 
 
 # ===== Replay buffer: fixed-length episodes in a ring =====
@@ -565,7 +379,8 @@ class Labeler:
 
     def __init__(self, args: Args, demos: list[dict], scale: float | None = None):
         self.reward, self.scale = args.reward, scale
-        self.features = ResNetFeatures() if args.cost_features == "resnet" else state_features
+        resnet = args.cost_features == "resnet"
+        self.features = online_data.ResNetFeatures() if resnet else online_data.state_features
         key = "frames" if args.cost_features == "resnet" else "states"
         self.demos = [self.features(d[key]) for d in demos] if args.reward != "oracle" else []
 
@@ -613,51 +428,42 @@ def evaluate(agent: Agent, env: MetaWorld, args: Args, step: int, video: list | 
     }
 
 
-# ===== Checkpoints and summary =====
-def atomic_write(path: Path, write) -> None:
-    """write(tmp), then rename onto path; tmp is per process (runs may cache the same demos)."""
-    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-    write(tmp)
-    os.replace(tmp, path)
-
-
+# ===== Checkpoints (the replay file is versioned by the env step) and summary =====
 def save_checkpoint(run: Run) -> None:
+    """replay_<env step>.npz, then checkpoint.pt naming it, then the older replays go: a kill at
+    any point leaves a checkpoint whose replay file is there."""
+    replay = run.replay_file
+    online_data.save_npz(run.dir / replay, run.replay.state_dict())
     state = {name: getattr(run.agent, name).state_dict() for name in Agent.STATE}
-    rng = {
-        "torch": torch.get_rng_state(),
-        "numpy_global": _np_global(),
-        "python": random.getstate(),
+    state["rng"] = bk.rng_state(run.args.device) | {
+        "sampler": json.dumps(run.rng.bit_generator.state)
     }
-    state["rng"] = rng | {"sampler": json.dumps(run.rng.bit_generator.state)}
-    state |= {"progress": run.progress, "scale": run.labeler.scale}
-    state["config"] = dataclasses.asdict(run.args)
-    atomic_write(run.dir / "replay.npz", lambda tmp: save_npz(tmp, run.replay.state_dict()))
-    atomic_write(run.dir / "checkpoint.pt", lambda tmp: torch.save(state, tmp))
+    state |= {"progress": run.progress, "scale": run.labeler.scale, "replay": replay}
+    state["data_hash"] = run.demos_hash
+    bk.save_checkpoint(run.dir / bk.CHECKPOINT, state, run.args)
+    for old in run.dir.glob("replay_*.npz"):
+        if old.name != replay:
+            old.unlink()
 
 
-def save_npz(path: Path, arrays: dict) -> None:
-    with open(path, "wb") as f:  # a file object: savez would append ".npz" to the .tmp name
-        np.savez_compressed(f, **arrays)
-
-
-def _np_global():
-    name, keys, *rest = np.random.get_state()  # noqa: NPY002
-    return (name, torch.as_tensor(keys.astype(np.int64)), *rest)
-
-
-def load_checkpoint(run_dir: Path, args: Args) -> tuple[dict, dict]:
-    try:
-        ckpt = torch.load(run_dir / "checkpoint.pt", weights_only=True, map_location=args.device)
-        replay = dict(np.load(run_dir / "replay.npz"))
-    except Exception as e:  # noqa: BLE001  (truncated, missing, not ours: all "unreadable")
+def load_checkpoint(run_dir: Path, args: Args, demos_hash: str) -> tuple[dict, dict]:
+    """The checkpoint (same settings, same demos) and the replay buffer it names."""
+    path = run_dir / bk.CHECKPOINT
+    ckpt = bk.load_checkpoint(path, args, UNCHECKED)
+    if "replay" not in ckpt:
         raise UsageError(
-            f"{run_dir} has no readable checkpoint.pt + replay.npz ({e}); start afresh"
+            f"{path} was written by a drqv2.py before the replay file was versioned (replay.npz "
+            "may be newer than it): it cannot resume exactly; start again with --overwrite"
+        )
+    bk.check_data_hash(ckpt, demos_hash, path)
+    try:
+        with np.load(run_dir / ckpt["replay"]) as z:
+            replay = {k: z[k] for k in z.files}
+    except Exception as e:  # noqa: BLE001  (missing, truncated, not ours: all "unreadable")
+        raise UsageError(
+            f"--resume: {run_dir / ckpt['replay']}, the replay buffer of {path}, is not readable "
+            f"({type(e).__name__}); start again with --overwrite"
         ) from e
-    free = {"out", "resume", "threads", "device", "capture_video", "log_every", "demo_dir"}
-    now = dataclasses.asdict(args)
-    diff = {k: (v, now[k]) for k, v in ckpt["config"].items() if k not in free and now.get(k) != v}
-    if diff:
-        raise UsageError(f"--resume with settings that differ from the checkpoint's: {diff}")
     return ckpt, replay
 
 
@@ -706,48 +512,68 @@ class Run:
     writer: SummaryWriter
     progress: dict
     dir: Path
+    demos_hash: str  # of the demos the rewards are labeled against (kept in the checkpoint)
+
+    @property
+    def replay_file(self) -> str:
+        return f"replay_{self.progress['env_steps']}.npz"
+
+
+def new_progress(args: Args) -> dict:
+    progress = dict.fromkeys(("agent_steps", "env_steps", "episodes", "updates"), 0)
+    progress |= dict.fromkeys(
+        ("wall_train", "update_seconds", "label_seconds", "eval_seconds"), 0.0
+    )
+    return progress | {"history": [], "next_eval": args.eval_every}
+
+
+@contextlib.contextmanager
+def data_errors():
+    """online_data's errors (a corrupt demo file, no ResNet-50 weights) are the user's."""
+    try:
+        yield
+    except ValueError as e:
+        raise UsageError(str(e)) from e
 
 
 def start_run(args: Args) -> Run:
     args = resolve(args)
-    torch.set_num_threads(args.threads)
+    bk.setup_device(args)
     run_dir = Path(args.out) / f"{args.task}__{algo_name(args)}__{args.reward}__{args.seed}"
-    resume = args.resume and (run_dir / "checkpoint.pt").exists()
-    ckpt, replay_state = load_checkpoint(run_dir, args) if resume else (None, None)
-    demos = load_demos(args) if args.reward != "oracle" else []
-    resnet = args.cost_features == "resnet"
-    pixels = args.obs == "pixels"
+    bk.claim_run_dir(run_dir, args)
+    resnet, pixels = args.cost_features == "resnet", args.obs == "pixels"
+    demos = []
+    if args.reward != "oracle":
+        with data_errors():
+            demos = online_data.load_demos(
+                args.task, args.n_demos, args.demo_seed, args.demo_dir, frames=resnet
+            )
+    demos_hash = online_data.demos_hash(demos)
+    resume = args.resume and (run_dir / bk.CHECKPOINT).exists()
+    ckpt, replay_state = load_checkpoint(run_dir, args, demos_hash) if resume else (None, None)
     env = MetaWorld(args.task, pixels, resnet)
     eval_env = MetaWorld(args.task, pixels, resnet, video=args.capture_video)
     obs, _ = env.reset(0)
     T, act_dim = agent_horizon(args.task), env.env.action_space.shape[0]
     # Seeded here, after the demos (cached or collected) and the envs (whose construction draws
     # from np.random), so that the same seed gives the same run either way.
-    random.seed(args.seed)
-    np.random.seed(args.seed)  # noqa: NPY002
-    torch.manual_seed(args.seed)
+    bk.seed_everything(args.seed)
     agent = make_agent(obs.shape, act_dim, args)
     replay = Replay(args.buffer_size, T, obs.shape, act_dim, args.obs == "pixels")
-    labeler = Labeler(args, demos)
+    with data_errors():  # after the agent: ResNet-50's construction draws from torch's RNG
+        labeler = Labeler(args, demos)
     rng = np.random.default_rng(args.seed)
-    progress = dict.fromkeys(("agent_steps", "env_steps", "episodes", "updates"), 0)
-    progress |= dict.fromkeys(
-        ("wall_train", "update_seconds", "label_seconds", "eval_seconds"), 0.0
-    )
-    progress |= {"history": [], "next_eval": args.eval_every}
+    progress = new_progress(args)
     if ckpt is not None:
         for name in Agent.STATE:
             getattr(agent, name).load_state_dict(ckpt[name])
         replay.load(replay_state)
         labeler.scale, progress = ckpt["scale"], ckpt["progress"]
         rng.bit_generator.state = json.loads(ckpt["rng"]["sampler"])
-        torch.set_rng_state(ckpt["rng"]["torch"])
-        name, keys, *rest = ckpt["rng"]["numpy_global"]
-        np.random.set_state((name, keys.numpy().astype(np.uint32), *rest))  # noqa: NPY002
-        random.setstate(ckpt["rng"]["python"])
-    run_dir.mkdir(parents=True, exist_ok=True)
-    writer = SummaryWriter(str(run_dir), purge_step=progress["env_steps"])
-    return Run(args, env, eval_env, agent, replay, labeler, rng, writer, progress, run_dir)
+        bk.set_rng_state(ckpt["rng"], args.device)
+    writer = bk.open_writer(run_dir, args, progress["env_steps"])
+    return Run(args, env, eval_env, agent, replay, labeler, rng, writer, progress, run_dir,
+               demos_hash)  # fmt: skip
 
 
 def train_episode(run: Run) -> None:
@@ -782,8 +608,10 @@ def train_episode(run: Run) -> None:
 
 
 def log_scalars(run: Run) -> None:
-    """Every --log-every env steps: the last update's losses, env steps/s, exploration std."""
+    """Every --log-every env steps: the last update's losses (a non-finite one stops the run),
+    env steps/s, exploration std."""
     p, step = run.progress, run.progress["env_steps"]
+    bk.check_finite(p.get("last_losses", {}), step)
     for name, value in p.get("last_losses", {}).items():
         run.writer.add_scalar(f"losses/{name}", value, step)
     run.writer.add_scalar("charts/SPS", step / p["wall_train"], step)  # env steps/s
@@ -807,18 +635,14 @@ def evaluate_and_save(run: Run) -> float:
 
         imageio.mimsave(run.dir / f"eval_{p['env_steps']}.gif", video, duration=0.1)
     save_checkpoint(run)
-    p["replay_mb"] = round((run.dir / "replay.npz").stat().st_size / 2**20, 2)
-    atomic_write(
-        run.dir / "summary.json", lambda tmp: tmp.write_text(json.dumps(summary(run), indent=2))
-    )
+    p["replay_mb"] = round((run.dir / run.replay_file).stat().st_size / 2**20, 2)
+    bk.write_summary(run.dir / bk.SUMMARY, summary(run))
     return result["success_rate"]
 
 
 def train(run: Run) -> dict:
     args, p = run.args, run.progress
-    every = 1 if sys.stderr.isatty() else 60
-    desc, unit = f"{args.task} {args.reward}", "env-step"
-    bar = tqdm(total=args.steps, initial=p["env_steps"], desc=desc, mininterval=every, unit=unit)
+    bar = bk.progress_bar(args.steps, p["env_steps"], f"{args.task} {args.reward}")
     while p["env_steps"] < args.steps:
         t0, before = time.perf_counter(), p["env_steps"]
         train_episode(run)
@@ -838,17 +662,14 @@ def main(args: Args) -> dict:
     try:
         return train(run)
     finally:
-        run.writer.close()
+        bk.close_writer(run.writer, run.args)
         run.env.close()
         run.eval_env.close()
 
 
 def cli() -> None:
-    try:
+    with bk.one_line_errors("drqv2.py"):
         result = main(tyro.cli(Args))
-    except UsageError as e:
-        print(f"drqv2.py: error: {e}", file=sys.stderr)
-        sys.exit(2)
     keys = ("algo", "task", "reward", "seed", "steps", "success_rate_avg4")
     print(json.dumps({k: result[k] for k in keys}))
 

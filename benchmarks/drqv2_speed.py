@@ -21,6 +21,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import drqv2  # noqa: E402
+import online_data  # noqa: E402
 import otirl_min  # noqa: E402
 
 
@@ -36,7 +37,7 @@ def env_rates(task: str) -> tuple[float, float]:
     """(sim agent steps/s, sim + render agent steps/s)."""
     rates = []
     for pixels in (False, True):
-        env = drqv2.MetaWorld(task, pixels)
+        env = online_data.MetaWorld(task, pixels)
         env.reset(0)
         rng = np.random.default_rng(0)
 
@@ -93,9 +94,9 @@ def main() -> None:
     torch.set_num_threads(1)
     sim, render = env_rates(args.task)
     print(f"env: {sim:.0f} agent steps/s ({2 * sim:.0f} env steps/s), {render:.0f} with frames")
-    demos = drqv2.load_demos(drqv2.resolve(drqv2.Args(task=args.task, demo_dir="/tmp/otirl-demos")))
-    feats = [drqv2.state_features(d["states"]) for d in demos]
-    episode = drqv2.state_features(np.random.default_rng(0).normal(size=(63, 39)))
+    demos = online_data.load_demos(args.task, 2, 0, "/tmp/otirl-demos", frames=False)
+    feats = [online_data.state_features(d["states"]) for d in demos]
+    episode = online_data.state_features(np.random.default_rng(0).normal(size=(63, 39)))
     for reward in otirl_min.ONLINE_REWARDS:
         ms = 1e3 * per_call(lambda r=reward: otirl_min.online_episode_rewards(episode, feats, r), 5)
         print(f"label one episode, {reward:>10}: {ms:7.2f} ms")

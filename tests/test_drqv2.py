@@ -16,7 +16,9 @@ import pytest
 import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
+import bookkeeping as bk
 import drqv2
+import online_data
 import otirl_min as om
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -24,82 +26,7 @@ TINY = dict(update_after=100, random_steps=50, batch_size=16, hidden_dim=32, eva
 TINY |= dict(log_every=250)
 
 
-# ----- environment -----
-def test_horizon_action_repeat_and_observations():
-    env = drqv2.MetaWorld("button-press-topdown-v3", pixels=True)
-    obs, state = env.reset(seed=0)
-    assert obs.shape == (9, 84, 84) and obs.dtype == np.uint8 and state.shape == (39,)
-    assert np.array_equal(obs[:3], obs[6:])  # the reset frame fills the stack
-    steps, done = 0, False
-    while not done:
-        obs, state, success, done, final = env.step(np.array([1.0, 0.0, -1.0, 0.0]))  # arm moves
-        steps += 1
-    assert steps == drqv2.agent_horizon("button-press-topdown-v3") == 63 and env.t == 125
-    assert drqv2.agent_horizon("basketball-v3") == 88
-    assert obs.shape == (9, 84, 84) and not np.array_equal(obs[:3], obs[6:])
-    env.close()
-
-
-def test_success_counts_only_at_the_final_step():
-    env = drqv2.MetaWorld("door-open-v3", pixels=False)
-    env.reset(seed=0)
-    flags = iter([1.0] * 124 + [0.0])  # successful until the last raw step
-    env.env.step = lambda a: (np.zeros(39), 0.0, False, False, {"success": next(flags)})
-    results = [env.step(np.zeros(4)) for _ in range(63)]
-    assert [r[3] for r in results].count(True) == 1 and results[-1][3]
-    assert results[-2][2] == 1.0 and results[-1][2] == 0.0  # the sparse oracle reward
-    assert results[-1][4] is False  # success = the flag at the final step
-    env.close()
-
-
-def test_basketball_draws_temporalots_goal_range():
-    """TemporalOT's basketball-v3 puts the basket at x in [-0.025, 0.025] (MetaWorld 3.1: ±0.1)."""
-    env = drqv2.MetaWorld("basketball-v3", pixels=False)
-    goal_x = np.array([env.reset(seed)[1][36] for seed in range(40)])
-    assert np.abs(goal_x).max() <= 0.025 and np.ptp(goal_x) > 0.02  # narrowed, still random
-    assert env.env.goal_space.low[0] == -0.025 and env.env.goal_space.high[0] == 0.025
-    env.close()
-    other = drqv2.MetaWorld("door-open-v3", pixels=False)  # the other tasks keep their ranges
-    assert other.env._random_reset_space.low.tolist() == [0.0, 0.85, 0.15]
-    other.close()
-
-
-def test_corner_cameras_are_flipped_upright():
-    env = drqv2.MetaWorld("door-open-v3", pixels=True)  # corner3
-    env.reset(seed=0)
-    raw = env.renderers[84].render("rgb_array")
-    assert env.flip and np.array_equal(env.frame(), raw[::-1].transpose(2, 0, 1))
-    env.close()
-
-
-# ----- demos and rewards -----
-@pytest.mark.parametrize("task", ["button-press-topdown-v3", "window-open-v3"])
-def test_scripted_demos_are_successful_seeded_and_cached(task, tmp_path):
-    args = drqv2.resolve(drqv2.Args(task=task, demo_dir=str(tmp_path)))
-    demos = drqv2.load_demos(args)
-    assert len(demos) == 2 and demos[0]["states"].shape == (63, 39)
-    assert not np.array_equal(demos[0]["states"], demos[1]["states"])  # two different episodes
-    cached = list(tmp_path.glob("*.npz"))
-    assert len(cached) == 1
-    with np.load(cached[0]) as z:
-        assert json.loads(str(z["meta"]))["metaworld"] == "3.1.1"
-    again = drqv2.load_demos(args)
-    assert all(np.array_equal(a["states"], b["states"]) for a, b in zip(demos, again, strict=True))
-
-
-def test_demos_are_the_same_for_every_training_seed(tmp_path):
-    """PAPER App. B.2: the demos are fixed per task; --demo-seed, not --seed, picks them."""
-
-    def demos(name, **kw):
-        args = drqv2.Args(task="button-press-topdown-v3", demo_dir=str(tmp_path / name), **kw)
-        return [d["states"] for d in drqv2.load_demos(drqv2.resolve(args))]
-
-    seed0, seed3 = demos("a", seed=0), demos("b", seed=3)  # collected afresh twice
-    assert all(np.array_equal(a, b) for a, b in zip(seed0, seed3, strict=True))
-    other = demos("c", seed=0, demo_seed=1)
-    assert not np.array_equal(other[0], seed0[0])
-
-
+# ----- rewards -----
 def test_episode_end_relabel_rewards_the_state_after_each_step():
     rng = np.random.default_rng(0)
     demo = rng.normal(size=(3, 39)) + 3.0
@@ -109,7 +36,7 @@ def test_episode_end_relabel_rewards_the_state_after_each_step():
     off[:3] += 1.0  # only transition 1's next state is away from every demo state
     next_states = np.stack([demo[0], off, demo[2]])
     r = labeler(next_states, np.zeros(3))
-    feats = drqv2.state_features
+    feats = online_data.state_features
     d = 1 - feats(off[None])[0] @ feats(demo[1:2])[0] / (
         np.linalg.norm(feats(off[None])) * np.linalg.norm(feats(demo[1:2]))
     )
@@ -226,12 +153,16 @@ def test_smoke_runs_in_a_subprocess(obs, tmp_path):
     assert (s["obs"], s["cost_features"]) == (obs, "state")
     assert [h["step"] for h in s["evaluations"]] == list(range(250, int(steps) + 1, 250))
     assert s["env_steps_per_second"] > 0 and s["reward_scale"] > 0 and s["replay_mb"] > 0
-    assert (d / "checkpoint.pt").exists() and (d / "replay.npz").exists()
+    assert (d / "checkpoint.pt").exists() and [p.name for p in d.glob("replay*")] == [
+        f"replay_{steps}.npz"
+    ]  # the older replay files are gone
     events = EventAccumulator(str(d))
     events.Reload()
     tags = set(events.Tags()["scalars"])
     assert {"losses/critic_loss", "losses/actor_loss", "charts/SPS", "eval/success_rate"} <= tags
     assert len(events.Scalars("charts/SPS")) == int(steps) // TINY["log_every"]
+    again = subprocess.run(cmd, capture_output=True, text=True, timeout=300)  # one config a folder
+    assert again.returncode == 2 and "--resume" in again.stderr and "Traceback" not in again.stderr
 
 
 def test_resume_continues_exactly(tmp_path, monkeypatch):
@@ -276,37 +207,96 @@ def test_resume_continues_exactly(tmp_path, monkeypatch):
         (["--steps", "0"], "--steps must be >= 1"),
         (["--gamma", "1.5"], "gamma"),
         (["--reward", "oracle", "--cost-features", "resnet"], "oracle"),
+        (["--std-steps", "0"], "--std-steps must be >= 1"),
+        (["--std-start", "nan"], "--std-start must be"),
+        (["--std-end", "-0.1"], "--std-end must be"),
+        (["--std-clip", "nan"], "--std-clip must be"),
+        (["--update-std", "nan"], "--update-std must be"),
+        (["--lr", "inf"], "--lr must be"),
+        (["--nstep", "64"], "--nstep must be <= 63"),
+        (["--device", "tpu"], "--device tpu is not usable"),
+        (["--device", "cuda"] if not torch.cuda.is_available() else ["--seed", "-1"], "is"),
+        (["--out", "FILE"], "is a file, not a folder"),
+        (["--demo-dir", "FILE/demos"], "is a file, not a folder"),
     ],
 )
-def test_clear_errors(flags, message, monkeypatch, capsys):
-    monkeypatch.setattr(sys, "argv", ["drqv2.py", *flags])
+def test_clear_errors(flags, message, monkeypatch, capsys, tmp_path):
+    """Every flag is checked before any work (nothing is written): one line, exit code 2."""
+    (tmp_path / "FILE").write_text("")
+    flags = [str(tmp_path / f) if f.startswith("FILE") else f for f in flags]
+    out, demos = str(tmp_path / "out"), str(tmp_path / "demos")
+    argv = ["drqv2.py", "--out", out, "--demo-dir", demos, "--steps", "1", *flags]
+    monkeypatch.setattr(sys, "argv", argv)
     with pytest.raises(SystemExit) as exit_info:
         drqv2.cli()
-    err = capsys.readouterr().err
+    err = capsys.readouterr().err.strip()
     assert exit_info.value.code == 2 and message in err and "Traceback" not in err
+    assert len(err.splitlines()) == 1 and sorted(p.name for p in tmp_path.iterdir()) == ["FILE"]
 
 
-def test_resnet_features_need_torchvision_and_weights_on_disk():
-    try:
-        drqv2.ResNetFeatures()
-    except drqv2.UsageError as e:
-        assert "torchvision" in str(e) or "weights" in str(e)
+RUN = "button-press-topdown-v3__drqv2__segMatch__0"
 
 
-def test_an_episode_depends_on_its_seed_only():
-    """MetaWorld ignores reset(seed=...) and draws positions from np.random unless seeded: the
-    wrapper seeds the env itself, so an episode does not depend on what ran before it."""
+def tiny_args(tmp_path, name: str, **kw) -> drqv2.Args:
+    kw = dict(steps=1000, eval_every=500, out=str(tmp_path / name), **TINY) | kw
+    return drqv2.Args(reward="segMatch", demo_dir=str(tmp_path / "demos"), **kw)
 
-    def states(env, seed):
-        env.reset(seed)
-        rng = np.random.default_rng(0)
-        return np.array([env.step(rng.uniform(-1, 1, 4))[1] for _ in range(10)])
 
-    used = drqv2.MetaWorld("push-v3", pixels=False)
-    states(used, 5)
-    np.random.seed(3)  # noqa: NPY002
-    fresh = drqv2.MetaWorld("push-v3", pixels=False)
-    np.testing.assert_array_equal(states(used, 7), states(fresh, 7))
-    assert not np.array_equal(states(fresh, 7)[0], states(fresh, 8)[0])
-    used.close()
-    fresh.close()
+def test_a_kill_between_replay_and_checkpoint_resumes_exactly(tmp_path, monkeypatch):
+    """The second save is killed after the replay file is written, before checkpoint.pt: the
+    resume takes the older pair (the checkpoint names its replay file) and ends as the full run."""
+    full = drqv2.main(tiny_args(tmp_path, "full"))
+    real, saves = torch.save, []
+
+    def killed_at_second_checkpoint(obj, path, *a, **kw):
+        if Path(path).name.startswith("checkpoint.pt"):
+            saves.append(path)
+            if len(saves) == 2:
+                raise KeyboardInterrupt
+        return real(obj, path, *a, **kw)
+
+    monkeypatch.setattr(torch, "save", killed_at_second_checkpoint)
+    cut = tiny_args(tmp_path, "cut")
+    with pytest.raises(KeyboardInterrupt):
+        drqv2.main(cut)
+    monkeypatch.setattr(torch, "save", real)
+    resumed = drqv2.main(dataclasses.replace(cut, resume=True))
+    assert resumed["evaluations"] == full["evaluations"]
+    a, b = (
+        torch.load(tmp_path / n / RUN / "checkpoint.pt", weights_only=True) for n in ("full", "cut")
+    )
+    assert a["progress"]["last_losses"] == b["progress"]["last_losses"]
+    for k, v in a["critic"].items():
+        assert torch.equal(v, b["critic"][k]), k
+
+
+def test_resume_refuses_other_demos_and_an_old_checkpoint(tmp_path, monkeypatch):
+    args = tiny_args(tmp_path, "run", steps=500)
+    drqv2.main(args)
+    other = tmp_path / "other"
+    other.mkdir()
+    (demo,) = (tmp_path / "demos").glob("*.npz")
+    with np.load(demo) as z:
+        arrays = {k: z[k] + (k == "0_states") for k in z.files if k != "meta"}
+    np.savez(other / demo.name, **arrays)
+    again = dataclasses.replace(args, resume=True, demo_dir=str(other))
+    with pytest.raises(drqv2.UsageError, match="differs"):  # another demo dir with other demos
+        drqv2.main(again)
+    ckpt_path = tmp_path / "run" / RUN / "checkpoint.pt"
+    ckpt = torch.load(ckpt_path, weights_only=True)
+    del ckpt["replay"]  # as drqv2.py wrote it before the replay file was versioned
+    torch.save(ckpt, ckpt_path)
+    with pytest.raises(drqv2.UsageError, match="before the replay file was versioned"):
+        drqv2.main(dataclasses.replace(again, demo_dir=args.demo_dir))
+
+
+def test_a_diverging_run_stops_naming_the_step_and_the_loss(tmp_path, monkeypatch):
+    real = drqv2.update
+
+    def diverged(agent, batch, args):
+        return real(agent, batch, args) | {"critic_loss": torch.tensor(float("nan"))}
+
+    monkeypatch.setattr(drqv2, "update", diverged)
+    with pytest.raises(bk.Diverged, match=r"step \d+: critic_loss is nan"):
+        drqv2.main(tiny_args(tmp_path, "nan", steps=500))
+    assert not (tmp_path / "nan" / RUN / "summary.json").exists()

@@ -1,0 +1,282 @@
+"""The online data side of otirl-min: MetaWorld 3 tasks as TemporalOT set them up, their
+scripted-expert demos (collected once, cached as .npz) and the cost features the labelers compare
+(paper §5.2, App. B). drqv2.py, the learner, imports it, as iql.py and rebrac.py import
+offline_data.py for D4RL.
+
+- Env (TemporalOT's setup, ANCHOR_FACTS §2.3): goal-observable MetaWorld v3 task, object and goal
+  positions randomised per reset, horizon 125 raw steps (175 for basketball and lever-pull),
+  action repeat 2 (63 / 88 agent steps), success = the success flag at the final step; pixels:
+  84x84 RGB from TemporalOT's camera per task (corner images flipped upright), frame stack 3.
+- Tasks: MetaWorld 3.1's v3 envs; the paper's -v2 names are aliases in name only (TemporalOT ran
+  its vendored MetaWorld v2 envs, and its own basketball-v3). The reset ranges are TemporalOT's:
+  basketball's basket x is narrowed to TemporalOT's [-0.025, 0.025] here (MetaWorld 3.1 draws it
+  in [-0.1, 0.1]); door-open-v3's ranges, goal offset and success test equal MetaWorld v2's. What
+  still differs: MetaWorld 3's MuJoCo 3 physics and assets and its V3 scripted policies.
+- Seeding: each reset seeds the env itself (MetaWorld ignores reset(seed=...)).
+- Demos: n per task from MetaWorld's V3 scripted policies, kept only if successful at the final
+  step; seeded by the demo seed alone. A cache file that is not a valid demo file is refused with
+  its name (delete it: it is collected again).
+- Errors on bad input are ValueError (the learner prints them in one line).
+
+    >>> import online_data
+    >>> env = online_data.MetaWorld("button-press-topdown-v3", pixels=False)
+    >>> demos = online_data.load_demos("button-press-topdown-v3", 2, 0, "data/demos", frames=False)
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn as nn
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering (before mujoco is imported)
+# task -> (raw-step horizon, camera); PAPER/TemporalOT: 175 steps for basketball and lever-pull,
+# corner3 for door-open, push, window-open, corner4 for lever-pull, corner for the others.
+TASKS = {
+    "window-open-v3": (125, "corner3"),
+    "door-open-v3": (125, "corner3"),
+    "door-lock-v3": (125, "corner"),
+    "push-v3": (125, "corner3"),
+    "stick-push-v3": (125, "corner"),
+    "basketball-v3": (175, "corner"),  # basket x narrowed to TemporalOT's (MetaWorld.__init__)
+    "button-press-topdown-v3": (125, "corner"),
+    "hand-insert-v3": (125, "corner"),
+    "lever-pull-v3": (175, "corner4"),
+}
+ACTION_REPEAT, FRAME_STACK, IMAGE = 2, 3, 84
+GOAL_DIMS = slice(36, 39)  # the goal position in MetaWorld's 39-dim goal-observable state
+# PAPER/TemporalOT: its custom basketball-v3 draws the basket (goal) x in [-0.025, 0.025];
+# MetaWorld 3.1's draws it in [-0.1, 0.1].
+BASKETBALL_GOAL_X = 0.025
+
+
+# ===== Environment =====
+class MetaWorld:
+    """One MetaWorld v3 task as TemporalOT set it up: goal observable, object and goal randomised
+    per reset, `horizon` raw steps, action repeat 2; pixels: 84x84 frames, stack of 3."""
+
+    def __init__(self, task: str, pixels: bool, large_frames: bool = False, video: bool = False):
+        import metaworld  # noqa: F401  (registers the envs)
+        from gymnasium.envs.mujoco.mujoco_rendering import MujocoRenderer
+        from metaworld.env_dict import ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE as GOAL_OBSERVABLE
+
+        self.task, self.pixels, self.large_frames = task, pixels, large_frames
+        self.horizon, camera = TASKS[task]
+        render = "rgb_array" if pixels or large_frames or video else None
+        self.env = GOAL_OBSERVABLE[f"{task}-goal-observable"](render_mode=render)
+        self.env._freeze_rand_vec = False  # PAPER/TemporalOT: new object and goal every reset
+        self.env.seeded_rand_vec = True  # drawn from the env's own RNG (seed()), not np.random
+        self.env.max_path_length = max(self.env.max_path_length, self.horizon)
+        if task == "basketball-v3":  # the reset vector's basket x, and the goal space's x
+            reset, goal = self.env._random_reset_space, self.env.goal_space
+            reset.low[3], reset.high[3] = -BASKETBALL_GOAL_X, BASKETBALL_GOAL_X
+            goal.low[0], goal.high[0] = -BASKETBALL_GOAL_X, BASKETBALL_GOAL_X
+        self.flip = camera.startswith("corner")  # MetaWorld's corner cameras render upside down
+        if render:
+            model = self.env.model  # fast software rendering (MACHINE_FEASIBILITY §4)
+            model.vis.quality.offsamples = 0
+            model.light_castshadow[:] = 0
+            model.mat_reflectance[:] = 0
+            self.renderers = {
+                size: MujocoRenderer(
+                    model, self.env.data, width=size, height=size, camera_name=camera
+                )
+                for size in ((IMAGE,) if pixels or video else ()) + ((224,) if large_frames else ())
+            }
+        self.frames: list[np.ndarray] = []
+        self.t = 0
+
+    def frame(self, size: int = IMAGE) -> np.ndarray:
+        """The current camera image, channels first (3, size, size) uint8, upright."""
+        img = self.renderers[size].render("rgb_array")
+        img = img[::-1] if self.flip else img
+        return np.ascontiguousarray(img.transpose(2, 0, 1))
+
+    def observation(self, state: np.ndarray) -> np.ndarray:
+        return np.concatenate(self.frames) if self.pixels else state.astype(np.float32)
+
+    def reset(self, seed: int) -> tuple[np.ndarray, np.ndarray]:
+        """(policy observation, state) of a new episode."""
+        self.env.seed(seed)  # MetaWorld ignores reset(seed=...); seed() drives its object draws
+        state, _ = self.env.reset()
+        self.t = 0
+        if self.pixels:
+            self.frames = [self.frame()] * FRAME_STACK
+        return self.observation(state), state
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, bool, bool]:
+        """One agent step (ACTION_REPEAT raw steps, fewer at the horizon): observation, state,
+        success flag after the step (the sparse oracle reward), done, success at the final step."""
+        for _ in range(ACTION_REPEAT):
+            state, _, _, _, info = self.env.step(np.clip(action, -1.0, 1.0))
+            self.t += 1
+            if self.t == self.horizon:
+                break
+        if self.pixels:
+            self.frames = self.frames[1:] + [self.frame()]
+        success, done = float(info["success"]), self.t >= self.horizon
+        return self.observation(state), state, success, done, bool(done and success)
+
+    def close(self) -> None:
+        for renderer in getattr(self, "renderers", {}).values():
+            renderer.close()
+        self.env.close()
+
+
+def agent_horizon(task: str) -> int:
+    """Agent steps per episode: ceil(raw horizon / 2) (TemporalOT's env_horizon)."""
+    return math.ceil(TASKS[task][0] / ACTION_REPEAT)
+
+
+# ===== Expert demos =====
+def scripted_policy(task: str):
+    import metaworld.policies as policies
+
+    name = "Sawyer" + "".join(w.capitalize() for w in task[:-3].split("-")) + "V3Policy"
+    return getattr(policies, name)()
+
+
+def collect_demo(env: MetaWorld, seed: int) -> dict | None:
+    """One scripted-expert episode of `horizon` raw steps, kept only if successful at the final
+    step (PAPER/TemporalOT). Every other state (and frame) before each action, from the reset
+    one: ceil(horizon / 2) of them, matching action repeat 2."""
+    policy = scripted_policy(env.task)
+    env.env.seed(seed)
+    state, _ = env.env.reset()
+    states, actions, frames = [], [], []
+    for _ in range(env.horizon):
+        action = np.clip(policy.get_action(state), -1.0, 1.0)
+        states.append(state)
+        actions.append(action)
+        if env.large_frames or env.pixels:
+            frames.append(env.frame(224 if env.large_frames else IMAGE))
+        state, _, _, _, info = env.env.step(action)
+    if not info["success"]:
+        return None
+    demo = {"states": np.array(states[::2], np.float32), "actions": np.array(actions, np.float32)}
+    return demo | ({"frames": np.array(frames[::2])} if frames else {})
+
+
+def demo_path(demo_dir: str, task: str, n_demos: int, demo_seed: int, frames: bool) -> Path:
+    kind = "frames" if frames else "states"
+    return Path(demo_dir) / f"{task}__seed{demo_seed}__{n_demos}__{kind}.npz"
+
+
+def load_demos(task: str, n_demos: int, demo_seed: int, demo_dir: str, frames: bool) -> list[dict]:
+    """The task's n_demos demos: from the .npz cache, or collected with demo_seed and cached.
+    The training seed plays no part: every seed of a task learns from the same demos. frames:
+    with each demo's 224x224 frames (for the ResNet-50 cost features)."""
+    from importlib.metadata import version
+
+    path = demo_path(demo_dir, task, n_demos, demo_seed, frames)
+    if path.exists():
+        return read_demos(path, task, n_demos, frames)
+    env = MetaWorld(task, pixels=False, large_frames=frames)
+    demos, attempt = [], 0
+    while len(demos) < n_demos:
+        if attempt >= 50 * n_demos:
+            raise ValueError(
+                f"the scripted {task} policy succeeded {len(demos)} of {attempt} times"
+            )
+        seed = int(np.random.SeedSequence([demo_seed, 7, attempt]).generate_state(1)[0])
+        demo = collect_demo(env, seed=seed)
+        demos += [demo] if demo is not None else []
+        attempt += 1
+    env.close()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    arrays = {f"{i}_{k}": v for i, d in enumerate(demos) for k, v in d.items()}
+    versions = {p: version(p) for p in ("metaworld", "mujoco", "gymnasium")}
+    versions |= {"seed": demo_seed, "attempts": attempt}
+    arrays["meta"] = np.array(json.dumps(versions))
+    save_npz(path, arrays)
+    print(f"online_data: {len(demos)} demos of {task} ({attempt} attempts) cached in {path}")
+    return demos
+
+
+def read_demos(path: Path, task: str, n_demos: int, frames: bool) -> list[dict]:
+    """A demo cache file, checked: readable, every demo's arrays there, of their shapes, finite.
+    Anything else is refused in one line naming the file (delete it: it is collected again)."""
+    rebuild = "delete it and it is collected again"
+    try:
+        with np.load(path) as z:  # data, never code: no pickle
+            demos = [
+                {k[len(f"{i}_") :]: z[k] for k in z.files if k.startswith(f"{i}_")}
+                for i in range(n_demos)
+            ]
+    except Exception as e:  # noqa: BLE001  (truncated, not a zip, pickled: all "unreadable")
+        why = f"{type(e).__name__}: {str(e)[:100]}"
+        raise ValueError(f"{path} is not a readable demo file ({why}); {rebuild}") from e
+    horizon = TASKS[task][0]
+    shapes = {"states": (agent_horizon(task), 39), "actions": (horizon, 4)}
+    shapes |= {"frames": (agent_horizon(task), 3, 224, 224)} if frames else {}
+    for i, demo in enumerate(demos):
+        for key, shape in shapes.items():
+            x = demo.get(key)
+            numbers = x is not None and x.dtype.kind in "fiu" and x.shape == shape
+            if not (numbers and np.isfinite(x).all()):
+                got = "missing" if x is None else f"{x.dtype} {x.shape}"
+                raise ValueError(
+                    f"{path}: demo {i}'s {key} must be finite numbers of shape {shape}, got "
+                    f"{got}; {rebuild}"
+                )
+    return demos
+
+
+def demos_hash(demos: list[dict]) -> str:
+    """A content hash of the demos (a checkpoint records the demos it was trained on)."""
+    h = hashlib.sha256()
+    for demo in demos:
+        for key in sorted(demo):
+            h.update(f"{key}{demo[key].dtype}{demo[key].shape}".encode())
+            h.update(np.ascontiguousarray(demo[key]).tobytes())
+    return h.hexdigest()
+
+
+def save_npz(path: Path, arrays: dict) -> None:
+    """Compressed .npz, written to a per-process temporary file and renamed onto path."""
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "wb") as f:  # a file object: savez would append ".npz" to the .tmp name
+        np.savez_compressed(f, **arrays)
+    os.replace(tmp, path)
+
+
+# ===== Cost features =====
+def state_features(states: np.ndarray) -> np.ndarray:
+    """The 39-dim states with the goal zeroed (TemporalOT recorded demo states so): the goal is
+    random per reset and says nothing about how close the agent is to the expert."""
+    x = np.array(states, dtype=np.float64)
+    x[:, GOAL_DIMS] = 0.0
+    return x
+
+
+class ResNetFeatures:
+    """PAPER/TemporalOT: frozen ImageNet ResNet-50 (conv1 .. layer4, eval mode) on 224x224 frames,
+    ImageNet-normalised, flattened to 2048 x 7 x 7 = 100352 dims. Only when torchvision and the
+    IMAGENET1K_V1 weights are already on disk: nothing is downloaded."""
+
+    def __init__(self):
+        try:
+            import torchvision
+            from torchvision.models import ResNet50_Weights
+        except Exception as e:  # noqa: BLE001  (ImportError, or torchvision built for another torch)
+            raise ValueError(f"--cost-features resnet needs a working torchvision ({e})") from e
+        weights = ResNet50_Weights.IMAGENET1K_V1
+        file = Path(torch.hub.get_dir()) / "checkpoints" / Path(weights.url).name
+        if not file.exists():
+            raise ValueError(f"--cost-features resnet needs the ResNet-50 weights at {file}")
+        net = torchvision.models.resnet50()
+        net.load_state_dict(torch.load(file, weights_only=True))
+        self.trunk = nn.Sequential(*list(net.children())[:-2]).eval()
+        self.mean = torch.tensor([0.485, 0.456, 0.406])[:, None, None]
+        self.std = torch.tensor([0.229, 0.224, 0.225])[:, None, None]
+
+    @torch.no_grad()
+    def __call__(self, frames: np.ndarray) -> np.ndarray:
+        x = (torch.as_tensor(frames, dtype=torch.float32) / 255.0 - self.mean) / self.std
+        return self.trunk(x).flatten(1).double().numpy()
