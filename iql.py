@@ -196,7 +196,8 @@ def load_buffer(args: Args, info, rewards: np.ndarray | None = None) -> Buffer:
 # Every network is an ensemble with a leading member axis: the twin critics are 2 members, V and
 # the actor 1. `--seeds s_1 .. s_S` stacks S independent runs on that same axis (S members, 2S for
 # the critics, seed-major): one batched matmul per layer serves every seed, and Adam, being
-# elementwise, keeps the seeds independent. A single seed is S = 1.
+# elementwise, keeps the seeds independent. A single seed is S = 1. torch.func's stacking of
+# nn.Sequential MLPs (vmap) measured 1.33-1.35x slower eager, 2.4-2.9x compiled (iql_update --func).
 def orthogonal_(layer: nn.Linear, gain: float = math.sqrt(2)) -> nn.Linear:
     # PAPER: orthogonal init; OTR uses gain √2 on every layer, output layers included, zero bias.
     nn.init.orthogonal_(layer.weight, gain)

@@ -16,7 +16,17 @@ rounds (the machine is shared, so the median over rounds is reported, and the mi
   (e) stacked: iql.update on `--seeds 0 .. S-1` (S seeds on the member axis, each with its own
       batch), per seed-update, in fp32 eager, with --compile and with --precision bf16.
 
+  (f) --func alone: the same update with torch.func (stack_module_state + functional_call + vmap
+      over plain nn.Sequential MLPs), against iql.update, at S = 1 and S = --seeds, eager and
+      compiled (the same maths: tests/test_benchmarks.py checks the losses agree).
+
 Example: OMP_NUM_THREADS=1 python benchmarks/iql_update.py --rounds 12
+
+Measured 2026-12-16, --func --rounds 10 --updates-per-round 30 --seeds 5 (1 thread, both cores
+busy with other training runs, so absolute times are ~2x an idle core's; variants interleaved in
+rounds, median ms per seed-update): EnsembleMLP / torch.func S = 1 eager 14.2 / 18.9 (1.33x),
+compiled 10.7 / 30.5 (2.87x); S = 5 eager 11.9 / 16.1 (1.35x), compiled 11.1 / 27.0 (2.43x).
+torch.func is far outside 5% of the EnsembleMLP, so iql.py keeps the EnsembleMLP.
 
 Measured 2026-12-15 (Xeon, Sapphire Rapids, 1 thread, the other core idle; median over 12 rounds
 of 50 updates, ms per seed-update, three runs; hopper dims, S = 5):

@@ -447,3 +447,13 @@ def test_seeds_without_values_and_unusable_devices(flags, message, tmp_path, mon
         iql.cli()
     err = capsys.readouterr().err
     assert exit_info.value.code == 2 and message in err and len(err.strip().splitlines()) == 1
+
+
+def test_track_mirrors_the_run_to_wandb_offline(tiny, tmp_path, monkeypatch):
+    pytest.importorskip("wandb")
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    monkeypatch.setenv("WANDB_SILENT", "true")
+    iql.main(tiny_args(tiny, tmp_path, steps=20, track=True))
+    assert list((run_dir(tmp_path, "oracle") / "wandb").glob("offline-run-*/*.wandb"))
+    with pytest.raises(iql.UsageError, match="--track"):
+        iql.resolve(tiny_args(tiny, tmp_path, track=True, seeds=(0, 1)))
