@@ -20,6 +20,9 @@ API (in the order a learner meets it)
   resume_checkpoints(dirs, args, unchecked, prog): every run folder's checkpoint at one step (a
   run of S stacked seeds writes S single-seed folders); seed_slice / seed_stack: seed k's part of
   a stacked state_dict, and back.
+- offline_info(args, rewards): --reward and --env checked (one line), the dataset's DatasetInfo;
+  load_labeled(args, info, rewards): the dataset and Labels (the rewards to train on, relabeled
+  by --reward's labeler or on resume the checkpoint's, their statistics and the data hash).
 - check_finite(losses, step): at the log interval, stop with Diverged naming the step and loss.
 - new_progress(label_info), score_summary(...), write_summary(path, payload): what an offline
   run has done, its summary.json (strict JSON: NaN and inf are written as null).
@@ -27,8 +30,10 @@ API (in the order a learner meets it)
   mirrors it, as CleanRL does); progress_bar(total, initial, desc): the tqdm bar.
 - keep_freed_memory(): glibc mallopt, for the learners where a measurement shows it matters.
 
-Every learner's Args carries the flags read here: out, resume, overwrite, device, threads,
-deterministic (optional), track, wandb_project, wandb_entity.
+- RunFlags: the run flags read here (out, resume, overwrite, device, threads, log_every, track,
+  wandb_project, wandb_entity); every learner's Args inherits them (dataclass inheritance, so
+  tyro shows them in --help and dataclasses.asdict records them in configs and checkpoints).
+  iql.py and rebrac.py add `deterministic` (read by setup_device).
 """
 
 from __future__ import annotations
@@ -54,6 +59,21 @@ from tqdm import tqdm
 UNCHECKED = {"out", "resume", "overwrite", "device", "threads", "log_every"}
 UNCHECKED |= {"track", "wandb_project", "wandb_entity"}
 CHECKPOINT, SUMMARY, LOCK = "checkpoint.pt", "summary.json", ".lock"
+
+
+@dataclasses.dataclass
+class RunFlags:
+    """The flags of a run's bookkeeping, the same for every learner (none changes a result)."""
+
+    out: str = "results"  # results root: each run writes its own folder below it
+    resume: bool = False  # continue from the run's checkpoint (weights, optimizers, RNGs, step)
+    overwrite: bool = False  # replace the run already in the run folder (default: refuse)
+    device: str = "cpu"  # torch device
+    threads: int = 1  # torch CPU threads (1 is fastest when the other cores are busy)
+    log_every: int = 1000  # steps between loss logs and the non-finite check (a host sync each)
+    track: bool = False  # mirror the TensorBoard scalars to Weights & Biases (pip extra 'wandb')
+    wandb_project: str = "otirl-min"  # W&B project of --track
+    wandb_entity: str | None = None  # W&B team or user of --track (None: your default)
 
 
 class UsageError(Exception):
@@ -208,6 +228,49 @@ def atomic_write(path: Path, write) -> None:
     tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
     write(tmp)
     os.replace(tmp, path)
+
+
+# ===== An offline run's dataset and the rewards its checkpoint records =====
+@dataclasses.dataclass
+class Labels:
+    """The rewards an offline run trains on, as its checkpoint records them."""
+
+    rewards: torch.Tensor  # (N,) on the CPU: the labeler's, or on resume the checkpoint's
+    label_info: dict  # relabel()'s statistics (on resume: taken from the checkpoint)
+    data_hash: str  # offline_data.dataset_hash of the loaded dataset, checked on resume
+
+
+def offline_info(args, rewards: tuple):
+    """--reward (one of the learner's `rewards`) and --env checked: the dataset's DatasetInfo."""
+    import offline_data  # the offline learners' data layer (drqv2.py does not need it)
+
+    if args.reward not in rewards:
+        raise UsageError(f"unknown reward {args.reward!r}; choose from {', '.join(rewards)}")
+    try:
+        return offline_data.dataset_info(args.env)
+    except ValueError as e:
+        raise UsageError(str(e)) from e
+
+
+def load_labeled(args, info, rewards: np.ndarray | None = None) -> tuple[dict, Labels]:
+    """The dataset of --env / --dataset and its Labels: relabeled by --reward's labeler
+    (otirl_min.relabel), unless `rewards` is given (on resume); a bad file is one line."""
+    import offline_data
+    import otirl_min
+
+    label_info: dict = {"labeling_seconds": None}  # on resume: taken from the checkpoint
+    try:
+        data = offline_data.load_dataset(args.env, args.dataset)
+        if rewards is None:
+            rewards, label_info = otirl_min.relabel(
+                data, args.reward, info.domain, args.n_experts, args.metric, info.obs_dim,
+                info.name, start_xy=info.start_xy,
+            )  # fmt: skip
+    except (ValueError, FileNotFoundError) as e:
+        raise UsageError(str(e)) from e
+    if len(rewards) != len(data["rewards"]):
+        raise UsageError(f"{len(rewards)} saved rewards for {len(data['rewards'])} transitions")
+    return data, Labels(torch.as_tensor(rewards), label_info, offline_data.dataset_hash(data))
 
 
 # ===== Checkpoints =====

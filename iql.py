@@ -47,7 +47,6 @@ from torch.utils.tensorboard import SummaryWriter
 
 import bookkeeping as bk
 import offline_data
-import otirl_min
 
 ALGO = "iql"
 EXP_ADV_MAX = 100.0  # PAPER: advantage weights exp(β·adv) are clipped at 100
@@ -68,7 +67,8 @@ EVAL_EPISODES = {"mujoco": 10, "adroit": 10, "antmaze": 100}
 
 
 @dataclass
-class Args:
+class Args(bk.RunFlags):
+    # The run flags (--out, --resume, --device, --track, ...) are bookkeeping.RunFlags's.
     env: str = "hopper-medium-v2"  # dataset id (D4RL, Minari or '<env>-<kind>-local')
     dataset: str | None = None  # HDF5 path (default: the id's file in the D4RL dataset dir)
     reward: Literal["oracle", "ot", "temporalOT", "segMatch", "minDist"] = "oracle"  # or true r
@@ -80,16 +80,7 @@ class Args:
     eval_every: int | None = None  # updates between evaluations (None: preset, 1e4 / AntMaze 5e4)
     eval_episodes: int | None = None  # episodes per evaluation (None: preset, 10 / AntMaze 100)
     eval_max_steps: int | None = None  # cap on evaluation episode length (smoke tests only)
-    out: str = "results"  # results root: the run writes <out>/<env>__iql__<reward>__<seed>/
-    device: str = "cpu"  # torch device
-    resume: bool = False  # continue from the run's checkpoint (weights, optimizers, RNGs, step)
-    overwrite: bool = False  # replace the run already in the run folder (default: refuse)
-    threads: int = 1  # torch CPU threads (1 is fastest when the other cores are busy)
     deterministic: bool = True  # torch deterministic algorithms on CUDA (CPU kernels already are)
-    log_every: int = 1000  # updates between loss logs (each read of a loss is a host sync)
-    track: bool = False  # mirror the TensorBoard scalars to Weights & Biases (pip extra 'wandb')
-    wandb_project: str = "otirl-min"  # W&B project of --track
-    wandb_entity: str | None = None  # W&B team or user of --track (None: your default)
     # Algorithm (PAPER: Table 3 / OTR's IQL); None = the domain preset
     temperature: float | None = None  # inverse temperature β of the AWR weights exp(β·adv)
     expectile: float | None = None  # expectile τ of the value loss, in (0, 1)
@@ -125,12 +116,7 @@ UNCHECKED = {"dataset", "seeds", "compile"}  # with bookkeeping's: resuming may 
 
 def resolve(args: Args) -> Args:
     """Fill every None hyperparameter from the preset of the dataset's domain, then check all."""
-    if args.reward not in REWARDS:
-        raise UsageError(f"unknown reward {args.reward!r}; choose from {', '.join(REWARDS)}")
-    try:
-        info = offline_data.dataset_info(args.env)
-    except ValueError as e:
-        raise UsageError(str(e)) from e
+    info = bk.offline_info(args, REWARDS)
     preset = {**PRESETS[info.domain], "eval_episodes": EVAL_EPISODES[info.domain]}
     filled = {k: v for k, v in preset.items() if getattr(args, k) is None}
     args = dataclasses.replace(args, **filled)
@@ -149,9 +135,7 @@ class Buffer:
     rows: torch.Tensor
     obs_mean: torch.Tensor  # state normalization (zeros/ones when off), also used in evaluation
     obs_std: torch.Tensor
-    rewards: torch.Tensor  # the relabeled rewards (N,), saved in the checkpoint
-    label_info: dict  # relabel()'s statistics
-    data_hash: str  # offline_data.dataset_hash of the loaded dataset
+    labels: bk.Labels  # the relabeled rewards (saved in the checkpoint), their statistics, hash
 
 
 def split_batch(batch: torch.Tensor, obs_dim: int, act_dim: int):
@@ -163,18 +147,7 @@ def split_batch(batch: torch.Tensor, obs_dim: int, act_dim: int):
 
 def load_buffer(args: Args, info, rewards: np.ndarray | None = None) -> Buffer:
     """Load and relabel the dataset (unless `rewards` is given, e.g. on resume) into a Buffer."""
-    label_info: dict = {"labeling_seconds": None}  # on resume: taken from the checkpoint
-    try:
-        data = offline_data.load_dataset(args.env, args.dataset)
-        if rewards is None:
-            rewards, label_info = otirl_min.relabel(
-                data, args.reward, info.domain, args.n_experts, args.metric, info.obs_dim,
-                info.name, start_xy=info.start_xy,
-            )  # fmt: skip
-    except (ValueError, FileNotFoundError) as e:
-        raise UsageError(str(e)) from e
-    if len(rewards) != len(data["rewards"]):
-        raise UsageError(f"{len(rewards)} saved rewards for {len(data['rewards'])} transitions")
+    data, labels = bk.load_labeled(args, info, rewards)
     obs, next_obs = data["observations"], data["next_observations"]
     mean, std = np.zeros(obs.shape[1], np.float32), np.ones(obs.shape[1], np.float32)
     if args.normalize_states:  # CORL / paper: dataset mean and std + 1e-3
@@ -183,13 +156,11 @@ def load_buffer(args: Args, info, rewards: np.ndarray | None = None) -> Buffer:
     # (a no-op on D4RL and our SAC-generated data, whose actions lie in [-1, 1]).
     act = np.clip(data["actions"], -1.0, 1.0)
     mask = 1.0 - data["terminals"]  # PAPER: bootstrap through timeouts, not terminals
-    cols = [(obs - mean) / std, act, rewards[:, None], mask[:, None], (next_obs - mean) / std]
+    reward = labels.rewards.numpy()[:, None]
+    cols = [(obs - mean) / std, act, reward, mask[:, None], (next_obs - mean) / std]
     rows = torch.as_tensor(np.concatenate(cols, 1).astype(np.float32), device=args.device)
     as_tensor = lambda x: torch.as_tensor(x, device=args.device)  # noqa: E731
-    data_hash = offline_data.dataset_hash(data)
-    return Buffer(
-        rows, as_tensor(mean), as_tensor(std), torch.as_tensor(rewards), label_info, data_hash
-    )
+    return Buffer(rows, as_tensor(mean), as_tensor(std), labels)
 
 
 # ===== Networks =====
@@ -477,7 +448,7 @@ class Run:
                     for n in Agent.STATE}  # fmt: skip
             b = self.buffer
             state = dict(nets, rng=bk.rng_state(s.args.device, s.gen), progress=p,
-                         rewards=b.rewards, data_hash=b.data_hash)  # fmt: skip
+                         rewards=b.labels.rewards, data_hash=b.labels.data_hash)  # fmt: skip
             bk.save_checkpoint(s.dir / bk.CHECKPOINT, state, s.args)
             bk.write_summary(s.dir / bk.SUMMARY, self.summary(k))
 
@@ -555,11 +526,11 @@ def start_run(args: Args) -> Run:
     bk.seed_everything(per_seed[0].seed)
     buffer = load_buffer(args, info, None if ckpts is None else ckpts[0]["rewards"].numpy())
     for c, d in zip(ckpts or [], dirs, strict=False):
-        bk.check_data_hash(c, buffer.data_hash, d)
+        bk.check_data_hash(c, buffer.labels.data_hash, d)
     seeds = tuple(a.seed for a in per_seed)
     agent = make_agent(info.obs_dim, info.act_dim, args, seeds)
     gens = [torch.Generator(device=args.device).manual_seed(s) for s in seeds]
-    progress = [bk.new_progress(buffer.label_info) for _ in seeds]
+    progress = [bk.new_progress(buffer.labels.label_info) for _ in seeds]
     if ckpts is not None:
         for name in Agent.STATE:
             getattr(agent, name).load_state_dict(bk.seed_stack([c[name] for c in ckpts]))

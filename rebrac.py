@@ -17,10 +17,10 @@ that code (CORL algorithms/offline/rebrac.py, ALGO_FACTS §2):
 changes of App. A.3; --td3bc: TD3+BC as the paper describes it (p. 24), the untuned reduction of
 ReBRAC to β_c = 0, β_a = 1 with 2-layer nets, no LayerNorm, batch 256; --td3bc --preset tuned:
 the ReBRAC repo's tuned per-dataset β_a instead (see TD3BC below); --grid: the tuning grid of
-App. A.3 for one dataset.
+App. A.3 for one dataset (rebrac_grid.py, a driver around this file).
 
 Reading order: the presets (data), Args, the data, the networks, the pure losses, `update` (one
-ReBRAC step), the training loop, the grid. The run's bookkeeping (flag checks, the run-folder
+ReBRAC step), the training loop. The run's bookkeeping (flag checks, the run-folder
 lock, checkpoints and resume checks, summary.json, TensorBoard, W&B) is bookkeeping.py's.
 
 IMPL NOTES
@@ -37,9 +37,7 @@ Example: python rebrac.py --env hopper-medium-replay-local --reward segMatch --p
 
 from __future__ import annotations
 
-import csv
 import dataclasses
-import io
 import json
 import math
 import sys
@@ -56,7 +54,6 @@ from torch.utils.tensorboard import SummaryWriter
 
 import bookkeeping as bk
 import offline_data
-import otirl_min
 
 REWARDS = ("oracle", "ot", "temporalOT", "segMatch", "minDist")
 IRL = ("ot", "temporalOT", "segMatch", "minDist")
@@ -115,12 +112,6 @@ TUNED = {
     **{(d, r): c for d, cs in T9.items() for r, c in zip(IRL, cs, strict=True)},
     **{(d, r): c for d, cs in T10.items() for r, c in zip(("ot", "segMatch"), cs, strict=True)},
 }
-# PAPER App. A.3 grids (actor_bc x critic_bc) per domain, for --grid.
-GRIDS = {
-    "mujoco": ([0.001, 0.01, 0.05, 0.1, 0.5], [0, 0.001, 0.01, 0.1, 0.5]),
-    "adroit": ([0.001, 0.05, 0.01, 0.1], [0, 0.001, 0.01, 0.1, 0.5]),
-    "antmaze": ([0.001, 0.002, 0.01, 0.02, 0.1, 0.2], [0, 0.001, 0.01, 0.1]),
-}
 # TD3+BC (Table 8). PAPER p. 24: TD3+BC is "a reduction to an untuned primitive ReBRAC", critic
 # coefficient 0 and actor coefficient 1, without ReBRAC's larger nets, batch and LayerNorm: so
 # --td3bc runs the ReBRAC code with (actor_bc, critic_bc) = TD3BC_PAPER, 2 hidden layers, no
@@ -152,7 +143,8 @@ EVAL = {"mujoco": (10_000, 10), "adroit": (10_000, 10), "antmaze": (50_000, 100)
 
 
 @dataclass
-class Args:
+class Args(bk.RunFlags):
+    # The run flags (--out, --resume, --device, --track, ...) are bookkeeping.RunFlags's.
     env: str = "hopper-medium-v2"  # dataset id (D4RL, Minari or '<env>-<kind>-local')
     dataset: str | None = None  # HDF5 path (default: the id's file in the D4RL dataset dir)
     reward: Literal["oracle", "ot", "temporalOT", "segMatch", "minDist"] = "oracle"  # or true r
@@ -163,19 +155,10 @@ class Args:
     eval_every: int | None = None  # updates between evaluations (None: 1e4 / AntMaze 5e4)
     eval_episodes: int | None = None  # episodes per evaluation (None: 10 / AntMaze 100)
     eval_max_steps: int | None = None  # cap on evaluation episode length (smoke tests only)
-    out: str = "results"  # results root: the run writes <out>/<env>__<algo>__<reward>__<seed>/
-    device: str = "cpu"  # torch device
-    resume: bool = False  # continue from the run's checkpoint (weights, optimizers, RNGs, step)
-    overwrite: bool = False  # replace the run already in the run folder (default: refuse)
-    threads: int = 1  # torch CPU threads (1 is fastest when the other cores are busy)
     deterministic: bool = True  # torch deterministic algorithms on CUDA (CPU kernels already are)
-    log_every: int = 1000  # updates between loss logs (each read of a loss is a host sync)
-    track: bool = False  # mirror the TensorBoard scalars to Weights & Biases (pip extra 'wandb')
-    wandb_project: str = "otirl-min"  # W&B project of --track
-    wandb_entity: str | None = None  # W&B team or user of --track (None: your default)
     preset: Literal["default", "tuned"] = "default"  # CORL's configs, or the paper's Tables 9-10
     td3bc: bool = False  # TD3+BC (Table 8): β_c 0, β_a 1 (--preset tuned: the repo's tuned β_a)
-    grid: bool = False  # run App. A.3's actor_bc x critic_bc grid and write its avg4 table
+    grid: bool = False  # run App. A.3's actor_bc x critic_bc grid (rebrac_grid.py), its avg4 table
     grid_seeds: int = 1  # seeds 0..N-1 per grid pair (with --grid)
     # Algorithm; None = the preset's value
     actor_bc: float | None = None  # β_a: weight of Σ_dims (π(s) − a)² in the actor loss
@@ -266,12 +249,7 @@ def coefficients_source(args: Args) -> str:
 
 def resolve(args: Args) -> Args:
     """Fill every None hyperparameter from the preset, then check all values."""
-    if args.reward not in REWARDS:
-        raise UsageError(f"unknown reward {args.reward!r}; choose from {', '.join(REWARDS)}")
-    try:
-        info = offline_data.dataset_info(args.env)
-    except ValueError as e:
-        raise UsageError(str(e)) from e
+    info = bk.offline_info(args, REWARDS)
     preset = dict(DOMAIN[info.domain], n_layers=3, critic_ln=True)
     preset["eval_every"], preset["eval_episodes"] = EVAL[info.domain]
     if args.td3bc:
@@ -312,9 +290,7 @@ class Buffer:
     rows: torch.Tensor
     obs_mean: torch.Tensor  # state normalization (zeros/ones when off), also used in evaluation
     obs_std: torch.Tensor
-    rewards: torch.Tensor  # the rewards trained on (N,), saved in the checkpoint
-    label_info: dict  # relabel()'s statistics
-    data_hash: str  # offline_data.dataset_hash of the loaded dataset
+    labels: bk.Labels  # the rewards trained on (saved in the checkpoint), their statistics, hash
 
 
 def split_batch(batch: torch.Tensor, obs_dim: int, act_dim: int):
@@ -327,23 +303,12 @@ def split_batch(batch: torch.Tensor, obs_dim: int, act_dim: int):
 
 def load_buffer(args: Args, info, rewards: np.ndarray | None = None) -> Buffer:
     """Load and relabel the dataset (unless `rewards` is given, e.g. on resume) into a Buffer."""
-    label_info: dict = {"labeling_seconds": None}  # on resume: taken from the checkpoint
-    try:
-        data = offline_data.load_dataset(args.env, args.dataset)
-        if rewards is None:
-            rewards, label_info = otirl_min.relabel(
-                data, args.reward, info.domain, args.n_experts, args.metric, info.obs_dim,
-                info.name, start_xy=info.start_xy,
-            )  # fmt: skip
-            if args.reward == "oracle":
-                # PAPER: the ReBRAC oracle is ReBRAC's own setup (CORL): the dataset's rewards,
-                # AntMaze x100 (normalize_reward), not IQL's 1000 / (max - min return) scaling.
-                rewards = (data["rewards"] * args.reward_scale).astype(np.float32)
-                label_info.update(scale=args.reward_scale, bias=0.0)
-    except (ValueError, FileNotFoundError) as e:
-        raise UsageError(str(e)) from e
-    if len(rewards) != len(data["rewards"]):
-        raise UsageError(f"{len(rewards)} saved rewards for {len(data['rewards'])} transitions")
+    data, labels = bk.load_labeled(args, info, rewards)
+    if rewards is None and args.reward == "oracle":
+        # PAPER: the ReBRAC oracle is ReBRAC's own setup (CORL): the dataset's rewards, AntMaze
+        # x100 (normalize_reward), not IQL's 1000 / (max - min return) scaling.
+        labels.rewards = torch.as_tensor((data["rewards"] * args.reward_scale).astype(np.float32))
+        labels.label_info.update(scale=args.reward_scale, bias=0.0)
     obs, next_obs = data["observations"], data["next_observations"]
     mean, std = np.zeros(obs.shape[1], np.float32), np.ones(obs.shape[1], np.float32)
     if args.normalize_states:
@@ -353,12 +318,11 @@ def load_buffer(args: Args, info, rewards: np.ndarray | None = None) -> Buffer:
     # infos/goal changes (OTR's timeout fix, offline_data.load_dataset), the same episodes the
     # labelers see; CORL's ReBRAC drops the ones its `timeouts` flag, so a few transitions differ.
     mask = 1.0 - data["terminals"]  # bootstrap through timeouts, not terminals
-    cols = [(obs - mean) / std, act, rewards[:, None], mask[:, None], (next_obs - mean) / std]
+    reward = labels.rewards.numpy()[:, None]
+    cols = [(obs - mean) / std, act, reward, mask[:, None], (next_obs - mean) / std]
     rows = np.concatenate([*cols, next_act], 1).astype(np.float32)
     as_tensor = lambda x: torch.as_tensor(x, device=args.device)  # noqa: E731
-    data_hash = offline_data.dataset_hash(data)
-    tensors = as_tensor(rows), as_tensor(mean), as_tensor(std), torch.as_tensor(rewards)
-    return Buffer(*tensors, label_info, data_hash)
+    return Buffer(as_tensor(rows), as_tensor(mean), as_tensor(std), labels)
 
 
 # ===== Networks =====
@@ -570,7 +534,7 @@ class Run:
         p["wall_seconds"] = p["wall_before"] + time.perf_counter() - self.started
         state = {name: getattr(self.agent, name).state_dict() for name in Agent.STATE}
         state.update(rng=bk.rng_state(self.args.device, self.gen), progress=p)
-        state.update(rewards=b.rewards, data_hash=b.data_hash)
+        state.update(rewards=b.labels.rewards, data_hash=b.labels.data_hash)
         bk.save_checkpoint(self.dir / bk.CHECKPOINT, state, self.args)
         bk.write_summary(self.dir / bk.SUMMARY, self.summary())
 
@@ -621,6 +585,10 @@ def train(run: Run) -> None:
                 t0, n0 = time.perf_counter(), step
 
 
+def run_dir(args: Args) -> Path:
+    return Path(args.out) / f"{args.env}__{algo_name(args)}__{args.reward}__{args.seed}"
+
+
 def start_run(args: Args) -> Run:
     """Resolve flags, claim the run folder, load (or resume) everything and open the outputs."""
     started = time.perf_counter()
@@ -635,12 +603,12 @@ def start_run(args: Args) -> Run:
         print(f"rebrac.py: no checkpoint in {folder}, starting from scratch", file=sys.stderr)
     bk.seed_everything(args.seed)
     buffer = load_buffer(args, info, None if ckpt is None else ckpt["rewards"].numpy())
-    progress = bk.new_progress(buffer.label_info)
+    progress = bk.new_progress(buffer.labels.label_info)
     bk.seed_everything(args.seed)
     agent = make_agent(info.obs_dim, info.act_dim, args)
     gen = torch.Generator(device=args.device).manual_seed(args.seed)
     if ckpt is not None:
-        bk.check_data_hash(ckpt, buffer.data_hash, path)
+        bk.check_data_hash(ckpt, buffer.labels.data_hash, path)
         for name in Agent.STATE:
             getattr(agent, name).load_state_dict(ckpt[name])
         bk.set_rng_state(ckpt["rng"], args.device, gen)
@@ -661,97 +629,15 @@ def main(args: Args) -> dict:
     return run.summary()
 
 
-# ===== The tuning grid of App. A.3 =====
-def grid(args: Args) -> dict:
-    """Every (actor_bc, critic_bc) pair of the domain's grid x --grid-seeds seeds, with the tuned
-    preset (App. A.3's batch, γ and learning rates); runs finished with these settings are
-    skipped, unfinished ones resumed, and a run of other settings under --out refuses the whole
-    grid before anything trains. Writes grid.csv and grid.md (avg4 mean ± std per pair); returns
-    the chosen pair."""
-    args = dataclasses.replace(args, grid=False, preset="tuned")
-    base = resolve(dataclasses.replace(args, actor_bc=0.0, critic_bc=0.0))  # check the flags first
-    actors, critics = GRIDS[offline_data.dataset_info(args.env).domain]
-    root = Path(args.out) / f"grid__{args.env}__{algo_name(args)}__{args.reward}"
-    pairs = [(a, c) for a in actors for c in critics]
-    runs = {
-        (a, c, s): grid_pair(root, args, a, c, s) for a, c in pairs for s in range(args.grid_seeds)
-    }
-    for run_args in runs.values():
-        check_grid_run(run_args)
-    rows = []
-    for a, c in pairs:
-        scores = [grid_run(runs[(a, c, s)]) for s in range(args.grid_seeds)]
-        mean, std = float(np.mean(scores)), float(np.std(scores))
-        rows.append(dict(actor_bc=a, critic_bc=c, avg4_mean=mean, avg4_std=std))
-    best = max(rows, key=lambda r: r["avg4_mean"])
-    write_grid_tables(root, rows, best, base)
-    return best
-
-
-def grid_pair(root: Path, args: Args, actor_bc: float, critic_bc: float, seed: int) -> Args:
-    """The resolved settings of one grid run, resumed if it has a checkpoint (a folder without
-    one holds no training to keep: it is started afresh)."""
-    pair = dataclasses.replace(args, actor_bc=actor_bc, critic_bc=critic_bc, seed=seed)
-    out = root / f"actor{actor_bc:g}_critic{critic_bc:g}"
-    resume = (run_dir(dataclasses.replace(pair, out=str(out))) / bk.CHECKPOINT).exists()
-    return resolve(dataclasses.replace(pair, out=str(out), resume=resume, overwrite=not resume))
-
-
-def run_dir(args: Args) -> Path:
-    return Path(args.out) / f"{args.env}__{algo_name(args)}__{args.reward}__{args.seed}"
-
-
-def check_grid_run(args: Args) -> None:
-    """Refuse (one line) a grid run recorded with other settings: it is neither reused nor
-    overwritten, so a rerun with another --batch-size, --gamma, --steps, ... needs another --out."""
-    path = run_dir(args) / bk.SUMMARY
-    try:
-        config = json.loads(path.read_text())["config"]
-    except FileNotFoundError:
-        return
-    except (ValueError, KeyError, TypeError) as e:
-        raise UsageError(f"{path} is unreadable ({e}); delete it") from e
-    now = dataclasses.asdict(args)
-    keys = sorted((set(config) | set(now)) - UNCHECKED - bk.UNCHECKED)
-    diff = {k: (config.get(k), now.get(k)) for k in keys if config.get(k) != now.get(k)}
-    if diff:
-        raise UsageError(
-            f"{run_dir(args)} holds a grid run of other settings (recorded, asked: {diff}); it "
-            "is neither reused nor overwritten: pass another --out"
-        )
-
-
-def grid_run(args: Args) -> float:
-    """avg4 of one grid run (its settings already checked): read from its finished summary, or
-    trained (resumed if started)."""
-    done = run_dir(args) / bk.SUMMARY
-    finished = json.loads(done.read_text()) if done.exists() else {}
-    if finished.get("steps") == args.steps:
-        return finished["normalized_score_avg4"]
-    return main(args)["normalized_score_avg4"]
-
-
-def write_grid_tables(root: Path, rows: list, best: dict, args: Args) -> None:
-    root.mkdir(parents=True, exist_ok=True)
-    text = io.StringIO()
-    writer = csv.DictWriter(text, fieldnames=list(rows[0]))
-    writer.writeheader()
-    writer.writerows(rows)
-    bk.atomic_write(root / "grid.csv", lambda tmp: tmp.write_text(text.getvalue()))
-    title = f"# {args.env} {args.reward}: avg4 over {args.grid_seeds} seed(s), {args.steps} steps"
-    title += f", batch {args.batch_size}, γ {args.gamma:g}, lr {args.actor_lr:g}/{args.critic_lr:g}"
-    lines = [title, "", "| actor_bc | critic_bc | avg4 |", "|---|---|---|"]
-    for r in rows:
-        cell = f"{r['avg4_mean']:.1f} ± {r['avg4_std']:.1f}" + (" (chosen)" if r is best else "")
-        lines.append(f"| {r['actor_bc']:g} | {r['critic_bc']:g} | {cell} |")
-    bk.atomic_write(root / "grid.md", lambda tmp: tmp.write_text("\n".join(lines) + "\n"))
-    print(f"rebrac.py: grid table in {root / 'grid.md'}; chosen {best}")
-
-
 def cli() -> None:
     with bk.one_line_errors("rebrac.py"):
         args = tyro.cli(Args)
-        result = grid(args) if args.grid else main(args)
+        if args.grid:
+            import rebrac_grid  # the App. A.3 driver (it imports this file)
+
+            result = rebrac_grid.grid(args)
+        else:
+            result = main(args)
     keys = ("algo", "env", "reward", "seed", "steps", "normalized_score_avg4")
     print(json.dumps(result if args.grid else {k: result[k] for k in keys}))
 

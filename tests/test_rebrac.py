@@ -20,6 +20,7 @@ import torch
 import bookkeeping as bk
 import iql
 import rebrac
+import rebrac_grid
 from tests.d4rl_fixtures import write_tiny_d4rl
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -324,7 +325,7 @@ def test_oracle_rewards_are_the_datasets_own(tiny, tmp_path):
     args = rebrac.resolve(small_args(tiny, tmp_path))
     buffer = rebrac.load_buffer(args, rebrac.offline_data.dataset_info(ENV))
     data = rebrac.offline_data.load_dataset(ENV, str(tiny))
-    torch.testing.assert_close(buffer.rewards, torch.as_tensor(data["rewards"]))
+    torch.testing.assert_close(buffer.labels.rewards, torch.as_tensor(data["rewards"]))
     _, _, reward, _, _, next_act = rebrac.split_batch(buffer.rows, 11, 3)
     torch.testing.assert_close(reward, torch.as_tensor(data["rewards"]))
     torch.testing.assert_close(next_act, torch.as_tensor(data["next_actions"]))
@@ -367,24 +368,24 @@ def test_cli_smoke_and_resume_after_kill(tiny, tmp_path):
 
 
 def test_grid_runs_every_pair_writes_the_table_and_skips_finished_runs(tiny, tmp_path, monkeypatch):
-    monkeypatch.setitem(rebrac.GRIDS, "mujoco", ([0.01, 0.1], [0.0]))
+    monkeypatch.setitem(rebrac_grid.GRIDS, "mujoco", ([0.01, 0.1], [0.0]))
     args = small_args(tiny, tmp_path, reward="segMatch", steps=40, eval_every=20, grid=True)
-    best = rebrac.grid(args)
+    best = rebrac_grid.grid(args)
     root = tmp_path / f"grid__{ENV}__rebrac-tuned__segMatch"
     table = (root / "grid.md").read_text()
     assert table.count("\n| 0.") == 2 and "(chosen)" in table and (root / "grid.csv").exists()
     assert best["actor_bc"] in (0.01, 0.1) and best["critic_bc"] == 0.0
     summary = root / "actor0.01_critic0" / f"{ENV}__rebrac-tuned__segMatch__0" / "summary.json"
     stamp = summary.stat().st_mtime_ns
-    assert rebrac.grid(args) == best and summary.stat().st_mtime_ns == stamp  # skipped
+    assert rebrac_grid.grid(args) == best and summary.stat().st_mtime_ns == stamp  # skipped
 
 
 def test_grid_refuses_runs_of_other_settings(tiny, tmp_path, monkeypatch, capsys):
     """Issue 19: a rerun with another --batch-size / --gamma / --steps neither reuses nor
     overwrites the finished grid runs (or the chosen pair): one line, exit 2, another --out."""
-    monkeypatch.setitem(rebrac.GRIDS, "mujoco", ([0.01, 0.1], [0.0]))
+    monkeypatch.setitem(rebrac_grid.GRIDS, "mujoco", ([0.01, 0.1], [0.0]))
     args = small_args(tiny, tmp_path, reward="segMatch", steps=20, eval_every=10, grid=True)
-    rebrac.grid(args)
+    rebrac_grid.grid(args)
     root = tmp_path / f"grid__{ENV}__rebrac-tuned__segMatch"
     files = sorted(root.rglob("summary.json")) + [root / "grid.md", root / "grid.csv"]
     stamps = [f.stat().st_mtime_ns for f in files]

@@ -1,0 +1,126 @@
+"""The tuning grid of ReBRAC's App. A.3 (Dong, Omori & Ross 2025): every (actor_bc, critic_bc) pair
+of the dataset's domain grid x --grid-seeds seeds, each a rebrac.py run with the tuned preset
+(App. A.3's batch, γ and learning rates); then the avg4 table grid.md / grid.csv, the chosen pair.
+
+A driver around rebrac.py, not part of the algorithm: it takes rebrac.py's flags and writes under
+<out>/grid__<env>__rebrac-tuned__<reward>/actor<a>_critic<c>/ one ordinary rebrac.py run folder
+per pair and seed. Runs finished with the same settings are skipped, unfinished ones resumed; a
+run recorded with other settings refuses the whole grid in one line before anything trains.
+
+Example: python rebrac_grid.py --env hopper-medium-v2 --reward ot --grid-seeds 3 --steps 300000
+(the same as `python rebrac.py ... --grid`)
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import json
+from pathlib import Path
+
+import numpy as np
+import tyro
+
+import bookkeeping as bk
+import offline_data
+from rebrac import UNCHECKED, Args, UsageError, algo_name, main, resolve, run_dir
+
+# PAPER App. A.3 grids (actor_bc x critic_bc) per domain.
+GRIDS = {
+    "mujoco": ([0.001, 0.01, 0.05, 0.1, 0.5], [0, 0.001, 0.01, 0.1, 0.5]),
+    "adroit": ([0.001, 0.05, 0.01, 0.1], [0, 0.001, 0.01, 0.1, 0.5]),
+    "antmaze": ([0.001, 0.002, 0.01, 0.02, 0.1, 0.2], [0, 0.001, 0.01, 0.1]),
+}
+
+
+def grid(args: Args) -> dict:
+    """Every (actor_bc, critic_bc) pair of the domain's grid x --grid-seeds seeds, with the tuned
+    preset (App. A.3's batch, γ and learning rates); runs finished with these settings are
+    skipped, unfinished ones resumed, and a run of other settings under --out refuses the whole
+    grid before anything trains. Writes grid.csv and grid.md (avg4 mean ± std per pair); returns
+    the chosen pair."""
+    args = dataclasses.replace(args, grid=False, preset="tuned")
+    base = resolve(dataclasses.replace(args, actor_bc=0.0, critic_bc=0.0))  # check the flags first
+    actors, critics = GRIDS[offline_data.dataset_info(args.env).domain]
+    root = Path(args.out) / f"grid__{args.env}__{algo_name(args)}__{args.reward}"
+    pairs = [(a, c) for a in actors for c in critics]
+    runs = {
+        (a, c, s): grid_pair(root, args, a, c, s) for a, c in pairs for s in range(args.grid_seeds)
+    }
+    for run_args in runs.values():
+        check_grid_run(run_args)
+    rows = []
+    for a, c in pairs:
+        scores = [grid_run(runs[(a, c, s)]) for s in range(args.grid_seeds)]
+        mean, std = float(np.mean(scores)), float(np.std(scores))
+        rows.append(dict(actor_bc=a, critic_bc=c, avg4_mean=mean, avg4_std=std))
+    best = max(rows, key=lambda r: r["avg4_mean"])
+    write_grid_tables(root, rows, best, base)
+    return best
+
+
+def grid_pair(root: Path, args: Args, actor_bc: float, critic_bc: float, seed: int) -> Args:
+    """The resolved settings of one grid run, resumed if it has a checkpoint (a folder without
+    one holds no training to keep: it is started afresh)."""
+    pair = dataclasses.replace(args, actor_bc=actor_bc, critic_bc=critic_bc, seed=seed)
+    out = root / f"actor{actor_bc:g}_critic{critic_bc:g}"
+    resume = (run_dir(dataclasses.replace(pair, out=str(out))) / bk.CHECKPOINT).exists()
+    return resolve(dataclasses.replace(pair, out=str(out), resume=resume, overwrite=not resume))
+
+
+def check_grid_run(args: Args) -> None:
+    """Refuse (one line) a grid run recorded with other settings: it is neither reused nor
+    overwritten, so a rerun with another --batch-size, --gamma, --steps, ... needs another --out."""
+    path = run_dir(args) / bk.SUMMARY
+    try:
+        config = json.loads(path.read_text())["config"]
+    except FileNotFoundError:
+        return
+    except (ValueError, KeyError, TypeError) as e:
+        raise UsageError(f"{path} is unreadable ({e}); delete it") from e
+    now = dataclasses.asdict(args)
+    keys = sorted((set(config) | set(now)) - UNCHECKED - bk.UNCHECKED)
+    diff = {k: (config.get(k), now.get(k)) for k in keys if config.get(k) != now.get(k)}
+    if diff:
+        raise UsageError(
+            f"{run_dir(args)} holds a grid run of other settings (recorded, asked: {diff}); it "
+            "is neither reused nor overwritten: pass another --out"
+        )
+
+
+def grid_run(args: Args) -> float:
+    """avg4 of one grid run (its settings already checked): read from its finished summary, or
+    trained (resumed if started)."""
+    done = run_dir(args) / bk.SUMMARY
+    finished = json.loads(done.read_text()) if done.exists() else {}
+    if finished.get("steps") == args.steps:
+        return finished["normalized_score_avg4"]
+    return main(args)["normalized_score_avg4"]
+
+
+def write_grid_tables(root: Path, rows: list, best: dict, args: Args) -> None:
+    root.mkdir(parents=True, exist_ok=True)
+    text = io.StringIO()
+    writer = csv.DictWriter(text, fieldnames=list(rows[0]))
+    writer.writeheader()
+    writer.writerows(rows)
+    bk.atomic_write(root / "grid.csv", lambda tmp: tmp.write_text(text.getvalue()))
+    title = f"# {args.env} {args.reward}: avg4 over {args.grid_seeds} seed(s), {args.steps} steps"
+    title += f", batch {args.batch_size}, γ {args.gamma:g}, lr {args.actor_lr:g}/{args.critic_lr:g}"
+    lines = [title, "", "| actor_bc | critic_bc | avg4 |", "|---|---|---|"]
+    for r in rows:
+        cell = f"{r['avg4_mean']:.1f} ± {r['avg4_std']:.1f}" + (" (chosen)" if r is best else "")
+        lines.append(f"| {r['actor_bc']:g} | {r['critic_bc']:g} | {cell} |")
+    bk.atomic_write(root / "grid.md", lambda tmp: tmp.write_text("\n".join(lines) + "\n"))
+    print(f"rebrac.py: grid table in {root / 'grid.md'}; chosen {best}")
+
+
+def cli() -> None:
+    with bk.one_line_errors("rebrac_grid.py"):
+        best = grid(tyro.cli(Args))
+    print(json.dumps(best))
+
+
+if __name__ == "__main__":
+    cli()
