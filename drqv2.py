@@ -3,7 +3,8 @@
 The paper's online half (Dong, Omori & Ross 2025, §5.2, App. B, Tables 12-13) follows TemporalOT
 (Fu et al. 2024): DrQ-v2 (Yarats et al. 2021) trained from scratch, each finished episode labeled
 against each of 2 scripted-expert demos and the best-matching demo's rewards kept
-(otirl_min.online_episode_rewards), scaled by 10 / sum|r| of the first episode (App. B.1).
+(otirl_min.online_episode_rewards), scaled by 10 / sum|r| of the first episode (App. B.1;
+online_data.Labeler).
 
 - Agent (DrQ-v2 as TemporalOT ran it, ALGO_FACTS §4): --obs pixels: 4 x 32 conv encoder with
   random-shift augmentation (pad 4); --obs state: the 39-dim state, no encoder (TemporalOT's
@@ -61,8 +62,7 @@ from torch.utils.tensorboard import SummaryWriter
 
 import bookkeeping as bk
 import online_data
-import otirl_min
-from online_data import FRAME_STACK, IMAGE, TASKS, MetaWorld, agent_horizon
+from online_data import FRAME_STACK, IMAGE, TASKS, Labeler, MetaWorld, agent_horizon
 
 # Table 12's "Seg-Match" column is `segMatch`: Seg-match smoothed by gaussian_smooth (std 0.5), as
 # its header, §5.2's discussion of it and App. B.1 ("for Segment-matching, we apply Gaussian
@@ -81,7 +81,9 @@ def algo_name(args: Args) -> str:
 
 
 @dataclass
-class Args:
+class Args(bk.RunFlags):
+    # The run flags (--out, --resume, --device, --track, ...) are bookkeeping.RunFlags's
+    # (--log-every counts environment steps here).
     task: str = "button-press-topdown-v3"  # MetaWorld v3 task (the paper's -v2 names are aliases)
     obs: Literal["state", "pixels"] = "state"  # policy input: 39-dim state, or 3 stacked frames
     reward: Literal["oracle", "ot", "temporalOT", "segMatch", "segWindow", "minDist"] = "segMatch"
@@ -91,18 +93,9 @@ class Args:
     steps: int = 1_000_000  # environment steps (the paper's unit; 2 per agent step)
     eval_every: int = 50_000  # environment steps between evaluations (PAPER Table 13: 5e4)
     eval_episodes: int = 10  # deterministic evaluation episodes (PAPER: 10)
-    out: str = "results"  # the run writes <out>/<task>__drqv2__<reward>__<seed>/
-    resume: bool = False  # continue from the run's checkpoint and replay buffer
-    overwrite: bool = False  # replace the run already in the run folder (default: refuse)
-    threads: int = 1  # torch CPU threads
-    device: str = "cpu"  # torch device
     capture_video: bool = False  # write the last evaluation's first episode as a GIF
     demo_dir: str = "data/demos"  # cache of the scripted-expert demos (.npz)
     n_demos: int = 2  # PAPER: 2 expert demos per task
-    log_every: int = 1000  # environment steps between TensorBoard logs (and the NaN check)
-    track: bool = False  # mirror the TensorBoard scalars to Weights & Biases (pip extra 'wandb')
-    wandb_project: str = "otirl-min"  # W&B project of --track
-    wandb_entity: str | None = None  # W&B team or user of --track (None: your default)
     # Algorithm (PAPER Table 13 / TemporalOT's DrQ-v2)
     batch_size: int = 512
     buffer_size: int = 150_000  # transitions (agent steps)
@@ -372,29 +365,7 @@ def update(agent: Agent, batch, args: Args) -> dict:
     return {"critic_loss": c_loss.detach(), "actor_loss": a_loss.detach()}
 
 
-# ===== Episodes and their rewards =====
-class Labeler:
-    """Rewards of a finished episode: the oracle's success flags, or the labeled rewards against
-    the best-matching demo, scaled by the first episode's 10 / sum|r| (kept in the checkpoint)."""
-
-    def __init__(self, args: Args, demos: list[dict], scale: float | None = None):
-        self.reward, self.scale = args.reward, scale
-        resnet = args.cost_features == "resnet"
-        self.features = online_data.ResNetFeatures() if resnet else online_data.state_features
-        key = "frames" if args.cost_features == "resnet" else "states"
-        self.demos = [self.features(d[key]) for d in demos] if args.reward != "oracle" else []
-
-    def __call__(self, next_states: np.ndarray, successes: np.ndarray) -> np.ndarray:
-        """next_states (T, ...): the state (or 224 frame) after each step; reward t is labeled
-        from state t + 1, TemporalOT's convention."""
-        if self.reward == "oracle":
-            return successes.astype(np.float32)
-        raw = otirl_min.online_episode_rewards(self.features(next_states), self.demos, self.reward)
-        if self.scale is None:
-            self.scale = otirl_min.first_episode_scale(raw)  # PAPER App. B.1: fixed from now on
-        return (self.scale * raw).astype(np.float32)
-
-
+# ===== Episodes (their rewards: online_data.Labeler) =====
 def run_episode(env: MetaWorld, agent: Agent, args: Args, seed: int, agent_step: int,
                 explore: bool, video: list | None = None) -> dict:  # fmt: skip
     """One episode; returns observations (T + 1), actions, next states, success flags."""

@@ -16,6 +16,9 @@ offline_data.py for D4RL.
 - Demos: n per task from MetaWorld's V3 scripted policies, kept only if successful at the final
   step; seeded by the demo seed alone. A cache file that is not a valid demo file is refused with
   its name (delete it: it is collected again).
+- Labeler: a finished episode's rewards, the oracle's success flags or the labeled rewards against
+  the best-matching demo (otirl_min.online_episode_rewards), scaled by the first episode's
+  10 / sum|r| (PAPER App. B.1).
 - Errors on bad input are ValueError (the learner prints them in one line).
 
     >>> import online_data
@@ -34,6 +37,8 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn as nn
+
+import otirl_min
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering (before mujoco is imported)
 # task -> (raw-step horizon, camera); PAPER/TemporalOT: 175 steps for basketball and lever-pull,
@@ -280,3 +285,26 @@ class ResNetFeatures:
     def __call__(self, frames: np.ndarray) -> np.ndarray:
         x = (torch.as_tensor(frames, dtype=torch.float32) / 255.0 - self.mean) / self.std
         return self.trunk(x).flatten(1).double().numpy()
+
+
+# ===== The rewards of an online episode =====
+class Labeler:
+    """Rewards of a finished episode: the oracle's success flags, or the labeled rewards against
+    the best-matching demo, scaled by the first episode's 10 / sum|r| (kept in the checkpoint)."""
+
+    def __init__(self, args, demos: list[dict], scale: float | None = None):
+        self.reward, self.scale = args.reward, scale
+        resnet = args.cost_features == "resnet"
+        self.features = ResNetFeatures() if resnet else state_features
+        key = "frames" if args.cost_features == "resnet" else "states"
+        self.demos = [self.features(d[key]) for d in demos] if args.reward != "oracle" else []
+
+    def __call__(self, next_states: np.ndarray, successes: np.ndarray) -> np.ndarray:
+        """next_states (T, ...): the state (or 224 frame) after each step; reward t is labeled
+        from state t + 1, TemporalOT's convention."""
+        if self.reward == "oracle":
+            return successes.astype(np.float32)
+        raw = otirl_min.online_episode_rewards(self.features(next_states), self.demos, self.reward)
+        if self.scale is None:
+            self.scale = otirl_min.first_episode_scale(raw)  # PAPER App. B.1: fixed from now on
+        return (self.scale * raw).astype(np.float32)
