@@ -6,7 +6,7 @@ against each of 2 scripted-expert demos and the best-matching demo's rewards kep
 (otirl_min.online_episode_rewards), scaled by 10 / sum|r| of the first episode (App. B.1;
 online_data.Labeler).
 
-- Agent (DrQ-v2 as TemporalOT ran it, ALGO_FACTS §4): --obs pixels: 4 x 32 conv encoder with
+- Agent (DrQ-v2 as TemporalOT ran it): --obs pixels: 4 x 32 conv encoder with
   random-shift augmentation (pad 4); --obs state: the 39-dim state, no encoder (TemporalOT's
   default policy input). Trunk Linear -> LayerNorm -> Tanh to 50, actor and twin critics 1024
   wide, 3-step returns, gamma 0.9, tau 0.005, lr 1e-4, batch 512, buffer 1.5e5, truncated-normal
@@ -14,7 +14,7 @@ online_data.Labeler).
   clipped at 0.3 for the sampled actions of both updates (the critic target's and the actor
   loss's; DrQ-v2 uses its exploration schedule in all three places), 2000 random agent steps,
   updates from agent step 6000 on, one per 2 agent steps.
-- Env and tasks (TemporalOT's setup, ANCHOR_FACTS §2.3): online_data.py's docstring.
+- Env and tasks (TemporalOT's setup): online_data.py's docstring.
 - Demos (online_data.py): 2 per task, collected once with --demo-seed (default 0, the same for
   every training seed: PAPER App. B.2 fixes the demos per task, TemporalOT loads one demo file
   for all seeds).

@@ -16,7 +16,7 @@ IMPL NOTES
 - Update order as in OTR / original IQL: V on min(Q_target) → actor with the *new* V → Q onto
   r + γ·mask·V_new(s') → Polyak on Q_target. CORL (algorithms/offline/iql.py) instead updates V,
   then Q with V(s') from *before* the V step, then the actor with the old advantage; it also uses
-  PyTorch default init, log-std in [−20, 2] and per-dataset configs (ALGO_FACTS §1.4).
+  PyTorch default init, log-std in [−20, 2] and per-dataset configs (CORL configs/offline/iql).
 - Speed (benchmarks/iql_update.py): fused Adam; one backward and optimizer call for the actor and
   Q (disjoint parameters: equal to two steps); on-device batches; losses read every --log-every.
 

@@ -133,7 +133,7 @@ MINARI_IDS = {
 
 
 # ----- AntMaze geometry: D4RL's maps in D4RL's and in gymnasium-robotics' frame -----
-# Measured facts: ../shared/reference/ANTMAZE_FRAMES.md.
+# Measured on D4RL's maze_env.py and gymnasium-robotics 1.4.2's AntMaze (tests/test_envs.py).
 # PAPER/D4RL (d4rl/locomotion/maze_env.py): the evaluation maps, row 0 first (1 wall, 0 free,
 # r start, g goal); play and diverse share the map of their size.
 D4RL_MAZES = {
@@ -725,7 +725,7 @@ def d4rl_ant_xml() -> str:
 class D4RLAntMaze(gym.Wrapper):
     """gymnasium-robotics' AntMaze (v5 class) as D4RL's antmaze-*-v2 evaluation, in D4RL's frame.
 
-    Built by make_d4rl_antmaze from the measured facts (../shared/reference/ANTMAZE_FRAMES.md):
+    Built by make_d4rl_antmaze from facts measured on both sources (tests/test_envs.py):
     - Maze: D4RL's map with its rows reversed, so that the frames differ by a shift only,
       xy_D4RL = xy_GR + d4rl_shift(maze); the walls sit where D4RL's map puts them.
     - Start: D4RL's (0, 0) + U(-0.1, 0.1) on every qpos entry, N(0, 0.1) on qvel.

@@ -3,7 +3,7 @@ scripted-expert demos (collected once, cached as .npz) and the cost features the
 (paper §5.2, App. B). drqv2.py, the learner, imports it, as iql.py and rebrac.py import
 offline_data.py for D4RL.
 
-- Env (TemporalOT's setup, ANCHOR_FACTS §2.3): goal-observable MetaWorld v3 task, object and goal
+- Env (TemporalOT's setup): goal-observable MetaWorld v3 task, object and goal
   positions randomised per reset, horizon 125 raw steps (175 for basketball and lever-pull),
   action repeat 2 (63 / 88 agent steps), success = the success flag at the final step; pixels:
   84x84 RGB from TemporalOT's camera per task (corner images flipped upright), frame stack 3.
@@ -84,7 +84,7 @@ class MetaWorld:
             goal.low[0], goal.high[0] = -BASKETBALL_GOAL_X, BASKETBALL_GOAL_X
         self.flip = camera.startswith("corner")  # MetaWorld's corner cameras render upside down
         if render:
-            model = self.env.model  # fast software rendering (MACHINE_FEASIBILITY §4)
+            model = self.env.model  # fast software rendering
             model.vis.quality.offsamples = 0
             model.light_castshadow[:] = 0
             model.mat_reflectance[:] = 0

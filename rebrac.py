@@ -2,7 +2,7 @@
 
 The paper's second offline learner (Dong, Omori & Ross 2025, §5.1, App. A.3, Tables 5-10) is
 ReBRAC (Tarasov et al. 2023) from CORL, whose reference code is JAX; this is a PyTorch port of
-that code (CORL algorithms/offline/rebrac.py, ALGO_FACTS §2):
+that code (CORL algorithms/offline/rebrac.py):
 - actor 3 x 256 ReLU -> tanh, no LayerNorm; twin critics 3 x [Linear -> ReLU -> LayerNorm] -> 1;
   EDAC init (hidden weights U(±1/√fan_in), hidden biases 0.1, last layer U(±1e-3) actor and
   U(±3e-3) critic);
@@ -58,7 +58,7 @@ import offline_data
 REWARDS = ("oracle", "ot", "temporalOT", "segMatch", "minDist")
 IRL = ("ot", "temporalOT", "segMatch", "minDist")
 
-# ===== Presets (ALGO_FACTS §2.3, CORL configs/offline/rebrac == tinkoff-ai/ReBRAC configs/rebrac)
+# ===== Presets (CORL configs/offline/rebrac == tinkoff-ai/ReBRAC configs/rebrac)
 # Per domain: batch, actor lr, critic lr, γ, oracle reward scale (CORL's normalize_reward).
 DOMAIN = {
     "mujoco": dict(batch_size=1024, actor_lr=1e-3, critic_lr=1e-3, gamma=0.99, reward_scale=1.0),
@@ -119,7 +119,7 @@ TUNED = {
 # repo's configs/td3_bc). `--td3bc --preset tuned` takes that repo's tuned actor_bc per dataset
 # (below) instead. Neither is CORL's separate td3_bc.py (α = 2.5, Q1 only, normalized states,
 # AntMaze r − 1), which `--td3bc --actor-bc 0.133 --normalize-states` approaches on hopper
-# (β_a = 1/(α·act_dim), ALGO_FACTS §3).
+# (β_a = 1/(α·act_dim)).
 TD3BC_PAPER = (1.0, 0.0)
 TD3BC_SOURCE = "PAPER p. 24: TD3+BC as untuned ReBRAC, β_a 1, β_c 0"
 # fmt: off
@@ -328,7 +328,7 @@ def load_buffer(args: Args, info, rewards: np.ndarray | None = None) -> Buffer:
 # ===== Networks =====
 @torch.no_grad()
 def edac_init_(weight, bias, fan_in: int, last_scale: float | None = None) -> None:
-    """ALGO_FACTS §2.1: hidden U(±1/√fan_in) weights and 0.1 biases; last layer U(±last_scale)."""
+    """CORL's ReBRAC init: hidden U(±1/√fan_in) weights, 0.1 biases; last layer U(±last_scale)."""
     if last_scale is None:
         weight.uniform_(-1.0 / math.sqrt(fan_in), 1.0 / math.sqrt(fan_in))
         bias.fill_(0.1)

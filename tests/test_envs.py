@@ -2,7 +2,7 @@
 (start, goal, walls, success, ant dynamics), D4RL's Adroit reward and termination, Minari's
 recorded AntMaze env, the frame-independent AntMaze expert rule, and an IQL smoke run on a tiny
 D4RL-format AntMaze file. Expected positions are written out by hand from D4RL's maps
-(../shared/reference/ANTMAZE_FRAMES.md): cell (row i, column j) is centred at (4(j-1), 4(i-1))."""
+(d4rl/locomotion/maze_env.py): cell (row i, column j) is centred at (4(j-1), 4(i-1))."""
 
 import mujoco
 import numpy as np
