@@ -6,7 +6,7 @@ API (in the order a learner meets it)
   run whose losses went non-finite, one line with exit code 1.
 - check_flags(args, checks): the CHECKS-table pattern, {flag: (what it must be, test)}; AT_LEAST_1,
   POSITIVE and NON_NEGATIVE are the common entries. None (a preset not yet filled) is skipped.
-- setup_device(args, keep_freed_memory=False): --threads, then --device checked (one line for
+- setup_device(args): --threads, then --device checked (one line for
   `cuda` on a CPU build, `tpu`, nonsense) before any data is loaded; CUDA determinism.
 - seed_everything(seed); rng_state(device, sampler) / set_rng_state(state, device, sampler):
   torch, numpy, python (and CUDA, and a torch.Generator batch sampler) as checkpoint tensors.
@@ -28,7 +28,6 @@ API (in the order a learner meets it)
   run has done, its summary.json (strict JSON: NaN and inf are written as null).
 - open_writer(run_dir, args, step): the TensorBoard writer (and, with --track, the W&B run that
   mirrors it, as CleanRL does); progress_bar(total, initial, desc): the tqdm bar.
-- keep_freed_memory(): glibc mallopt, for the learners where a measurement shows it matters.
 
 - RunFlags: the run flags read here (out, resume, overwrite, device, threads, log_every, track,
   wandb_project, wandb_entity); every learner's Args inherits them (dataclass inheritance, so
@@ -39,7 +38,6 @@ API (in the order a learner meets it)
 from __future__ import annotations
 
 import contextlib
-import ctypes
 import dataclasses
 import fcntl
 import json
@@ -113,23 +111,9 @@ def check_flags(args, checks: dict) -> None:
 
 
 # ===== Device and seeds =====
-def keep_freed_memory() -> None:
-    """Ask glibc to keep freed blocks instead of returning them to the OS, so that large
-    activations are not fresh mmaps that page-fault on first touch. Each caller states its own
-    measured gain. No effect where libc is not glibc."""
-    try:
-        libc = ctypes.CDLL("libc.so.6")
-    except OSError:
-        return
-    for option in (-1, -2, -3):  # M_TRIM_THRESHOLD, M_TOP_PAD, M_MMAP_THRESHOLD
-        libc.mallopt(option, 1 << 28)
-
-
-def setup_device(args, keep_memory: bool = False) -> None:
+def setup_device(args) -> None:
     """--threads and --device, checked in one line before any data is loaded."""
     torch.set_num_threads(args.threads)
-    if keep_memory:
-        keep_freed_memory()
     if args.device.startswith("cuda"):
         # cuBLAS needs this set before CUDA starts for deterministic algorithms.
         os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")

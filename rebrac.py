@@ -593,7 +593,7 @@ def start_run(args: Args) -> Run:
     """Resolve flags, claim the run folder, load (or resume) everything and open the outputs."""
     started = time.perf_counter()
     args = resolve(args)
-    bk.setup_device(args)  # keep_freed_memory: no gain here (0 page faults either way)
+    bk.setup_device(args)
     info = offline_data.dataset_info(args.env)
     folder = run_dir(args)
     bk.claim_run_dir(folder, args)
