@@ -168,6 +168,7 @@ done
 
 if [ "$QUICK" = 1 ]; then  # smoke scale: the local hopper set, every reward, a short budget
   if [ -z "${VIRTUAL_ENV:-}" ] && [ "$DRY" = 0 ]; then . ./setup_env.sh || die "set-up failed"; fi
+  [ -n "$OUT_SET" ] || OUT=results/quick  # apart from results/cpu-repro's committed runs
   SUITE=offline ALGOS=${ALGOS:-iql} ENVS=${ENVS:-hopper-medium-replay-local} SEEDS=${SEEDS:-1}
   QUICK_ONLINE_STEPS=${STEPS:-15000}
   STEPS=${STEPS:-5000} EVAL_EVERY=${EVAL_EVERY:-2500} EVAL_EPISODES=${EVAL_EPISODES:-5}
