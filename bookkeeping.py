@@ -2,37 +2,41 @@
 a learner hands it flags, state_dicts, losses and scores, and it checks, writes and restores them.
 
 API (in the order a learner meets it)
+- RunFlags: the run flags read here (out, resume, overwrite, device, threads, log_every, track,
+  wandb_project, wandb_entity); every learner's Args inherits them (dataclass inheritance, so
+  tyro shows them in --help and dataclasses.asdict records them in configs and checkpoints).
+  OfflineFlags adds what both offline learners share (env, dataset, reward, n_experts, metric,
+  seed, steps, eval_*, deterministic); OFFLINE_CHECKS are their checks.
 - UsageError: bad input, printed in one line with exit code 2 by `one_line_errors`; Diverged, a
   run whose losses went non-finite, one line with exit code 1.
 - check_flags(args, checks): the CHECKS-table pattern, {flag: (what it must be, test)}; AT_LEAST_1,
   POSITIVE and NON_NEGATIVE are the common entries. None (a preset not yet filled) is skipped.
-- setup_device(args): --threads, then --device checked (one line for
-  `cuda` on a CPU build, `tpu`, nonsense) before any data is loaded; CUDA determinism.
+- setup_device(args): --threads, then --device checked (one line for `cuda` on a CPU build,
+  `tpu`, nonsense) before any data is loaded; CUDA determinism. autocast(args): --precision.
 - seed_everything(seed); rng_state(device, sampler) / set_rng_state(state, device, sampler):
   torch, numpy, python (and CUDA, and a torch.Generator batch sampler) as checkpoint tensors.
 - claim_run_dir(run_dir, args): the robustness rules of a run folder: one process per folder
   (an fcntl lock held until the process exits) and one configuration per folder (without
   --resume an existing run is refused unless --overwrite, which removes its files).
 - atomic_write(path, write): write(tmp) then rename; tmp is `<name>.<pid>.tmp`.
+- offline_info(args, rewards): --reward and --env checked (one line), the dataset's DatasetInfo;
+  load_labeled(args, info, ckpts): the dataset and Labels (the rewards to train on, relabeled
+  by --reward's labeler or on resume the checkpoints', their statistics and the data hash);
+  pack_buffer / split_batch: the transitions as rows of one tensor (Buffer), and back.
 - save_checkpoint(path, state, args) / load_checkpoint(path, args, unchecked): the state plus
   the run's config; loading refuses (one line) an unreadable file or other settings, except the
-  flags that change no result (UNCHECKED, plus the learner's own); check_data_hash(ckpt, h, path);
-  resume_checkpoints(dirs, args, unchecked, prog): every run folder's checkpoint at one step (a
-  run of S stacked seeds writes S single-seed folders); seed_slice / seed_stack: seed k's part of
-  a stacked state_dict, and back.
-- offline_info(args, rewards): --reward and --env checked (one line), the dataset's DatasetInfo;
-  load_labeled(args, info, rewards): the dataset and Labels (the rewards to train on, relabeled
-  by --reward's labeler or on resume the checkpoint's, their statistics and the data hash).
+  flags that change no result (UNCHECKED, plus the learner's own); check_data_hash(ckpt, h, path).
+- claim_and_resume(dirs, args, unchecked, prog): claim_run_dir on every run folder, then with
+  --resume their checkpoints at one step (S stacked seeds write S single-seed run folders);
+  seed_slice / seed_stack: seed k's part of a stacked state_dict, and back.
 - check_finite(losses, step): at the log interval, stop with Diverged naming the step and loss.
+- SeedRun, one seed's outputs: open_seed_run, restore (from checkpoints), log_scalars,
+  evaluate_seed (offline_data's protocol and D4RL score), record_interval, save_seed_run (its
+  checkpoint and summary.json), close_seed_run.
 - new_progress(label_info), score_summary(...), write_summary(path, payload): what an offline
   run has done, its summary.json (strict JSON: NaN and inf are written as null).
 - open_writer(run_dir, args, step): the TensorBoard writer (and, with --track, the W&B run that
   mirrors it, as CleanRL does); progress_bar(total, initial, desc): the tqdm bar.
-
-- RunFlags: the run flags read here (out, resume, overwrite, device, threads, log_every, track,
-  wandb_project, wandb_entity); every learner's Args inherits them (dataclass inheritance, so
-  tyro shows them in --help and dataclasses.asdict records them in configs and checkpoints).
-  iql.py and rebrac.py add `deterministic` (read by setup_device).
 """
 
 from __future__ import annotations
@@ -46,7 +50,9 @@ import os
 import random
 import shutil
 import sys
+import time
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
@@ -72,6 +78,23 @@ class RunFlags:
     track: bool = False  # mirror the TensorBoard scalars to Weights & Biases (pip extra 'wandb')
     wandb_project: str = "otirl-min"  # W&B project of --track
     wandb_entity: str | None = None  # W&B team or user of --track (None: your default)
+
+
+@dataclasses.dataclass
+class OfflineFlags(RunFlags):
+    """The flags every offline learner shares: the data and its rewards, the seed, the budget."""
+
+    env: str = "hopper-medium-v2"  # dataset id (D4RL, Minari or '<env>-<kind>-local')
+    dataset: str | None = None  # HDF5 path (default: the id's file in the D4RL dataset dir)
+    reward: Literal["oracle", "ot", "temporalOT", "segMatch", "minDist"] = "oracle"  # or true r
+    n_experts: int = 1  # expert trajectories for the labelers (best-matching one per episode)
+    metric: Literal["cosine", "euclidean"] = "cosine"  # state distance used by the labelers
+    seed: int = 0  # seeds torch, numpy, python and the batch sampler
+    steps: int = 1_000_000  # gradient updates
+    eval_every: int | None = None  # updates between evaluations (None: 1e4 / AntMaze 5e4)
+    eval_episodes: int | None = None  # episodes per evaluation (None: 10 / AntMaze 100)
+    eval_max_steps: int | None = None  # cap on evaluation episode length (smoke tests only)
+    deterministic: bool = True  # torch deterministic algorithms on CUDA (CPU kernels already are)
 
 
 class UsageError(Exception):
@@ -101,6 +124,11 @@ AT_LEAST_1 = (">= 1", lambda v: v >= 1)
 POSITIVE = ("> 0 and finite", lambda v: 0 < v < math.inf)
 NON_NEGATIVE = (">= 0 and finite", lambda v: 0 <= v < math.inf)
 
+OFFLINE_CHECKS = dict.fromkeys(
+    ["steps", "eval_every", "eval_episodes", "eval_max_steps"], AT_LEAST_1
+)
+OFFLINE_CHECKS |= dict.fromkeys(["n_experts", "threads", "log_every"], AT_LEAST_1)
+
 
 def check_flags(args, checks: dict) -> None:
     """Refuse values that would crash later or train on nonsense (NaN fails every test)."""
@@ -124,6 +152,13 @@ def setup_device(args) -> None:
         raise UsageError(f"--device {args.device} is not usable here ({why})") from e
     if args.device.startswith("cuda") and getattr(args, "deterministic", False):
         torch.use_deterministic_algorithms(True)
+
+
+def autocast(args):
+    """--precision bf16: the networks' matmuls in bfloat16 (AMX on this CPU), with float32 master
+    weights, outputs, losses and optimizer; fp32: a no-op context."""
+    device = args.device.split(":")[0]
+    return torch.autocast(device, dtype=torch.bfloat16, enabled=args.precision == "bf16")
 
 
 def seed_everything(seed: int) -> None:
@@ -236,12 +271,14 @@ def offline_info(args, rewards: tuple):
         raise UsageError(str(e)) from e
 
 
-def load_labeled(args, info, rewards: np.ndarray | None = None) -> tuple[dict, Labels]:
+def load_labeled(args, info, ckpts: list | None = None) -> tuple[dict, Labels]:
     """The dataset of --env / --dataset and its Labels: relabeled by --reward's labeler
-    (otirl_min.relabel), unless `rewards` is given (on resume); a bad file is one line."""
+    (otirl_min.relabel), or on resume the checkpoints' rewards, once the data are checked to be
+    the ones they were trained on (content hash); a bad file is one line."""
     import offline_data
     import otirl_min
 
+    rewards = None if ckpts is None else ckpts[0]["rewards"].numpy()
     label_info: dict = {"labeling_seconds": None}  # on resume: taken from the checkpoint
     try:
         data = offline_data.load_dataset(args.env, args.dataset)
@@ -254,7 +291,49 @@ def load_labeled(args, info, rewards: np.ndarray | None = None) -> tuple[dict, L
         raise UsageError(str(e)) from e
     if len(rewards) != len(data["rewards"]):
         raise UsageError(f"{len(rewards)} saved rewards for {len(data['rewards'])} transitions")
-    return data, Labels(torch.as_tensor(rewards), label_info, offline_data.dataset_hash(data))
+    labels = Labels(torch.as_tensor(rewards), label_info, offline_data.dataset_hash(data))
+    for ckpt in ckpts or []:
+        check_data_hash(ckpt, labels.data_hash, "the checkpoint")
+    return data, labels
+
+
+@dataclasses.dataclass
+class Buffer:
+    """An offline dataset as rows [obs, act, reward, mask, next_obs, *extra] of one float32 tensor
+    on the device (batches are gathered there), with the state normalization it applied."""
+
+    rows: torch.Tensor
+    obs_mean: torch.Tensor  # zeros / ones without --normalize-states; evaluation uses them too
+    obs_std: torch.Tensor
+    labels: Labels
+
+
+def pack_buffer(args, data: dict, labels: Labels, extra: tuple = ()) -> Buffer:
+    """The rows of `data` with `labels`' rewards; mask = 1 − terminal (PAPER: bootstrap through
+    timeouts, not terminals); with --normalize-states obs ← (obs − mean) / (std + 1e-3) (CORL)."""
+    obs, next_obs = data["observations"], data["next_observations"]
+    mean, std = np.zeros(obs.shape[1], np.float32), np.ones(obs.shape[1], np.float32)
+    if args.normalize_states:
+        mean, std = obs.mean(0), obs.std(0) + 1e-3
+    mask = 1.0 - data["terminals"]
+    reward = labels.rewards.numpy()[:, None]
+    cols = [(obs - mean) / std, data["actions"], reward, mask[:, None], (next_obs - mean) / std]
+    rows = np.concatenate([*cols, *extra], 1).astype(np.float32)
+    as_tensor = lambda x: torch.as_tensor(x, device=args.device)  # noqa: E731
+    return Buffer(as_tensor(rows), as_tensor(mean), as_tensor(std), labels)
+
+
+def split_batch(batch: torch.Tensor, obs_dim: int, act_dim: int) -> tuple:
+    """Buffer rows (..., row) -> obs, act, reward, mask, next_obs, then the extra columns."""
+    d, a = obs_dim, act_dim
+    obs, act, reward, mask = (
+        batch[..., :d],
+        batch[..., d : d + a],
+        batch[..., d + a],
+        batch[..., d + a + 1],
+    )
+    next_obs, extra = batch[..., d + a + 2 : 2 * d + a + 2], batch[..., 2 * d + a + 2 :]
+    return (obs, act, reward, mask, next_obs) + ((extra,) if extra.shape[-1] else ())
 
 
 # ===== Checkpoints =====
@@ -285,9 +364,11 @@ def load_checkpoint(path: Path, args, unchecked: set = frozenset()) -> dict:
     return ckpt
 
 
-def resume_checkpoints(dirs: list[Path], args: list, unchecked: set, prog: str) -> list | None:
-    """With --resume, the checkpoint of every run folder (one per stacked seed, with that seed's
-    `args`), all at one step; None for a fresh start."""
+def claim_and_resume(dirs: list[Path], args: list, unchecked: set, prog: str) -> list | None:
+    """Claim every run folder (one per stacked seed, with that seed's `args`; claim_run_dir), then
+    with --resume their checkpoints, all at one step; None for a fresh start."""
+    for d, a in zip(dirs, args, strict=True):
+        claim_run_dir(d, a)
     paths = [d / CHECKPOINT for d in dirs]
     found = [p.exists() for p in paths]
     if not args[0].resume or not any(found):
@@ -341,6 +422,100 @@ def check_finite(losses: dict, step: int) -> None:
         if not torch.isfinite(value).all():
             shown = value.tolist() if value.dim() else value.item()
             raise Diverged(f"step {step}: {name} is {shown}, not finite; the run diverged")
+
+
+# ===== One seed's run: its folder, outputs and progress =====
+@dataclasses.dataclass
+class SeedRun:
+    """What one seed of an offline run writes and resumes (a run of S stacked seeds has S)."""
+
+    args: object  # the run's flags, with this seed
+    dir: Path  # its run folder
+    gen: torch.Generator  # its batch sampler
+    env: object  # its gymnasium evaluation env
+    writer: SummaryWriter
+    progress: dict  # step, history, timings: saved in the checkpoint
+    started: float  # time.perf_counter() when the process started the run (for wall_seconds)
+
+
+@dataclasses.dataclass
+class OfflineRun:
+    """An offline training run: its flags, dataset, agent and data, and each seed's outputs (a
+    learner's Run adds `save`)."""
+
+    args: object
+    info: object  # offline_data.DatasetInfo
+    agent: object
+    buffer: Buffer
+    seeds: list[SeedRun]  # S >= 1 stacked seeds
+
+
+def run_dir(args, algo: str) -> Path:
+    return Path(args.out) / f"{args.env}__{algo}__{args.reward}__{args.seed}"
+
+
+def restore(ckpts: list, modules: dict, gens: list, device: str) -> list[dict]:
+    """Resume from the seeds' checkpoints: each module's state (stacked over the seeds), the RNGs
+    and batch samplers; returns each seed's progress."""
+    for name, module in modules.items():
+        module.load_state_dict(seed_stack([c[name] for c in ckpts]))
+    for gen, ckpt in zip(gens, ckpts, strict=True):
+        set_rng_state(ckpt["rng"], device, gen)
+    return [c["progress"] for c in ckpts]
+
+
+def open_seed_run(args, folder: Path, gen, env, progress: dict, started: float) -> SeedRun:
+    progress["wall_before"] = progress["wall_seconds"]
+    writer = open_writer(folder, args, progress["step"])
+    return SeedRun(args, folder, gen, env, writer, progress, started)
+
+
+def log_scalars(s: SeedRun, step: int, losses: dict, **charts) -> None:
+    """TensorBoard: losses/<name> (host values of 0-d tensors) and charts/<name>."""
+    for name, value in losses.items():
+        s.writer.add_scalar(f"losses/{name}", float(value), step)
+    for name, value in charts.items():
+        s.writer.add_scalar(f"charts/{name}", value, step)
+
+
+def evaluate_seed(s: SeedRun, info, policy, step: int) -> float:
+    """The mean return of `policy` over --eval-episodes in the seed's env (offline_data's
+    protocol), recorded with its D4RL normalized score in progress and TensorBoard: the score."""
+    import offline_data
+
+    a = s.args
+    ret = float(np.mean(offline_data.evaluate(s.env, policy, a.eval_episodes, (a.seed, step),
+                                              a.eval_max_steps)))  # fmt: skip
+    score = offline_data.normalized_score(info, ret)
+    s.progress["history"].append({"step": step, "normalized_score": score, "return": ret})
+    log_scalars(s, step, {}, normalized_score=score, episodic_return=ret)
+    return score
+
+
+def record_interval(seeds: list, step: int, train_seconds: float, eval_seconds: float) -> None:
+    """The step reached and the time spent since the last evaluation, in every seed's progress."""
+    for s in seeds:
+        s.progress["step"] = step
+        s.progress["train_seconds"] += train_seconds
+        s.progress["eval_seconds"] += eval_seconds
+
+
+def save_seed_run(s: SeedRun, nets: dict, labels: Labels, algo: str, **extra) -> dict:
+    """The seed's checkpoint (its networks and optimizers, RNGs, progress and the rewards it trains
+    on) and summary.json, both atomically; returns the summary."""
+    p = s.progress
+    p["wall_seconds"] = p["wall_before"] + time.perf_counter() - s.started
+    state = dict(nets, rng=rng_state(s.args.device, s.gen), progress=p)
+    state.update(rewards=labels.rewards, data_hash=labels.data_hash)
+    save_checkpoint(s.dir / CHECKPOINT, state, s.args)
+    summary = score_summary(algo, s.args, p, **extra)
+    write_summary(s.dir / SUMMARY, summary)
+    return summary
+
+
+def close_seed_run(s: SeedRun) -> None:
+    close_writer(s.writer, s.args)
+    s.env.close()
 
 
 # ===== Progress and summary.json =====
@@ -427,7 +602,9 @@ def close_writer(writer: SummaryWriter, args) -> None:
 
 
 def check_tracking(args) -> None:
-    """--track needs wandb installed (checked before any work)."""
+    """--track needs wandb installed and one run per process (checked before any work)."""
+    if getattr(args, "track", False) and len(getattr(args, "seeds", None) or ()) > 1:
+        raise UsageError("--track follows one run per process: use it without stacked --seeds")
     if getattr(args, "track", False):
         try:
             import wandb  # noqa: F401

@@ -2,43 +2,38 @@
 
 The paper's online half (Dong, Omori & Ross 2025, §5.2, App. B, Tables 12-13) follows TemporalOT
 (Fu et al. 2024): DrQ-v2 (Yarats et al. 2021) trained from scratch, each finished episode labeled
-against each of 2 scripted-expert demos and the best-matching demo's rewards kept
-(otirl_min.online_episode_rewards), scaled by 10 / sum|r| of the first episode (App. B.1;
-online_data.Labeler).
+against each of 2 scripted-expert demos and the best-matching demo's rewards kept, scaled by
+10 / sum|r| of the first episode (App. B.1). Reading order: Args, the replay buffer, the networks,
+the pure losses, `update`, the training loop. online_data.py is the MetaWorld side (env and tasks
+as TemporalOT set them up, seeding, episodes, evaluation, demos, the Labeler), bookkeeping.py the
+run's bookkeeping (flag checks, run-folder lock, checkpoints, summary.json, TensorBoard).
 
-- Agent (DrQ-v2 as TemporalOT ran it): --obs pixels: 4 x 32 conv encoder with
-  random-shift augmentation (pad 4); --obs state: the 39-dim state, no encoder (TemporalOT's
-  default policy input). Trunk Linear -> LayerNorm -> Tanh to 50, actor and twin critics 1024
-  wide, 3-step returns, gamma 0.9, tau 0.005, lr 1e-4, batch 512, buffer 1.5e5, truncated-normal
-  exploration with std linear 0.4 -> 0 over 500k agent steps (acting only), a fixed std 0.1
-  clipped at 0.3 for the sampled actions of both updates (the critic target's and the actor
-  loss's; DrQ-v2 uses its exploration schedule in all three places), 2000 random agent steps,
-  updates from agent step 6000 on, one per 2 agent steps.
-- Env and tasks (TemporalOT's setup): online_data.py's docstring.
-- Demos (online_data.py): 2 per task, collected once with --demo-seed (default 0, the same for
-  every training seed: PAPER App. B.2 fixes the demos per task, TemporalOT loads one demo file
-  for all seeds).
+- Agent (DrQ-v2 as TemporalOT ran it; the hyperparameters are Args', PAPER Table 13): --obs
+  pixels: 4 x 32 conv encoder with random-shift augmentation (pad 4); --obs state: the 39-dim
+  state, no encoder (TemporalOT's default policy input). Trunk Linear -> LayerNorm -> Tanh, actor
+  and twin critics, n-step returns; exploration std linear 0.4 -> 0 (acting only), and a fixed
+  std 0.1 clipped at 0.3 for the sampled actions of both updates (the critic target's and the
+  actor loss's; DrQ-v2 uses its exploration schedule in all three places).
+- Demos: 2 per task, collected once with --demo-seed (default 0, the same for every training
+  seed: PAPER App. B.2 fixes the demos per task, TemporalOT loads one demo file for all seeds).
 - Evaluation: every --eval-every environment steps (PAPER Table 13: "every 5e4 steps", listed
   beside "total environment steps 1e6", so env steps: 20 evaluations per run) x 10 episodes.
   TemporalOT evaluates every 10k agent steps (20k env steps) x 100 episodes.
-- Rewards: the reward of transition t is labeled from the state *after* the step (TemporalOT's
-  convention: agent state t+1 against expert state t). --reward oracle: MetaWorld's sparse
-  success flag. Costs on --cost-features state (39 dims, the goal zeroed as TemporalOT recorded
-  demo states) or frozen ImageNet ResNet-50 features of 224x224 frames (needs torchvision and its
-  weights on disk).
+- Rewards: transition t's reward is labeled from the state *after* the step (TemporalOT: agent
+  state t+1 against expert state t); --reward oracle: MetaWorld's sparse success flag. Costs on
+  --cost-features state (39 dims, the goal zeroed as TemporalOT recorded demo states) or frozen
+  ImageNet ResNet-50 features of 224x224 frames (needs torchvision and its weights on disk).
 - DEVIATION: the defaults (--obs state --cost-features state) are this project's CPU mode, not
   the paper's Table 12 experiment (PAPER App. B.2, Table 13: pixels, costs on ResNet-50 features
   of the frames): a pixel update takes seconds on this CPU and no pretrained weights can be
-  fetched here. `--obs pixels --cost-features resnet` is the paper's setup. Runs of other modes
-  are tagged in their algo name (drqv2-pixels, drqv2-resnet, drqv2-pixels-resnet; algo_name), so
-  their folders and table cells never mix with the state runs.
+  fetched here; `--obs pixels --cost-features resnet` is the paper's setup. Other modes are tagged
+  in the algo name (drqv2-pixels, drqv2-resnet, drqv2-pixels-resnet), so their folders and table
+  cells never mix with the state runs.
 
-Outputs in <out>/<task>__<algo>__<reward>__<seed>/ (algo: drqv2, or tagged as above):
-TensorBoard events, summary.json, checkpoint.pt and replay_<env step>.npz (the compressed replay
-buffer), written at every evaluation, at an episode boundary: the replay file first, then the
-checkpoint that names it (and the demos' content hash), so a kill between the two leaves the older
-pair intact; --resume continues exactly from there. Flag checks, the run-folder lock, checkpoints,
-summary.json, TensorBoard / --track and the progress bar are bookkeeping.py's.
+Outputs in <out>/<task>__<algo>__<reward>__<seed>/: TensorBoard events, summary.json,
+checkpoint.pt and replay_<env step>.npz (the compressed replay buffer), written at every evaluation
+(an episode boundary): the replay file first, then the checkpoint that names it (and the demos'
+content hash), so a kill between the two leaves the older pair intact; --resume continues exactly.
 
 Example: python drqv2.py --task button-press-topdown-v3 --reward segMatch --steps 100000
 """
@@ -62,7 +57,7 @@ from torch.utils.tensorboard import SummaryWriter
 
 import bookkeeping as bk
 import online_data
-from online_data import FRAME_STACK, IMAGE, TASKS, Labeler, MetaWorld, agent_horizon
+from online_data import FRAME_STACK, IMAGE, Labeler, MetaWorld, agent_horizon
 
 # Table 12's "Seg-Match" column is `segMatch`: Seg-match smoothed by gaussian_smooth (std 0.5), as
 # its header, §5.2's discussion of it and App. B.1 ("for Segment-matching, we apply Gaussian
@@ -71,13 +66,6 @@ from online_data import FRAME_STACK, IMAGE, TASKS, Labeler, MetaWorld, agent_hor
 # (5, T_e/T, 4), i.e. exactly 10 expert states, [floor(bt) - 5, floor(bt) + 4], around the
 # time-aligned one (App. C.2's window; an even size cannot be centred, so one more behind).
 REWARDS = ("oracle", "ot", "temporalOT", "segMatch", "segWindow", "minDist")
-
-
-def algo_name(args: Args) -> str:
-    """drqv2, tagged -pixels / -resnet where the run is not the default state mode: the modes are
-    different experiments, so they get their own folders and table cells."""
-    pixels = "-pixels" if args.obs == "pixels" else ""
-    return f"drqv2{pixels}" + ("-resnet" if args.cost_features == "resnet" else "")
 
 
 @dataclass
@@ -116,6 +104,12 @@ class Args(bk.RunFlags):
     update_every: int = 2  # agent steps per update
 
 
+def algo_name(args: Args) -> str:
+    """drqv2, tagged -pixels / -resnet outside the default state mode (another experiment)."""
+    pixels = "-pixels" if args.obs == "pixels" else ""
+    return f"drqv2{pixels}" + ("-resnet" if args.cost_features == "resnet" else "")
+
+
 UsageError = bk.UsageError
 _AT_LEAST_1 = "steps eval_every eval_episodes threads n_demos log_every batch_size buffer_size"
 CHECKS = {  # flag: (what it must be, the test); NaN fails every test
@@ -130,19 +124,21 @@ CHECKS = {  # flag: (what it must be, the test); NaN fails every test
 UNCHECKED = {"capture_video", "demo_dir"}  # with bookkeeping's: resuming may change these
 
 
+@contextlib.contextmanager
+def data_errors():  # online_data's errors (unknown task, corrupt file, no ResNet-50 weights)
+    try:
+        yield
+    except ValueError as e:
+        raise UsageError(str(e)) from e
+
+
 def resolve(args: Args) -> Args:
-    """Check every flag; map the paper's -v2 task names to MetaWorld 3's -v3 ones (said once)."""
-    task = args.task
-    if task.endswith("-v2") and f"{task[:-3]}-v3" in TASKS:
-        print(f"drqv2.py: {task} is MetaWorld 3's {task[:-3]}-v3 (the v2 names are gone)")
-        task = f"{task[:-3]}-v3"
-    if task not in TASKS:
-        raise UsageError(f"unknown task {args.task!r}; choose one of {', '.join(TASKS)}")
+    """Check every flag; the paper's -v2 task names become MetaWorld 3's -v3 ones."""
+    with data_errors():
+        args = dataclasses.replace(args, task=online_data.v3_task(args.task))
     bk.check_flags(args, CHECKS)
-    if args.nstep > agent_horizon(task):
-        raise UsageError(
-            f"--nstep must be <= {agent_horizon(task)} (the episode), got {args.nstep}"
-        )
+    if args.nstep > (horizon := agent_horizon(args.task)):
+        raise UsageError(f"--nstep must be <= {horizon} (the episode), got {args.nstep}")
     if args.reward == "oracle" and args.cost_features != "state":
         raise UsageError("--cost-features only matters for the labelers, not --reward oracle")
     for flag in ("out", "demo_dir"):  # the first existing folder on the way must be a folder
@@ -151,7 +147,7 @@ def resolve(args: Args) -> Args:
         if not there.is_dir():
             raise UsageError(f"--{flag.replace('_', '-')} {path}: {there} is a file, not a folder")
     bk.check_tracking(args)
-    return dataclasses.replace(args, task=task)
+    return args
 
 
 # ===== Replay buffer: fixed-length episodes in a ring =====
@@ -199,11 +195,9 @@ class Replay:
 # ===== Networks (DrQ-v2) =====
 def weight_init(m: nn.Module) -> None:
     """DrQ-v2: orthogonal weights (gain sqrt 2 for convolutions), zero biases."""
-    if isinstance(m, nn.Linear):
-        nn.init.orthogonal_(m.weight)
-        nn.init.zeros_(m.bias)
-    elif isinstance(m, nn.Conv2d):
-        nn.init.orthogonal_(m.weight, nn.init.calculate_gain("relu"))
+    if isinstance(m, nn.Linear | nn.Conv2d):
+        gain = nn.init.calculate_gain("relu") if isinstance(m, nn.Conv2d) else 1.0
+        nn.init.orthogonal_(m.weight, gain)
         nn.init.zeros_(m.bias)
 
 
@@ -239,13 +233,8 @@ def trunk(in_dim: int, feature_dim: int) -> nn.Sequential:
 
 def mlp(in_dim: int, hidden: int, out_dim: int) -> nn.Sequential:
     """ReLUs in place (Linear's backward needs only its input): one 2 MB pass fewer per layer."""
-    return nn.Sequential(
-        nn.Linear(in_dim, hidden),
-        nn.ReLU(inplace=True),
-        nn.Linear(hidden, hidden),
-        nn.ReLU(inplace=True),
-        nn.Linear(hidden, out_dim),
-    )
+    layers = [nn.Linear(in_dim, hidden), nn.ReLU(True), nn.Linear(hidden, hidden), nn.ReLU(True)]
+    return nn.Sequential(*layers, nn.Linear(hidden, out_dim))
 
 
 class Actor(nn.Module):
@@ -253,8 +242,7 @@ class Actor(nn.Module):
         super().__init__()
         self.trunk, self.policy = trunk(repr_dim, feature_dim), mlp(feature_dim, hidden, act_dim)
 
-    def forward(self, h: torch.Tensor) -> torch.Tensor:
-        """The mean action tanh(policy(trunk(h)))."""
+    def forward(self, h: torch.Tensor) -> torch.Tensor:  # the mean action
         return torch.tanh(self.policy(self.trunk(h)))
 
 
@@ -287,8 +275,6 @@ class Agent:
     actor_opt: torch.optim.Optimizer
     critic_opt: torch.optim.Optimizer  # the critic and the encoder (DrQ-v2)
 
-    STATE = ("encoder", "actor", "critic", "critic_target", "actor_opt", "critic_opt")
-
 
 def make_agent(obs_shape: tuple, act_dim: int, args: Args) -> Agent:
     pixels = args.obs == "pixels"
@@ -314,10 +300,10 @@ def exploration_std(args: Args, agent_step: int) -> float:
 
 
 @torch.no_grad()
-def act(agent: Agent, obs: np.ndarray, args: Args, agent_step: int, explore: bool) -> np.ndarray:
-    x = torch.as_tensor(obs, device=args.device)[None].float()
-    mean = agent.actor(agent.encoder(x))
-    if not explore:
+def act(agent: Agent, obs: np.ndarray, args: Args, agent_step: int | None) -> np.ndarray:
+    """The action at agent_step (exploring), or the mean action (agent_step None: evaluation)."""
+    mean = agent.actor(agent.encoder(torch.as_tensor(obs, device=args.device)[None].float()))
+    if agent_step is None:
         return mean[0].cpu().numpy()
     if agent_step < args.random_steps:  # PAPER: uniform random warm-up
         return np.random.uniform(-1.0, 1.0, mean.shape[1]).astype(np.float32)  # noqa: NPY002
@@ -365,56 +351,42 @@ def update(agent: Agent, batch, args: Args) -> dict:
     return {"critic_loss": c_loss.detach(), "actor_loss": a_loss.detach()}
 
 
-# ===== Episodes (their rewards: online_data.Labeler) =====
-def run_episode(env: MetaWorld, agent: Agent, args: Args, seed: int, agent_step: int,
-                explore: bool, video: list | None = None) -> dict:  # fmt: skip
-    """One episode; returns observations (T + 1), actions, next states, success flags."""
-    obs, state = env.reset(seed)
-    record = {"obs": [env.frames[-1] if env.pixels else obs], "act": [], "next": [], "succ": []}
-    done, final_success = False, False
-    while not done:
-        action = act(agent, obs, args, agent_step, explore)
-        obs, state, success, done, final_success = env.step(action)
-        record["obs"].append(env.frames[-1] if env.pixels else obs)
-        record["act"].append(action)
-        record["next"].append(env.frame(224) if env.large_frames else state)
-        record["succ"].append(success)
-        agent_step += explore
-        if video is not None:
-            video.append(env.frame().transpose(1, 2, 0))
-    return {k: np.array(v) for k, v in record.items()} | {"success": final_success}
+# ===== The run: its state, checkpoints and summary =====
+TIMES = ("wall_train", "update_seconds", "label_seconds", "eval_seconds")  # in progress, seconds
 
 
-def evaluate(agent: Agent, env: MetaWorld, args: Args, step: int, video: list | None) -> dict:
-    """PAPER: deterministic actions, success = the success flag at the final step, per episode."""
-    results = []
-    for ep in range(args.eval_episodes):
-        seed = int(np.random.SeedSequence([args.seed, step, ep, 1]).generate_state(1)[0])
-        episode = run_episode(env, agent, args, seed, 0, False, video if ep == 0 else None)
-        results.append((episode["success"], float(episode["succ"].sum())))
-    return {
-        "step": step,
-        "success_rate": float(np.mean([s for s, _ in results])),
-        "mean_return": float(np.mean([r for _, r in results])),
-    }
+@dataclass
+class Run:
+    args: Args
+    env: MetaWorld
+    eval_env: MetaWorld
+    agent: Agent
+    replay: Replay
+    labeler: Labeler
+    rng: np.random.Generator  # the replay sampler
+    writer: SummaryWriter
+    progress: dict  # counts, TIMES, evaluation history: saved in the checkpoint
+    dir: Path
+    demos_hash: str  # of the demos the rewards are labeled against (kept in the checkpoint)
 
 
-# ===== Checkpoints (the replay file is versioned by the env step) and summary =====
-def save_checkpoint(run: Run) -> None:
+def new_progress(args: Args) -> dict:
+    progress = dict.fromkeys(("agent_steps", "env_steps", "episodes", "updates"), 0)
+    return progress | dict.fromkeys(TIMES, 0.0) | {"history": [], "next_eval": args.eval_every}
+
+
+def save_checkpoint(run: Run) -> Path:
     """replay_<env step>.npz, then checkpoint.pt naming it, then the older replays go: a kill at
-    any point leaves a checkpoint whose replay file is there."""
-    replay = run.replay_file
+    any point leaves a checkpoint whose replay file is there. Returns the replay file."""
+    replay = f"replay_{run.progress['env_steps']}.npz"
     online_data.save_npz(run.dir / replay, run.replay.state_dict())
-    state = {name: getattr(run.agent, name).state_dict() for name in Agent.STATE}
-    state["rng"] = bk.rng_state(run.args.device) | {
-        "sampler": json.dumps(run.rng.bit_generator.state)
-    }
-    state |= {"progress": run.progress, "scale": run.labeler.scale, "replay": replay}
-    state["data_hash"] = run.demos_hash
-    bk.save_checkpoint(run.dir / bk.CHECKPOINT, state, run.args)
-    for old in run.dir.glob("replay_*.npz"):
-        if old.name != replay:
-            old.unlink()
+    state = {name: module.state_dict() for name, module in vars(run.agent).items()}
+    rng = bk.rng_state(run.args.device) | {"sampler": json.dumps(run.rng.bit_generator.state)}
+    state |= {"rng": rng, "progress": run.progress, "scale": run.labeler.scale, "replay": replay}
+    bk.save_checkpoint(run.dir / bk.CHECKPOINT, state | {"data_hash": run.demos_hash}, run.args)
+    for old in set(run.dir.glob("replay_*.npz")) - {run.dir / replay}:
+        old.unlink()
+    return run.dir / replay
 
 
 def load_checkpoint(run_dir: Path, args: Args, demos_hash: str) -> tuple[dict, dict]:
@@ -427,98 +399,40 @@ def load_checkpoint(run_dir: Path, args: Args, demos_hash: str) -> tuple[dict, d
             "may be newer than it): it cannot resume exactly; start again with --overwrite"
         )
     bk.check_data_hash(ckpt, demos_hash, path)
-    try:
-        with np.load(run_dir / ckpt["replay"]) as z:
-            replay = {k: z[k] for k in z.files}
-    except Exception as e:  # noqa: BLE001  (missing, truncated, not ours: all "unreadable")
-        raise UsageError(
-            f"--resume: {run_dir / ckpt['replay']}, the replay buffer of {path}, is not readable "
-            f"({type(e).__name__}); start again with --overwrite"
-        ) from e
-    return ckpt, replay
+    with data_errors():
+        return ckpt, online_data.load_npz(
+            run_dir / ckpt["replay"], f"replay buffer of {path}", "start again with --overwrite"
+        )
 
 
 def summary(run: Run) -> dict:
-    p, hist = run.progress, run.progress["history"]
+    args, p, hist = run.args, run.progress, run.progress["history"]
     last4 = [100.0 * h["success_rate"] for h in hist[-4:]]
-    avg4 = float(np.mean(last4)) if last4 else None
+    avg4 = float(np.mean(last4)) if last4 else None  # PAPER: x100, mean of the last four
+    per_second = lambda n, s: p[n] / p[s] if p[s] else None  # noqa: E731
+    scores = [{"step": h["step"], "normalized_score": 100.0 * h["success_rate"]} for h in hist]
     return {
-        "algo": algo_name(run.args),
-        "env": run.args.task,
-        "task": run.args.task,
-        "reward": run.args.reward,
-        "seed": run.args.seed,
-        "obs": run.args.obs,
-        "cost_features": run.args.cost_features,
-        "steps": p["env_steps"],
-        "total_steps": run.args.steps,
-        "evaluations": hist,
-        "success_rate_avg4": avg4,  # PAPER: x100, mean of the last four
-        "normalized_scores": [
-            {"step": h["step"], "normalized_score": 100.0 * h["success_rate"]} for h in hist
-        ],
-        "normalized_score_avg4": avg4,
-        "env_steps_per_second": p["env_steps"] / p["wall_train"] if p["wall_train"] else None,
-        "updates_per_second": p["updates"] / p["update_seconds"] if p["update_seconds"] else None,
-        "seconds": {
-            k: p[k] for k in ("wall_train", "update_seconds", "label_seconds", "eval_seconds")
-        },
-        "reward_scale": run.labeler.scale,
-        "replay_mb": p.get("replay_mb"),
-        "config": dataclasses.asdict(run.args),
+        "algo": algo_name(args), "env": args.task, "task": args.task, "reward": args.reward,
+        "seed": args.seed, "obs": args.obs, "cost_features": args.cost_features,
+        "steps": p["env_steps"], "total_steps": args.steps, "evaluations": hist,
+        "success_rate_avg4": avg4, "normalized_scores": scores, "normalized_score_avg4": avg4,
+        "env_steps_per_second": per_second("env_steps", "wall_train"),
+        "updates_per_second": per_second("updates", "update_seconds"),
+        "seconds": {k: p[k] for k in TIMES}, "reward_scale": run.labeler.scale,
+        "replay_mb": p.get("replay_mb"), "config": dataclasses.asdict(args),
         "torch": torch.__version__,
-    }
+    }  # fmt: skip
 
 
 # ===== Training =====
-@dataclass
-class Run:
-    args: Args
-    env: MetaWorld
-    eval_env: MetaWorld
-    agent: Agent
-    replay: Replay
-    labeler: Labeler
-    rng: np.random.Generator  # the replay sampler
-    writer: SummaryWriter
-    progress: dict
-    dir: Path
-    demos_hash: str  # of the demos the rewards are labeled against (kept in the checkpoint)
-
-    @property
-    def replay_file(self) -> str:
-        return f"replay_{self.progress['env_steps']}.npz"
-
-
-def new_progress(args: Args) -> dict:
-    progress = dict.fromkeys(("agent_steps", "env_steps", "episodes", "updates"), 0)
-    progress |= dict.fromkeys(
-        ("wall_train", "update_seconds", "label_seconds", "eval_seconds"), 0.0
-    )
-    return progress | {"history": [], "next_eval": args.eval_every}
-
-
-@contextlib.contextmanager
-def data_errors():
-    """online_data's errors (a corrupt demo file, no ResNet-50 weights) are the user's."""
-    try:
-        yield
-    except ValueError as e:
-        raise UsageError(str(e)) from e
-
-
 def start_run(args: Args) -> Run:
     args = resolve(args)
     bk.setup_device(args)
     run_dir = Path(args.out) / f"{args.task}__{algo_name(args)}__{args.reward}__{args.seed}"
     bk.claim_run_dir(run_dir, args)
     resnet, pixels = args.cost_features == "resnet", args.obs == "pixels"
-    demos = []
-    if args.reward != "oracle":
-        with data_errors():
-            demos = online_data.load_demos(
-                args.task, args.n_demos, args.demo_seed, args.demo_dir, frames=resnet
-            )
+    with data_errors():
+        demos = online_data.labeler_demos(args)
     demos_hash = online_data.demos_hash(demos)
     resume = args.resume and (run_dir / bk.CHECKPOINT).exists()
     ckpt, replay_state = load_checkpoint(run_dir, args, demos_hash) if resume else (None, None)
@@ -530,14 +444,14 @@ def start_run(args: Args) -> Run:
     # from np.random), so that the same seed gives the same run either way.
     bk.seed_everything(args.seed)
     agent = make_agent(obs.shape, act_dim, args)
-    replay = Replay(args.buffer_size, T, obs.shape, act_dim, args.obs == "pixels")
+    replay = Replay(args.buffer_size, T, obs.shape, act_dim, pixels)
     with data_errors():  # after the agent: ResNet-50's construction draws from torch's RNG
         labeler = Labeler(args, demos)
     rng = np.random.default_rng(args.seed)
     progress = new_progress(args)
     if ckpt is not None:
-        for name in Agent.STATE:
-            getattr(agent, name).load_state_dict(ckpt[name])
+        for name, module in vars(agent).items():
+            module.load_state_dict(ckpt[name])
         replay.load(replay_state)
         labeler.scale, progress = ckpt["scale"], ckpt["progress"]
         rng.bit_generator.state = json.loads(ckpt["rng"]["sampler"])
@@ -549,21 +463,19 @@ def start_run(args: Args) -> Run:
 
 def train_episode(run: Run) -> None:
     """Collect one episode, label it, store it, and take this episode's updates."""
-    args, p = run.args, run.progress
-    agent_step = p["agent_steps"]
-    seed = int(np.random.SeedSequence([args.seed, p["episodes"]]).generate_state(1)[0])
-    episode = run_episode(run.env, run.agent, args, seed, agent_step, explore=True)
+    args, p, agent_step = run.args, run.progress, run.progress["agent_steps"]
+    seed = online_data.seed_of(args.seed, p["episodes"])
+    policy = lambda obs, t: act(run.agent, obs, args, agent_step + t)  # noqa: E731
+    episode = online_data.run_episode(run.env, policy, seed)
     t0 = time.perf_counter()
     rewards = run.labeler(episode["next"], episode["succ"])
     p["label_seconds"] += time.perf_counter() - t0
     run.replay.add(episode["obs"], episode["act"], rewards)
-    T = len(episode["act"])
-    t0 = time.perf_counter()
+    T, t0 = len(episode["act"]), time.perf_counter()
     # DEVIATION: the updates due during an episode run when it ends (its rewards exist only then);
     # TemporalOT interleaves them with the episode's steps, on the same earlier data.
     losses = None
-    for k in range(T):  # one update per update_every agent steps
-        step = agent_step + k + 1
+    for step in range(agent_step + 1, agent_step + T + 1):  # one per update_every agent steps
         if step > args.update_after and step % args.update_every == 0:
             batch = run.replay.sample(run.rng, args.batch_size, args.nstep, args.gamma)
             losses = update(run.agent, batch, args)
@@ -578,52 +490,41 @@ def train_episode(run: Run) -> None:
     run.writer.add_scalar("charts/episode_success", float(episode["success"]), p["env_steps"])
 
 
-def log_scalars(run: Run) -> None:
-    """Every --log-every env steps: the last update's losses (a non-finite one stops the run),
-    env steps/s, exploration std."""
-    p, step = run.progress, run.progress["env_steps"]
-    bk.check_finite(p.get("last_losses", {}), step)
-    for name, value in p.get("last_losses", {}).items():
-        run.writer.add_scalar(f"losses/{name}", value, step)
-    run.writer.add_scalar("charts/SPS", step / p["wall_train"], step)  # env steps/s
-    run.writer.add_scalar(
-        "charts/exploration_std", exploration_std(run.args, p["agent_steps"]), step
-    )
-
-
 def evaluate_and_save(run: Run) -> float:
-    args, p = run.args, run.progress
-    video = [] if args.capture_video and p["env_steps"] >= args.steps else None
+    args, p, step = run.args, run.progress, run.progress["env_steps"]
+    gif = run.dir / f"eval_{step}.gif" if args.capture_video and step >= args.steps else None
     t0 = time.perf_counter()
-    result = evaluate(run.agent, run.eval_env, args, p["env_steps"], video)
+    policy = lambda obs, t: act(run.agent, obs, args, None)  # noqa: E731  (PAPER: deterministic)
+    result = online_data.evaluate(run.eval_env, policy, args.eval_episodes, args.seed, step, gif)
     p["eval_seconds"] += time.perf_counter() - t0
     p["history"].append(result)
     p["next_eval"] += args.eval_every
-    run.writer.add_scalar("eval/success_rate", result["success_rate"], p["env_steps"])
-    run.writer.add_scalar("eval/mean_return", result["mean_return"], p["env_steps"])
-    if video:
-        import imageio  # comes with metaworld
-
-        imageio.mimsave(run.dir / f"eval_{p['env_steps']}.gif", video, duration=0.1)
-    save_checkpoint(run)
-    p["replay_mb"] = round((run.dir / run.replay_file).stat().st_size / 2**20, 2)
+    run.writer.add_scalar("eval/success_rate", result["success_rate"], step)
+    run.writer.add_scalar("eval/mean_return", result["mean_return"], step)
+    replay_file = save_checkpoint(run)
+    p["replay_mb"] = round(replay_file.stat().st_size / 2**20, 2)
     bk.write_summary(run.dir / bk.SUMMARY, summary(run))
     return result["success_rate"]
 
 
 def train(run: Run) -> dict:
-    args, p = run.args, run.progress
+    args, p, writer = run.args, run.progress, run.writer
     bar = bk.progress_bar(args.steps, p["env_steps"], f"{args.task} {args.reward}")
     while p["env_steps"] < args.steps:
         t0, before = time.perf_counter(), p["env_steps"]
         train_episode(run)
         p["wall_train"] += time.perf_counter() - t0
-        if p["env_steps"] // args.log_every > before // args.log_every:
-            log_scalars(run)
-        bar.update(p["env_steps"] - bar.n)
-        if p["env_steps"] >= p["next_eval"] or p["env_steps"] >= args.steps:
-            success = evaluate_and_save(run)
-            bar.set_postfix(success=f"{success:.2f}")
+        step, losses = p["env_steps"], p.get("last_losses", {})
+        if step // args.log_every > before // args.log_every:  # the last update's losses, ...
+            bk.check_finite(losses, step)  # (a non-finite one stops the run)
+            for name, value in losses.items():
+                writer.add_scalar(f"losses/{name}", value, step)
+            writer.add_scalar("charts/SPS", step / p["wall_train"], step)  # env steps/s
+            std = exploration_std(args, p["agent_steps"])
+            writer.add_scalar("charts/exploration_std", std, step)
+        bar.update(step - bar.n)
+        if step >= p["next_eval"] or step >= args.steps:
+            bar.set_postfix(success=f"{evaluate_and_save(run):.2f}")
     bar.close()
     return summary(run)
 

@@ -1,28 +1,23 @@
 """Implicit Q-Learning (IQL) on D4RL-style datasets relabeled by an IRL reward from otirl_min.
 
-Reproduces the IQL setup of the paper (Dong, Omori & Ross 2025, §5.1 and Table 3), which runs OTR's
-IQL code (Luo et al. 2023, a port of Kostrikov et al. 2021): (256, 256) ReLU MLPs with orthogonal
-init, a Gaussian policy with tanh mean and state-independent log-std, the expectile value loss, AWR
-policy extraction and twin Q critics regressed onto r + γ·mask·V(s'). The paper's one change to
-OTR's IQL, state normalization on MuJoCo and Adroit, is part of the domain presets below.
+The paper's IQL (Dong, Omori & Ross 2025, §5.1, Table 3) is OTR's IQL code (Luo et al. 2023, a port
+of Kostrikov et al. 2021): (256, 256) ReLU MLPs with orthogonal init, a Gaussian policy with tanh
+mean and state-independent log-std, the expectile value loss, AWR policy extraction and twin Q
+critics regressed onto r + γ·mask·V(s'); the paper adds state normalization on MuJoCo and Adroit.
 
 Reading order: Args and the presets, the data, the networks, the pure losses, `update` (one IQL
-step), the training loop; the run's bookkeeping (checks, checkpoints, summary.json, TensorBoard)
-is bookkeeping.py's. One seed is the plain case: every network has a member axis of size 1 (2 for
-the twin critics); `--seeds s_1 .. s_S` stacks S seeds on it in one process, each writing the run
-folder, summary.json and checkpoint.pt of its single-seed run.
+step), the training loop; checks, checkpoints, summary.json and TensorBoard are bookkeeping.py's.
+One seed is the plain case; `--seeds s_1 .. s_S` stacks S seeds on the networks' member axis in
+one process, each writing its own run folder <out>/<env>__iql__<reward>__<seed>/: TensorBoard
+events, summary.json and checkpoint.pt (--resume ends bitwise equal to an uninterrupted run).
 
 IMPL NOTES
-- Update order as in OTR / original IQL: V on min(Q_target) → actor with the *new* V → Q onto
-  r + γ·mask·V_new(s') → Polyak on Q_target. CORL (algorithms/offline/iql.py) instead updates V,
-  then Q with V(s') from *before* the V step, then the actor with the old advantage; it also uses
-  PyTorch default init, log-std in [−20, 2] and per-dataset configs (CORL configs/offline/iql).
+- Update order as OTR / original IQL: V on min(Q_target) → actor with the *new* V → Q onto
+  r + γ·mask·V_new(s') → Polyak on Q_target. CORL (algorithms/offline/iql.py) updates V, then Q
+  with V(s') from *before* the V step, then the actor with the old advantage; it also uses
+  PyTorch's default init, log-std in [−20, 2] and per-dataset configs.
 - Speed (benchmarks/iql_update.py): fused Adam; one backward and optimizer call for the actor and
   Q (disjoint parameters: equal to two steps); on-device batches; losses read every --log-every.
-
-Outputs in <out>/<env>__iql__<reward>__<seed>/: TensorBoard events, summary.json (scores per
-evaluation, avg4 = mean of the last four, timings) and checkpoint.pt (overwritten at every
-evaluation; --resume continues from it and ends bitwise equal to an uninterrupted run).
 
 Example: python iql.py --env hopper-medium-replay-local --reward segMatch --seed 0
 """
@@ -35,7 +30,6 @@ import json
 import math
 import time
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Literal
 
 import numpy as np
@@ -43,7 +37,6 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 import tyro
-from torch.utils.tensorboard import SummaryWriter
 
 import bookkeeping as bk
 import offline_data
@@ -53,10 +46,9 @@ EXP_ADV_MAX = 100.0  # PAPER: advantage weights exp(β·adv) are clipped at 100
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0  # OTR policy (CORL uses -20)
 REWARDS = ("oracle", "ot", "temporalOT", "segMatch", "minDist")
 
-# PAPER: Table 3, per domain. Everything not listed here is shared (see Args defaults).
-# PAPER vs OTR: Table 3 lists "Dropout: None" for all domains, while OTR's (and the original IQL's)
-# Adroit config uses actor dropout 0.1 although the paper says it kept OTR's values. We follow
-# Table 3; `--actor-dropout 0.1` gives OTR's Adroit setting.
+# PAPER: Table 3, per domain (the rest is shared: the Args defaults). Table 3 says "Dropout: None"
+# for every domain although OTR's Adroit config (kept by the paper, it says) has actor dropout 0.1:
+# we follow Table 3 (`--actor-dropout 0.1` is OTR's Adroit setting).
 # DEVIATION (from OTR, made by the paper itself): state normalization on for MuJoCo and Adroit.
 PRESETS = {
     "mujoco": dict(temperature=3.0, expectile=0.7, normalize_states=True, eval_every=10_000),
@@ -67,20 +59,9 @@ EVAL_EPISODES = {"mujoco": 10, "adroit": 10, "antmaze": 100}
 
 
 @dataclass
-class Args(bk.RunFlags):
-    # The run flags (--out, --resume, --device, --track, ...) are bookkeeping.RunFlags's.
-    env: str = "hopper-medium-v2"  # dataset id (D4RL, Minari or '<env>-<kind>-local')
-    dataset: str | None = None  # HDF5 path (default: the id's file in the D4RL dataset dir)
-    reward: Literal["oracle", "ot", "temporalOT", "segMatch", "minDist"] = "oracle"  # or true r
-    n_experts: int = 1  # expert trajectories for the labelers (best-matching one per episode)
-    metric: Literal["cosine", "euclidean"] = "cosine"  # state distance used by the labelers
-    seed: int = 0  # seeds torch, numpy, python and the batch sampler
+class Args(bk.OfflineFlags):
+    # Inherited (bookkeeping.py): --out, --resume, --device, ..., --env, --reward, --seed, --steps
     seeds: tuple[int, ...] | None = None  # train these seeds stacked in one process (--seed unused)
-    steps: int = 1_000_000  # gradient updates
-    eval_every: int | None = None  # updates between evaluations (None: preset, 1e4 / AntMaze 5e4)
-    eval_episodes: int | None = None  # episodes per evaluation (None: preset, 10 / AntMaze 100)
-    eval_max_steps: int | None = None  # cap on evaluation episode length (smoke tests only)
-    deterministic: bool = True  # torch deterministic algorithms on CUDA (CPU kernels already are)
     # Algorithm (PAPER: Table 3 / OTR's IQL); None = the domain preset
     temperature: float | None = None  # inverse temperature β of the AWR weights exp(β·adv)
     expectile: float | None = None  # expectile τ of the value loss, in (0, 1)
@@ -98,10 +79,9 @@ class Args(bk.RunFlags):
 
 
 UsageError = bk.UsageError
-# flag: (what it must be, the test); None (a preset not yet filled) is not checked.
 CHECKS = {
-    **dict.fromkeys(["steps", "eval_every", "eval_episodes", "eval_max_steps"], bk.AT_LEAST_1),
-    **dict.fromkeys(["batch_size", "n_experts", "threads", "log_every"], bk.AT_LEAST_1),
+    **bk.OFFLINE_CHECKS,
+    "batch_size": bk.AT_LEAST_1,
     **dict.fromkeys(["actor_lr", "critic_lr", "value_lr"], bk.POSITIVE),
     "hidden_dims": ("one or more sizes >= 1", lambda v: len(v) > 0 and min(v) >= 1),
     "expectile": ("in (0, 1)", lambda v: 0 < v < 1),
@@ -121,46 +101,19 @@ def resolve(args: Args) -> Args:
     filled = {k: v for k, v in preset.items() if getattr(args, k) is None}
     args = dataclasses.replace(args, **filled)
     bk.check_flags(args, CHECKS)
-    if args.track and args.seeds and len(args.seeds) > 1:
-        raise UsageError("--track follows one run per process: use it without stacked --seeds")
     bk.check_tracking(args)
     return args
 
 
 # ===== Data =====
-@dataclass
-class Buffer:
-    """All transitions as rows [obs, act, reward, mask, next_obs] of one tensor on the device."""
-
-    rows: torch.Tensor
-    obs_mean: torch.Tensor  # state normalization (zeros/ones when off), also used in evaluation
-    obs_std: torch.Tensor
-    labels: bk.Labels  # the relabeled rewards (saved in the checkpoint), their statistics, hash
-
-
-def split_batch(batch: torch.Tensor, obs_dim: int, act_dim: int):
-    """Buffer rows -> obs, act, reward, mask, next_obs."""
-    d, a = obs_dim, act_dim
-    obs, act = batch[..., :d], batch[..., d : d + a]
-    return obs, act, batch[..., d + a], batch[..., d + a + 1], batch[..., -d:]
-
-
-def load_buffer(args: Args, info, rewards: np.ndarray | None = None) -> Buffer:
-    """Load and relabel the dataset (unless `rewards` is given, e.g. on resume) into a Buffer."""
-    data, labels = bk.load_labeled(args, info, rewards)
-    obs, next_obs = data["observations"], data["next_observations"]
-    mean, std = np.zeros(obs.shape[1], np.float32), np.ones(obs.shape[1], np.float32)
-    if args.normalize_states:  # CORL / paper: dataset mean and std + 1e-3
-        mean, std = obs.mean(0), obs.std(0) + 1e-3
+def load_buffer(args: Args, info, ckpts: list | None = None) -> bk.Buffer:
+    """The dataset relabeled by --reward (on resume: the checkpoints' rewards) as one tensor of
+    rows [obs, act, reward, mask = 1 − terminal, next_obs] (bk.pack_buffer)."""
+    data, labels = bk.load_labeled(args, info, ckpts)
     # DEVIATION: OTR clips only the critic's input actions to [-1, 1]; we clip once for both
     # (a no-op on D4RL and our SAC-generated data, whose actions lie in [-1, 1]).
-    act = np.clip(data["actions"], -1.0, 1.0)
-    mask = 1.0 - data["terminals"]  # PAPER: bootstrap through timeouts, not terminals
-    reward = labels.rewards.numpy()[:, None]
-    cols = [(obs - mean) / std, act, reward, mask[:, None], (next_obs - mean) / std]
-    rows = torch.as_tensor(np.concatenate(cols, 1).astype(np.float32), device=args.device)
-    as_tensor = lambda x: torch.as_tensor(x, device=args.device)  # noqa: E731
-    return Buffer(rows, as_tensor(mean), as_tensor(std), labels)
+    data["actions"] = np.clip(data["actions"], -1.0, 1.0)
+    return bk.pack_buffer(args, data, labels)
 
 
 # ===== Networks =====
@@ -185,22 +138,15 @@ def mlp(in_dim: int, out_dim: int, hidden: tuple[int, ...]) -> nn.Sequential:
 
 
 class EnsembleMLP(nn.Module):
-    """`n` independent MLPs evaluated with one batched matmul per layer:
-    x (B, in) or (n, B, in) -> (n, B, out); dropout after each hidden ReLU (training only).
-
-    Member k is initialized exactly as `mlp(...)` would be (same weights for the same RNG state).
-    """
+    """`n` independent MLPs, one batched matmul per layer: x (B, in) or (n, B, in) -> (n, B, out);
+    dropout after each hidden ReLU (training only). Member k starts exactly as `mlp(...)` would."""
 
     def __init__(self, in_dim: int, out_dim: int, hidden: tuple[int, ...], n: int, dropout=0.0):
         super().__init__()
-        nets = [mlp(in_dim, out_dim, hidden) for _ in range(n)]
-        linears = [[m for m in net if isinstance(m, nn.Linear)] for net in nets]
-        self.weights = nn.ParameterList(
-            [torch.stack([ls[i].weight.T for ls in linears]) for i in range(len(linears[0]))]
-        )  # (n, in, out) per layer
-        self.biases = nn.ParameterList(
-            [torch.stack([ls[i].bias[None] for ls in linears]) for i in range(len(linears[0]))]
-        )  # (n, 1, out) per layer
+        linears = lambda: [m for m in mlp(in_dim, out_dim, hidden) if isinstance(m, nn.Linear)]  # noqa: E731
+        layers = list(zip(*[linears() for _ in range(n)], strict=True))  # per layer: n Linears
+        self.weights = nn.ParameterList(torch.stack([m.weight.T for m in ls]) for ls in layers)
+        self.biases = nn.ParameterList(torch.stack([m.bias[None] for m in ls]) for ls in layers)
         self.dropout = dropout
 
     def forward(self, x: torch.Tensor, members: slice | None = None) -> torch.Tensor:
@@ -292,7 +238,6 @@ class Agent:
     scheduler: torch.optim.lr_scheduler.LambdaLR
     obs_dim: int
     act_dim: int
-    n_seeds: int
 
     STATE = ("vf", "actor", "qf", "q_target", "v_opt", "aq_opt", "scheduler")  # checkpointed
 
@@ -306,34 +251,31 @@ def stack_(stacked: nn.Module, per_seed: list[nn.Module]) -> nn.Module:
 
 
 def make_agent(obs_dim: int, act_dim: int, args: Args, seeds: tuple[int, ...] = (0,)) -> Agent:
-    """Networks and optimizers for S = len(seeds) stacked seeds; seed k's networks start exactly as
-    a single-seed run with that seed would (each is initialized under torch.manual_seed(seed))."""
+    """Networks and optimizers of S = len(seeds) stacked seeds; seed k's start exactly as in a
+    single-seed run (initialized under torch.manual_seed(seed))."""
     h, dev, S = args.hidden_dims, args.device, len(seeds)
-    nets = {"vf": [], "actor": [], "qf": []}
+    networks = lambda n: (EnsembleMLP(obs_dim, 1, h, n=n),  # noqa: E731  (V, actor, Q of n seeds)
+                          GaussianPolicy(obs_dim, act_dim, h, args.actor_dropout, n),
+                          TwinQ(obs_dim, act_dim, h, n))  # fmt: skip
+    per_seed = []
     for seed in seeds:
         torch.manual_seed(seed)
-        nets["vf"].append(EnsembleMLP(obs_dim, 1, h, n=1))
-        nets["actor"].append(GaussianPolicy(obs_dim, act_dim, h, args.actor_dropout))
-        nets["qf"].append(TwinQ(obs_dim, act_dim, h))
-    vf = stack_(EnsembleMLP(obs_dim, 1, h, n=S), nets["vf"]).to(dev)
-    actor = stack_(GaussianPolicy(obs_dim, act_dim, h, args.actor_dropout, S), nets["actor"])
-    actor = actor.to(dev)
-    qf = stack_(TwinQ(obs_dim, act_dim, h, S), nets["qf"]).to(dev)
+        per_seed.append(networks(1))
+    stacked = zip(networks(S), zip(*per_seed, strict=True), strict=True)
+    vf, actor, qf = (stack_(net, nets).to(dev) for net, nets in stacked)
     q_target = TwinQ(obs_dim, act_dim, h, S).to(dev).requires_grad_(False)
     q_target.load_state_dict(qf.state_dict())
     fused = {"fused": True} if dev.split(":")[0] in ("cpu", "cuda") else {}
     v_opt = torch.optim.Adam(vf.parameters(), lr=args.value_lr, **fused)
-    groups = [
-        {"params": list(actor.parameters()), "lr": args.actor_lr},
-        {"params": list(qf.parameters()), "lr": args.critic_lr},
-    ]
-    aq_opt = torch.optim.Adam(groups, **fused)
+    actor_group = {"params": list(actor.parameters()), "lr": args.actor_lr}
+    q_group = {"params": list(qf.parameters()), "lr": args.critic_lr}
+    aq_opt = torch.optim.Adam([actor_group, q_group], **fused)
 
     def cosine(t: int) -> float:  # PAPER: cosine decay to 0 on the policy only (as OTR)
         return 0.5 * (1 + math.cos(math.pi * min(t, args.steps) / args.steps))
 
     scheduler = torch.optim.lr_scheduler.LambdaLR(aq_opt, [cosine, lambda t: 1.0])
-    return Agent(vf, actor, qf, q_target, v_opt, aq_opt, scheduler, obs_dim, act_dim, S)
+    return Agent(vf, actor, qf, q_target, v_opt, aq_opt, scheduler, obs_dim, act_dim)
 
 
 def optimizer_step(opt: torch.optim.Optimizer, loss: torch.Tensor) -> None:
@@ -349,48 +291,40 @@ def polyak_update(target: nn.Module, online: nn.Module, tau: float) -> None:
         t.lerp_(p, tau)
 
 
-def autocast(args: Args):
-    """--precision bf16: the networks' matmuls in bfloat16 (AMX on this CPU), with float32 master
-    weights, outputs, losses and optimizer; fp32: a no-op context."""
-    device = args.device.split(":")[0]
-    return torch.autocast(device, dtype=torch.bfloat16, enabled=args.precision == "bf16")
-
-
 def value_losses(agent: Agent, obs, act, args: Args):
     """The V step's loss: expectile regression of V(s) onto min_i Q_target_i(s, a)."""
-    with torch.no_grad(), autocast(args):
+    with torch.no_grad(), bk.autocast(args):
         q = agent.q_target(obs, act).min(-2).values  # (S, B)
-    with autocast(args):
+    with bk.autocast(args):
         v_pred = agent.vf(obs).squeeze(-1)
     return q, expectile_loss(q - v_pred, args.expectile)
 
 
 def policy_and_q_losses(agent: Agent, obs, act, reward, mask, next_obs, q, args: Args):
     """The actor's AWR loss and the critics' TD loss, both with the freshly updated V."""
-    with torch.no_grad(), autocast(args):  # V on s and s' in one pass
+    with torch.no_grad(), bk.autocast(args):  # V on s and s' in one pass
         v, next_v = agent.vf(torch.cat([obs, next_obs], -2)).squeeze(-1).chunk(2, dim=-1)
     weights = awr_weights(q - v, args.temperature)
     target = td_target(reward, mask, next_v, args.gamma)
-    with autocast(args):
+    with bk.autocast(args):
         policy, q_pred = agent.actor(obs), agent.qf(obs, act)
     return actor_loss(weights, gaussian_log_prob(act, *policy)), critic_loss(q_pred, target), v
 
 
 @functools.cache
 def loss_functions(compiled: bool):
-    """The two loss computations, or with --compile their torch.compile'd forms (Adam, the
-    scheduler and Polyak stay eager: compiling the whole update gained nothing). It fuses each
-    layer's bias add with its ReLU, and the losses' elementwise maths; measured at S = 5
-    on an idle core: 6.2 -> 5.6 ms per seed-update, after ~30-60 s of compiling."""
+    """The two loss computations, or with --compile their torch.compile'd forms (which fuse each
+    bias add with its ReLU and the losses' elementwise maths: at S = 5 on an idle core 6.2 -> 5.6
+    ms per seed-update, after ~30-60 s of compiling; compiling Adam and Polyak gained nothing)."""
     fns = (value_losses, policy_and_q_losses)
     return tuple(torch.compile(f) for f in fns) if compiled else fns
 
 
 def update(agent: Agent, batch: torch.Tensor, args: Args) -> dict:
-    """One IQL step in OTR's order (V, actor, Q, Polyak) on a batch (S, B, row) holding each
-    seed's own transitions; returns detached per-seed losses (S,) (no host sync). Summing the
-    per-seed losses leaves each seed's gradients its own: the seeds share no parameter."""
-    obs, act, reward, mask, next_obs = split_batch(batch, agent.obs_dim, agent.act_dim)
+    """One IQL step in OTR's order (V, actor, Q, Polyak) on each seed's own batch (S, B, row):
+    detached per-seed losses (S,), no host sync. The seeds share no parameter, so summing their
+    losses leaves each seed's gradients its own."""
+    obs, act, reward, mask, next_obs = bk.split_batch(batch, agent.obs_dim, agent.act_dim)
     value_fn, policy_and_q_fn = loss_functions(args.compile)
     q, v_loss = value_fn(agent, obs, act, args)
     optimizer_step(agent.v_opt, v_loss.sum())
@@ -402,85 +336,24 @@ def update(agent: Agent, batch: torch.Tensor, args: Args) -> dict:
     return {**{k: v.detach() for k, v in losses.items()}, "advantage": (q - v).mean(-1)}
 
 
-# ===== Evaluation =====
-@torch.no_grad()
-def evaluate(actor: GaussianPolicy, env, buffer: Buffer, args: Args, step: int, k: int = 0):
-    """Mean return of seed k's deterministic policy over --eval-episodes (offline_data's
-    protocol); `args.seed` is that seed's."""
-    actor.eval()
-    policy = lambda obs: actor.act(obs, buffer.obs_mean, buffer.obs_std, k)  # noqa: E731
-    key = (args.seed, step)
-    returns = offline_data.evaluate(env, policy, args.eval_episodes, key, args.eval_max_steps)
-    actor.train()
-    return float(np.mean(returns))
-
-
 # ===== Training =====
-@dataclass
-class SeedRun:
-    """What one seed writes: its run folder, TensorBoard log, evaluation env and progress."""
+class Run(bk.OfflineRun):
+    """One training run of S >= 1 stacked seeds: args, info, agent, buffer and each seed's outputs
+    (bk.SeedRun: its folder, batch sampler, eval env, TensorBoard and progress)."""
 
-    args: Args  # the run's flags with this seed
-    dir: Path
-    gen: torch.Generator  # this seed's batch sampler
-    env: object  # this seed's gymnasium evaluation env
-    writer: SummaryWriter
-    progress: dict  # step, history, timings: saved in the checkpoint
-
-
-@dataclass
-class Run:
-    """One training run of S >= 1 stacked seeds: the agent, the data and each seed's outputs."""
-
-    args: Args
-    info: offline_data.DatasetInfo
-    agent: Agent
-    buffer: Buffer
-    seeds: list[SeedRun]
-    started: float  # time.perf_counter() at start, for wall_seconds
-
-    def save(self) -> None:
-        """Each seed's checkpoint and summary.json, written atomically."""
-        for k, s in enumerate(self.seeds):
-            p = s.progress
-            p["wall_seconds"] = p["wall_before"] + time.perf_counter() - self.started
-            nets = {n: bk.seed_slice(getattr(self.agent, n).state_dict(), k, len(self.seeds))
-                    for n in Agent.STATE}  # fmt: skip
-            b = self.buffer
-            state = dict(nets, rng=bk.rng_state(s.args.device, s.gen), progress=p,
-                         rewards=b.labels.rewards, data_hash=b.labels.data_hash)  # fmt: skip
-            bk.save_checkpoint(s.dir / bk.CHECKPOINT, state, s.args)
-            bk.write_summary(s.dir / bk.SUMMARY, self.summary(k))
-
-    def summary(self, k: int = 0) -> dict:
-        return bk.score_summary(ALGO, self.seeds[k].args, self.seeds[k].progress)
+    def save(self) -> list[dict]:
+        """Each seed's checkpoint (its slice of every stacked state) and summary.json."""
+        nets, S = {n: getattr(self.agent, n).state_dict() for n in Agent.STATE}, len(self.seeds)
+        labels = self.buffer.labels
+        return [bk.save_seed_run(s, bk.seed_slice(nets, k, S), labels, ALGO)
+                for k, s in enumerate(self.seeds)]  # fmt: skip
 
 
 def log_losses(run: Run, losses: dict, step: int, sps: float) -> None:
     bk.check_finite(losses, step)
+    lr = run.agent.scheduler.get_last_lr()[0]
     for k, s in enumerate(run.seeds):
-        for name, v in losses.items():
-            s.writer.add_scalar(f"losses/{name}", v[k].item(), step)
-        s.writer.add_scalar("charts/actor_lr", run.agent.aq_opt.param_groups[0]["lr"], step)
-        s.writer.add_scalar("charts/SPS", sps, step)
-
-
-def evaluate_and_save(run: Run, step: int, train_seconds: float) -> list[float]:
-    """Evaluate every seed, record it in its progress, then checkpoint all seeds."""
-    t_eval, scores = time.perf_counter(), []
-    for k, s in enumerate(run.seeds):
-        ret = evaluate(run.agent.actor, s.env, run.buffer, s.args, step, k)
-        score = offline_data.normalized_score(run.info, ret)
-        s.progress["history"].append({"step": step, "normalized_score": score, "return": ret})
-        s.writer.add_scalar("charts/normalized_score", score, step)
-        s.writer.add_scalar("charts/episodic_return", ret, step)
-        scores.append(score)
-    for s in run.seeds:
-        s.progress["step"] = step
-        s.progress["train_seconds"] += train_seconds
-        s.progress["eval_seconds"] += time.perf_counter() - t_eval
-    run.save()
-    return scores
+        bk.log_scalars(s, step, {name: v[k] for name, v in losses.items()}, actor_lr=lr, SPS=sps)
 
 
 def sample_batch(run: Run) -> torch.Tensor:
@@ -488,6 +361,19 @@ def sample_batch(run: Run) -> torch.Tensor:
     rows, b = run.buffer.rows, run.args.batch_size
     idx = [torch.randint(len(rows), (b,), generator=s.gen, device=rows.device) for s in run.seeds]
     return rows[torch.stack(idx)]
+
+
+@torch.no_grad()
+def evaluate_and_save(run: Run, step: int, train_seconds: float) -> list[float]:
+    """Each seed's deterministic policy over --eval-episodes in its own env, then checkpoints."""
+    t_eval, actor, b, scores = time.perf_counter(), run.agent.actor.eval(), run.buffer, []
+    for k, s in enumerate(run.seeds):
+        policy = functools.partial(actor.act, mean=b.obs_mean, std=b.obs_std, k=k)
+        scores.append(bk.evaluate_seed(s, run.info, policy, step))
+    actor.train()
+    bk.record_interval(run.seeds, step, train_seconds, time.perf_counter() - t_eval)
+    run.save()
+    return scores
 
 
 def train(run: Run) -> None:
@@ -513,38 +399,26 @@ def train(run: Run) -> None:
 
 
 def start_run(args: Args) -> Run:
-    """Resolve flags, load (or resume) everything a run needs and open each seed's outputs."""
-    started = time.perf_counter()
-    args = resolve(args)
+    """Resolve flags, claim each seed's run folder, load (or resume) everything, open outputs."""
+    started, args = time.perf_counter(), resolve(args)
     bk.setup_device(args)
     info = offline_data.dataset_info(args.env)
     per_seed = [dataclasses.replace(args, seed=s, seeds=None) for s in args.seeds or (args.seed,)]
-    dirs = [Path(args.out) / f"{args.env}__{ALGO}__{args.reward}__{a.seed}" for a in per_seed]
-    for d in dirs:
-        bk.claim_run_dir(d, args)
-    ckpts = bk.resume_checkpoints(dirs, per_seed, UNCHECKED, "iql.py")
-    bk.seed_everything(per_seed[0].seed)
-    buffer = load_buffer(args, info, None if ckpts is None else ckpts[0]["rewards"].numpy())
-    for c, d in zip(ckpts or [], dirs, strict=False):
-        bk.check_data_hash(c, buffer.labels.data_hash, d)
+    dirs = [bk.run_dir(a, ALGO) for a in per_seed]
+    ckpts = bk.claim_and_resume(dirs, per_seed, UNCHECKED, "iql.py")
     seeds = tuple(a.seed for a in per_seed)
+    bk.seed_everything(seeds[0])
+    buffer = load_buffer(args, info, ckpts)
     agent = make_agent(info.obs_dim, info.act_dim, args, seeds)
     gens = [torch.Generator(device=args.device).manual_seed(s) for s in seeds]
-    progress = [bk.new_progress(buffer.labels.label_info) for _ in seeds]
     if ckpts is not None:
-        for name in Agent.STATE:
-            getattr(agent, name).load_state_dict(bk.seed_stack([c[name] for c in ckpts]))
-        for gen, ckpt in zip(gens, ckpts, strict=True):
-            bk.set_rng_state(ckpt["rng"], args.device, gen)
-        progress = [c["progress"] for c in ckpts]
+        progress = bk.restore(ckpts, {n: getattr(agent, n) for n in Agent.STATE}, gens, args.device)
     else:
         bk.seed_everything(seeds[0])  # dropout draws from here, as in a single-seed run
-    outputs = []
-    for a, d, gen, p in zip(per_seed, dirs, gens, progress, strict=True):
-        p["wall_before"] = p["wall_seconds"]
-        writer = bk.open_writer(d, a, p["step"])
-        outputs.append(SeedRun(a, d, gen, offline_data.make_env(info, seed=a.seed), writer, p))
-    return Run(args, info, agent, buffer, outputs, started)
+        progress = [bk.new_progress(buffer.labels.label_info) for _ in seeds]
+    outputs = [bk.open_seed_run(a, d, gen, offline_data.make_env(info, seed=a.seed), p, started)
+               for a, d, gen, p in zip(per_seed, dirs, gens, progress, strict=True)]  # fmt: skip
+    return Run(args, info, agent, buffer, outputs)
 
 
 def main(args: Args) -> dict | list[dict]:
@@ -553,10 +427,8 @@ def main(args: Args) -> dict | list[dict]:
     run = start_run(args)
     train(run)
     for s in run.seeds:
-        bk.close_writer(s.writer, s.args)
-        s.env.close()
-    run.save()
-    summaries = [run.summary(k) for k in range(len(run.seeds))]
+        bk.close_seed_run(s)
+    summaries = run.save()
     return summaries if args.seeds else summaries[0]
 
 

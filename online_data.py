@@ -7,19 +7,24 @@ offline_data.py for D4RL.
   positions randomised per reset, horizon 125 raw steps (175 for basketball and lever-pull),
   action repeat 2 (63 / 88 agent steps), success = the success flag at the final step; pixels:
   84x84 RGB from TemporalOT's camera per task (corner images flipped upright), frame stack 3.
-- Tasks: MetaWorld 3.1's v3 envs; the paper's -v2 names are aliases in name only (TemporalOT ran
-  its vendored MetaWorld v2 envs, and its own basketball-v3). The reset ranges are TemporalOT's:
-  basketball's basket x is narrowed to TemporalOT's [-0.025, 0.025] here (MetaWorld 3.1 draws it
-  in [-0.1, 0.1]); door-open-v3's ranges, goal offset and success test equal MetaWorld v2's. What
-  still differs: MetaWorld 3's MuJoCo 3 physics and assets and its V3 scripted policies.
-- Seeding: each reset seeds the env itself (MetaWorld ignores reset(seed=...)).
+- Tasks: MetaWorld 3.1's v3 envs; the paper's -v2 names are aliases in name only (v3_task;
+  TemporalOT ran its vendored MetaWorld v2 envs, and its own basketball-v3). The reset ranges
+  are TemporalOT's: basketball's basket x is narrowed to TemporalOT's [-0.025, 0.025] here
+  (MetaWorld 3.1 draws it in [-0.1, 0.1]); door-open-v3's ranges, goal offset and success test
+  equal MetaWorld v2's. What still differs: MetaWorld 3's MuJoCo 3 physics and assets and its V3
+  scripted policies.
+- Seeding: each reset seeds the env itself (MetaWorld ignores reset(seed=...)); every episode's
+  seed is drawn from its keys (seed_of: run seed and episode, or evaluation step and episode).
+- Episodes: run_episode plays a policy for one episode and returns what the learner stores and
+  the labeler needs; evaluate is PAPER's protocol (success = the flag at the final step).
 - Demos: n per task from MetaWorld's V3 scripted policies, kept only if successful at the final
   step; seeded by the demo seed alone. A cache file that is not a valid demo file is refused with
   its name (delete it: it is collected again).
 - Labeler: a finished episode's rewards, the oracle's success flags or the labeled rewards against
   the best-matching demo (otirl_min.online_episode_rewards), scaled by the first episode's
   10 / sum|r| (PAPER App. B.1).
-- Errors on bad input are ValueError (the learner prints them in one line).
+- Files: save_npz / load_npz (the demo cache, the learner's replay buffer). Errors on bad input
+  are ValueError (the learner prints them in one line).
 
     >>> import online_data
     >>> env = online_data.MetaWorld("button-press-topdown-v3", pixels=False)
@@ -139,6 +144,60 @@ def agent_horizon(task: str) -> int:
     return math.ceil(TASKS[task][0] / ACTION_REPEAT)
 
 
+def v3_task(task: str) -> str:
+    """The task's MetaWorld 3 name: the paper's -v2 names map to the -v3 ones (said once)."""
+    if task.endswith("-v2") and f"{task[:-3]}-v3" in TASKS:
+        print(f"online_data: {task} is MetaWorld 3's {task[:-3]}-v3 (the v2 names are gone)")
+        task = f"{task[:-3]}-v3"
+    if task not in TASKS:
+        raise ValueError(f"unknown task {task!r}; choose one of {', '.join(TASKS)}")
+    return task
+
+
+def seed_of(*keys: int) -> int:
+    """A 32-bit seed drawn from integer keys (numpy's SeedSequence)."""
+    return int(np.random.SeedSequence(list(keys)).generate_state(1)[0])
+
+
+# ===== Episodes =====
+def run_episode(env: MetaWorld, policy, seed: int, video: list | None = None) -> dict:
+    """One episode of action = policy(observation, steps taken so far): observations (T + 1;
+    pixels: the newest frame of each stack), actions, next states (224 frames with large_frames)
+    and success flags of each step, "success" at the final step; video gets each step's frame."""
+    obs, state = env.reset(seed)
+    record = {"obs": [env.frames[-1] if env.pixels else obs], "act": [], "next": [], "succ": []}
+    done, final_success = False, False
+    while not done:
+        action = policy(obs, len(record["act"]))
+        obs, state, success, done, final_success = env.step(action)
+        record["obs"].append(env.frames[-1] if env.pixels else obs)
+        record["act"].append(action)
+        record["next"].append(env.frame(224) if env.large_frames else state)
+        record["succ"].append(success)
+        if video is not None:
+            video.append(env.frame().transpose(1, 2, 0))
+    return {k: np.array(v) for k, v in record.items()} | {"success": final_success}
+
+
+def evaluate(env: MetaWorld, policy, episodes: int, seed: int, step: int, gif=None) -> dict:
+    """PAPER: success = the success flag at the final step, per episode; mean_return = successful
+    steps per episode. Seeds from (seed, step, episode); gif: the first episode is written there
+    (needs MetaWorld(video=True))."""
+    results, video = [], [] if gif else None
+    for ep in range(episodes):
+        episode = run_episode(env, policy, seed_of(seed, step, ep, 1), video if ep == 0 else None)
+        results.append((episode["success"], float(episode["succ"].sum())))
+    if video:
+        import imageio  # comes with metaworld
+
+        imageio.mimsave(gif, video, duration=0.1)
+    return {
+        "step": step,
+        "success_rate": float(np.mean([s for s, _ in results])),
+        "mean_return": float(np.mean([r for _, r in results])),
+    }
+
+
 # ===== Expert demos =====
 def scripted_policy(task: str):
     import metaworld.policies as policies
@@ -189,8 +248,7 @@ def load_demos(task: str, n_demos: int, demo_seed: int, demo_dir: str, frames: b
             raise ValueError(
                 f"the scripted {task} policy succeeded {len(demos)} of {attempt} times"
             )
-        seed = int(np.random.SeedSequence([demo_seed, 7, attempt]).generate_state(1)[0])
-        demo = collect_demo(env, seed=seed)
+        demo = collect_demo(env, seed=seed_of(demo_seed, 7, attempt))
         demos += [demo] if demo is not None else []
         attempt += 1
     env.close()
@@ -204,19 +262,24 @@ def load_demos(task: str, n_demos: int, demo_seed: int, demo_dir: str, frames: b
     return demos
 
 
+def labeler_demos(args) -> list[dict]:
+    """The demos args.reward's labeler compares against (none for the oracle), with 224x224 frames
+    for --cost-features resnet."""
+    if args.reward == "oracle":
+        return []
+    frames = args.cost_features == "resnet"
+    return load_demos(args.task, args.n_demos, args.demo_seed, args.demo_dir, frames=frames)
+
+
 def read_demos(path: Path, task: str, n_demos: int, frames: bool) -> list[dict]:
     """A demo cache file, checked: readable, every demo's arrays there, of their shapes, finite.
     Anything else is refused in one line naming the file (delete it: it is collected again)."""
     rebuild = "delete it and it is collected again"
-    try:
-        with np.load(path) as z:  # data, never code: no pickle
-            demos = [
-                {k[len(f"{i}_") :]: z[k] for k in z.files if k.startswith(f"{i}_")}
-                for i in range(n_demos)
-            ]
-    except Exception as e:  # noqa: BLE001  (truncated, not a zip, pickled: all "unreadable")
-        why = f"{type(e).__name__}: {str(e)[:100]}"
-        raise ValueError(f"{path} is not a readable demo file ({why}); {rebuild}") from e
+    z = load_npz(path, "demo file", rebuild)
+    demos = [
+        {k[len(f"{i}_") :]: v for k, v in z.items() if k.startswith(f"{i}_")}
+        for i in range(n_demos)
+    ]
     horizon = TASKS[task][0]
     shapes = {"states": (agent_horizon(task), 39), "actions": (horizon, 4)}
     shapes |= {"frames": (agent_horizon(task), 3, 224, 224)} if frames else {}
@@ -249,6 +312,17 @@ def save_npz(path: Path, arrays: dict) -> None:
     with open(tmp, "wb") as f:  # a file object: savez would append ".npz" to the .tmp name
         np.savez_compressed(f, **arrays)
     os.replace(tmp, path)
+
+
+def load_npz(path: Path, what: str, fix: str) -> dict:
+    """Every array of an .npz (data, never code: no pickle); a file that is missing, truncated,
+    not a zip or pickled is a ValueError naming it, `what` it should be and the `fix`."""
+    try:
+        with np.load(path) as z:
+            return {k: z[k] for k in z.files}
+    except Exception as e:  # noqa: BLE001  (all of them "unreadable")
+        why = f"{type(e).__name__}: {str(e)[:100]}"
+        raise ValueError(f"{path} is not a readable {what} ({why}); {fix}") from e
 
 
 # ===== Cost features =====

@@ -10,11 +10,10 @@ given as (T, d) and (T_e, d) arrays of states, to raw rewards r (T,), r <= 0 (pa
   Seg-match   r_t = -min_{s^e in Gamma_t} Dist(s_t, s^e), Gamma_t the t-th of T contiguous
               expert segments                                                               (§4.2)
 
-plus the general window form W(t) of Appendix C.2, multi-expert selection (§5.3), squashing
-alpha*exp(beta*r) (App. A.1) and the Gaussian smoothing of online Seg-match (App. B.1). Section 6,
-`relabel`, turns a dataset's true rewards into the paper's post-processed IRL rewards (§5.1,
-App. A.1). This file imports nothing of the project: datasets, their envs and scores are in
-offline_data.py, the learners in iql.py.
+plus the window form W(t) (App. C.2), multi-expert selection (§5.3), squashing alpha*exp(beta*r)
+(App. A.1) and the smoothing of online Seg-match (App. B.1); `relabel` (section 6) turns a
+dataset's true rewards into the post-processed IRL rewards (§5.1, App. A.1). This file imports
+nothing of the project (datasets, envs, scores: offline_data.py; learners: iql.py).
 
     >>> import numpy as np, otirl_min
     >>> r = otirl_min.seg_match_reward(np.random.rand(500, 17), np.random.rand(1000, 17))
@@ -33,6 +32,8 @@ from scipy.spatial import cKDTree
 from scipy.special import logsumexp
 
 METRICS = ("cosine", "euclidean")
+Labeler = Callable[[np.ndarray, np.ndarray], np.ndarray]  # (states (T, d), expert) -> r (T,)
+Squash = Callable[[np.ndarray], np.ndarray]  # raw rewards -> squashed rewards
 _CHUNK_ENTRIES = 4_000_000  # rows x expert states per block of Min-Dist: ~32 MB of float64
 
 
@@ -50,17 +51,6 @@ def _as_states(x, name: str) -> np.ndarray:
     return x
 
 
-def _check_pair(states, expert, metric: str) -> tuple[np.ndarray, np.ndarray]:
-    if metric not in METRICS:
-        raise ValueError(f"unknown metric {metric!r}; choose one of {METRICS}")
-    states, expert = _as_states(states, "states"), _as_states(expert, "expert")
-    if states.shape[1] != expert.shape[1]:
-        raise ValueError(
-            f"states have dimension {states.shape[1]} but expert states {expert.shape[1]}"
-        )
-    return states, expert
-
-
 def _unit_rows(x: np.ndarray, name: str) -> np.ndarray:
     """Rows scaled to norm 1; cosine distance is undefined for a zero state, so refuse it."""
     norms = np.linalg.norm(x, axis=1, keepdims=True)
@@ -74,18 +64,16 @@ def _unit_rows(x: np.ndarray, name: str) -> np.ndarray:
 
 
 def _checked_unit(states, expert, metric: str) -> tuple[np.ndarray, np.ndarray]:
-    """_check_pair, then unit rows for cosine (where Dist is 1 - x.y of the unit vectors)."""
-    states, expert = _check_pair(states, expert, metric)
+    """Checked states and expert states; unit rows for cosine (Dist = 1 - x.y of unit vectors)."""
+    if metric not in METRICS:
+        raise ValueError(f"unknown metric {metric!r}; choose one of {METRICS}")
+    states, expert = _as_states(states, "states"), _as_states(expert, "expert")
+    d, d_e = states.shape[1], expert.shape[1]
+    if d != d_e:
+        raise ValueError(f"states have dimension {d} but expert states {d_e}")
     if metric == "cosine":
         return _unit_rows(states, "states"), _unit_rows(expert, "expert")
     return states, expert
-
-
-def _pair_dist(x: np.ndarray, y: np.ndarray, metric: str) -> np.ndarray:
-    """Dist(x_k, y_k) row by row (x, y already unit-normalised for cosine)."""
-    if metric == "cosine":
-        return np.clip(1.0 - np.einsum("kd,kd->k", x, y), 0.0, 2.0)
-    return np.linalg.norm(x - y, axis=1)
 
 
 def cost_matrix(x, y, metric: str = "cosine") -> np.ndarray:
@@ -118,42 +106,18 @@ def _finite_1d(r, name: str) -> np.ndarray:
 # ===== 2. Entropic optimal transport: Sinkhorn in the log domain =====
 _TINY = 1e-250  # a kernel sum below this has underflowed (float64 subnormals start at 2e-308)
 _LOG_BOUND = 30.0  # scalings outside [e^-30, e^30] are folded back into the potentials
-# Largest column-marginal L1 error (see column_error) above which `relabel` warns that Sinkhorn has
-# not converged. Measured on hopper-medium-replay-local against its 952-step expert: the paper's
-# setting (eps = 0.01, 100 iterations, OTR's own) leaves a median 0.02 and at most 0.15 (OT) /
-# 0.17 (TemporalOT), rewards 1.5% (median) off the converged ones; eps = 1e-3 leaves a median
-# 0.40 and rewards 24% off.
+# Column-marginal L1 error (column_error) above which `relabel` warns that Sinkhorn has not
+# converged. On hopper-medium-replay-local vs its 952-step expert, the paper's eps = 0.01 and 100
+# iterations (OTR's) leave a median 0.02, at most 0.15 (OT) / 0.17 (TemporalOT), rewards 1.5%
+# (median) off the converged ones; eps = 1e-3 leaves a median 0.40, rewards 24% off.
 SINKHORN_WARN_ERROR = 0.2
 
 
-def _uniform(n: int) -> np.ndarray:
-    return np.full(n, 1.0 / n)
-
-
 def _marginal(w, n: int, name: str) -> np.ndarray:
-    w = _uniform(n) if w is None else np.asarray(w, dtype=np.float64)
+    w = np.full(n, 1.0 / n) if w is None else np.asarray(w, dtype=np.float64)
     if w.shape != (n,) or not np.isfinite(w).all() or (w <= 0).any():
         raise ValueError(f"marginal {name} must be {n} positive finite weights, got {w.shape}")
     return w
-
-
-def _lse_potential(log_w, other, logits, eps: float, axis: int) -> np.ndarray:
-    """Exact log-domain half step: the potential that makes the plan's marginal on `axis` w.
-
-    axis -1 (rows): f_i = eps (log a_i - lse_j (g_j - C_ij)/eps); axis -2 (columns): g likewise.
-    """
-    other = np.expand_dims(other, axis=-2 if axis == -1 else -1)
-    return eps * (log_w - logsumexp(logits + other / eps, axis=axis))
-
-
-def _kernel(logits, f, g, eps: float) -> np.ndarray:
-    """K_ij = exp((f_i + g_j - C_ij) / eps), the plan before the scalings u, v."""
-    return np.exp(logits + (f[..., :, None] + g[..., None, :]) / eps)
-
-
-def _absorb(pots: list, scales: list, eps: float) -> list:
-    """Fold the scalings into the potentials: f + eps log u, g + eps log v (same plan)."""
-    return [p + eps * np.log(s) for p, s in zip(pots, scales, strict=True)]
 
 
 def _sinkhorn_logits(cost, epsilon, mask) -> np.ndarray:
@@ -174,55 +138,65 @@ def _sinkhorn_logits(cost, epsilon, mask) -> np.ndarray:
     return logits - logits.max(axis=(-2, -1), keepdims=True)
 
 
+def _restart(logits, pots: list, eps: float) -> tuple[list, np.ndarray]:
+    """Scalings u = v = 1 and the kernel K_ij = exp((f_i + g_j - C_ij) / eps) of potentials f, g."""
+    f, g = pots
+    K = np.exp(logits + (f[..., :, None] + g[..., None, :]) / eps)
+    return [np.ones_like(f), np.ones_like(g)], K
+
+
+def _absorb(pots: list, scales: list, eps: float) -> list:
+    """Fold the scalings into the potentials: f + eps log u, g + eps log v (same plan)."""
+    return [p + eps * np.log(s) for p, s in zip(pots, scales, strict=True)]
+
+
 def sinkhorn(cost, epsilon=0.01, n_iters=100, a=None, b=None, mask=None, tol=None) -> np.ndarray:
     """Entropic OT plan P = argmin <P, C> - eps H(P) s.t. P1 = a, P^T 1 = b (uniform by default).
 
-    `cost` is (n, m), or (B, n, m) to solve B problems of the same shape at once. `mask` (bool,
-    same shape) forbids the False pairs (zero mass). Each iteration updates the expert side g then
-    the agent side f, as POT, OTT and TemporalOT do, so the rows of P sum exactly to a. `tol` stops
-    early once the column-marginal L1 error is below it (checked every 10 iterations).
+    `cost`: (n, m), or (B, n, m) for B problems at once; `mask` (bool, same shape): False pairs get
+    no mass. Each iteration updates the expert side g, then the agent side f, so P's rows sum
+    exactly to a. `tol`: stop once the column-marginal L1 error is below it (checked every 10).
 
-    Numerics. The paper's iteration is two log-domain lines per step,
-        g_j = eps (log b_j - lse_i (f_i - C_ij)/eps),
-        f_i = eps (log a_i - lse_j (g_j - C_ij)/eps),
-    an exp per entry per half step. We run the same iterates as scalings of a kernel (log-
-    stabilised Sinkhorn, Schmitzer 2019): P = diag(u) K diag(v), K_ij = exp((f_i + g_j - C_ij)/eps),
-    so that a half step is one matrix-vector product, v = b / K^T u, u = a / K v. When a scaling
-    leaves [e^-30, e^30] it is absorbed into f, g (K recomputed, u = v = 1); when a kernel sum
-    underflows, the scalings are absorbed and that half step is taken exactly as the log-domain
-    line above. This is stable at eps = 1e-3 with costs up to 2, where exp(-2000) underflows.
+    The paper's iteration is two log-domain lines, an exp per entry per half step,
+        g_j = eps (log b_j - lse_i (f_i - C_ij)/eps),  f_i = eps (log a_i - lse_j (g_j - C_ij)/eps).
+    We run the same iterates as scalings of a kernel (log-stabilised Sinkhorn, Schmitzer 2019),
+    P = diag(u) K diag(v), K_ij = exp((f_i + g_j - C_ij)/eps): a half step is one matrix-vector
+    product, v = b / K^T u, u = a / K v. A scaling outside [e^-30, e^30] is absorbed into f, g (u =
+    v = 1, K recomputed); a half step whose kernel sums underflow is taken as the log-domain line.
+    This is stable at eps = 1e-3 with costs up to 2, where exp(-2000) underflows.
     """
     logits = _sinkhorn_logits(cost, epsilon, mask)
     n_iters = _as_int(n_iters, "n_iters", 1)
     n, m = logits.shape[-2:]
     marg = [_marginal(a, n, "a"), _marginal(b, m, "b")]  # index 0: agent side f, 1: expert side g
     pots = [np.zeros(logits.shape[:-2] + (n,)), np.zeros(logits.shape[:-2] + (m,))]
-    scales, K = [np.ones_like(p) for p in pots], _kernel(logits, *pots, epsilon)
+    scales, K = _restart(logits, pots, epsilon)
     for it in range(n_iters):
-        for side in (1, 0):  # PAPER/POT/OTT: the expert side g first, then the agent side f
+        for side in (1, 0):  # PAPER/POT/OTT/TemporalOT: the expert side g first, then the agent f
             u, v = scales
             sums = (u[..., None, :] @ K)[..., 0, :] if side == 1 else (K @ v[..., None])[..., 0]
             if (sums > _TINY).all():
                 scales[side] = marg[side] / sums
                 continue
-            pots = _absorb(pots, scales, epsilon)
-            axis = -2 if side == 1 else -1
-            pots[side] = _lse_potential(np.log(marg[side]), pots[1 - side], logits, epsilon, axis)
-            scales, K = [np.ones_like(p) for p in pots], _kernel(logits, *pots, epsilon)
+            pots = _absorb(pots, scales, epsilon)  # underflow: the exact log-domain half step
+            other = pots[0][..., :, None] if side == 1 else pots[1][..., None, :]
+            lse = logsumexp(logits + other / epsilon, axis=-2 if side == 1 else -1)
+            pots[side] = epsilon * (np.log(marg[side]) - lse)
+            scales, K = _restart(logits, pots, epsilon)
         if max(np.abs(np.log(s)).max() for s in scales) > _LOG_BOUND:
             pots = _absorb(pots, scales, epsilon)
-            scales, K = [np.ones_like(p) for p in pots], _kernel(logits, *pots, epsilon)
+            scales, K = _restart(logits, pots, epsilon)
         if tol is not None and (it + 1) % 10 == 0:
             P = scales[0][..., :, None] * K * scales[1][..., None, :]
             if column_error(P, marg[1]) < tol:
                 break
-    return scales[0][..., :, None] * K * scales[1][..., None, :]
+    return scales[0][..., :, None] * K * scales[1][..., None, :]  # P = diag(u) K diag(v)
 
 
 def column_error(P: np.ndarray, b=None) -> float:
     """L1 error of the plan's expert-side marginal, sum_j |sum_i P_ij - b_j| (max over a batch);
     the rows are exact after each iteration, so this says how far Sinkhorn is from converging."""
-    b = _uniform(P.shape[-1]) if b is None else b
+    b = np.full(P.shape[-1], 1.0 / P.shape[-1]) if b is None else b
     return float(np.abs(P.sum(-2) - b).sum(-1).max())
 
 
@@ -236,11 +210,8 @@ def _transport_reward(C, mask, epsilon, n_iters, tol, return_error):
 def ot_reward(
     states, expert, metric="cosine", epsilon=0.01, n_iters=100, tol=None, return_error=False
 ):
-    """OTR (paper §3.1): r_i = -sum_j C_ij mu*_ij with uniform marginals 1/T and 1/T_e.
-
-    tol: stop Sinkhorn early at this column-marginal error; return_error: also return the error
-    the plan was left with (see `column_error`), as (r, error).
-    """
+    """OTR (paper §3.1): r_i = -sum_j C_ij mu*_ij with uniform marginals 1/T and 1/T_e. tol: stop
+    Sinkhorn at this column-marginal error; return_error: return (r, the plan's `column_error`)."""
     C = cost_matrix(states, expert, metric)
     # PAPER: eq. of §3.1. OTR solves with OTT (eps = 0.01 absolute, 100 iterations, log domain).
     return _transport_reward(C, None, epsilon, n_iters, tol, return_error)
@@ -262,10 +233,10 @@ def band_mask(T: int, Te: int, mask_width: int) -> np.ndarray:
     mask_width = _as_int(mask_width, "mask_width (k_m)", 0)
     i, j = np.arange(T)[:, None], np.arange(Te)[None, :]
     # PAPER: M_ij = 1 iff |i - j| <= k_m, for T = T_e (TemporalOT's square mask).
-    # DEVIATION: the paper applies TemporalOT offline, where T != T_e, without saying how. We follow
-    # the rectangle's diagonal, |j - i T_e/T| <= k_m, and add the pairs whose time intervals
-    # [i/T, (i+1)/T) and [j/T_e, (j+1)/T_e) overlap (the north-west-corner coupling), so a coupling
-    # always exists, even when T_e/T > 2 k_m + 1. For T = T_e this is exactly TemporalOT's band.
+    # DEVIATION: the paper applies TemporalOT offline (T != T_e) without saying how. We follow the
+    # rectangle's diagonal, |j - i T_e/T| <= k_m, plus the pairs whose time intervals [i/T, (i+1)/T)
+    # and [j/T_e, (j+1)/T_e) overlap (north-west-corner coupling): a coupling always exists, even
+    # for T_e/T > 2 k_m + 1. For T = T_e this is exactly TemporalOT's band.
     band = np.abs(j * T - i * Te) <= mask_width * T
     overlap = (i * Te < (j + 1) * T) & (j * T < (i + 1) * Te)
     return band | overlap
@@ -283,9 +254,7 @@ def temporal_ot_reward(
     return_error=False,
 ):
     """TemporalOT (paper §3.2): context cost, band-masked Sinkhorn, r_i = -sum_j C~_ij mu*_ij.
-
-    tol and return_error as in `ot_reward`.
-    """
+    tol and return_error as in `ot_reward`."""
     C = context_cost(cost_matrix(states, expert, metric), context)
     mask = band_mask(*C.shape, mask_width)
     # PAPER: TemporalOT's defaults: k_c = 3, k_m = 10, eps = 0.01, 100 iterations.
@@ -308,20 +277,16 @@ def temporal_ot_plan(
 
 # ===== 4. Optimisation-free labelers: Min-Dist, Seg-match, windows =====
 def min_dist_reward(states, expert, metric="cosine", method="brute") -> np.ndarray:
-    """Min-Dist (paper §4.1): r_t = -min_{s^e in tau^e} Dist(s_t, s^e).
-
-    method "brute": blocks of rows against all expert states (never a full T x T_e matrix);
-    "kdtree": scipy's cKDTree over expert states (App. C.1, O(T log T_e)), fast when d is small.
-    For cosine both search unit vectors, where |x - y|^2 = 2 cos-distance keeps the order.
-    """
+    """Min-Dist (paper §4.1): r_t = -min_{s^e in tau^e} Dist(s_t, s^e). method "brute": blocks of
+    rows against all expert states (never a full T x T_e matrix); "kdtree": scipy's cKDTree (App.
+    C.1, O(T log T_e)), fast for small d. Cosine searches unit vectors: |x - y|^2 = 2 cos-dist."""
     states, expert = _checked_unit(states, expert, metric)
     if method == "kdtree":
         d, _ = cKDTree(expert).query(states, k=1)
         return -(0.5 * d * d if metric == "cosine" else d)
     if method != "brute":
         raise ValueError(f"unknown method {method!r}; choose 'brute' or 'kdtree'")
-    rows = max(1, _CHUNK_ENTRIES // len(expert))
-    out = np.empty(len(states))
+    rows, out = max(1, _CHUNK_ENTRIES // len(expert)), np.empty(len(states))
     sq_e = (expert * expert).sum(1)
     for lo in range(0, len(states), rows):
         x = states[lo : lo + rows]
@@ -337,8 +302,7 @@ def segment_bounds(T: int, Te: int) -> np.ndarray:
     """(T, 2) 0-based half-open expert ranges [start, end) of Gamma_1..Gamma_T (paper §4.2).
 
     PAPER: q = floor(T_e/T), l = T_e mod T, a_t = (t-1)q + 1 + min(t-1, l), b_t = tq + min(t, l)
-    (1-based, inclusive); the first l segments are one state longer. For t > T_e (T > T_e) the
-    segment is the last expert state.
+    (1-based, inclusive): the first l segments are one longer; for t > T_e, the last expert state.
     """
     T, Te = _as_int(T, "T", 1), _as_int(Te, "T_e", 1)
     q, rem = divmod(Te, T)  # rem is the paper's l
@@ -351,12 +315,16 @@ def segment_bounds(T: int, Te: int) -> np.ndarray:
 
 
 def _window_min_dist(states, expert, bounds: np.ndarray, metric: str) -> np.ndarray:
-    """min_{j in [start_t, end_t)} Dist(s_t, s^e_j) for every t, in O(sum of window sizes * d)."""
+    """min_{j in [start_t, end_t)} Dist(s_t, s^e_j) for every t, in O(sum of window sizes * d)
+    (states, expert already unit rows for cosine)."""
     lengths = bounds[:, 1] - bounds[:, 0]
-    agent_idx = np.repeat(np.arange(len(states)), lengths)
     offsets = np.arange(lengths.sum()) - np.repeat(np.cumsum(lengths) - lengths, lengths)
-    expert_idx = np.repeat(bounds[:, 0], lengths) + offsets
-    d = _pair_dist(states[agent_idx], expert[expert_idx], metric)
+    x = states[np.repeat(np.arange(len(states)), lengths)]
+    y = expert[np.repeat(bounds[:, 0], lengths) + offsets]
+    if metric == "cosine":
+        d = np.clip(1.0 - np.einsum("kd,kd->k", x, y), 0.0, 2.0)
+    else:
+        d = np.linalg.norm(x - y, axis=1)
     return np.minimum.reduceat(d, np.cumsum(lengths) - lengths)
 
 
@@ -379,13 +347,10 @@ def matched_expert_index(states, expert, metric="cosine", bounds=None) -> np.nda
 
 
 def window_reward(states, expert, a: int, b: float, c: int, metric="cosine") -> np.ndarray:
-    """General window form (App. C.2): r_t = -min_{s^e in W(t)} Dist(s_t, s^e),
-    W(t) = {s^e_j : j in [floor(b t) - a, floor(b t) + c] cap [1, T_e]} (t, j 1-based).
-
-    a, c: integers >= 0; b: a finite number >= 0. Seg-match is (a, b, c) = (n - 1, n, 0) when
-    T_e = n T and (0, 1, 0) when T >= T_e; for other T_e mod T its segments have t-dependent
-    bounds that constant a, c cannot express. Min-Dist is (0, 0, T_e).
-
+    """General window form (App. C.2): r_t = -min_{s^e in W(t)} Dist(s_t, s^e), W(t) = {s^e_j :
+    j in [floor(b t) - a, floor(b t) + c] cap [1, T_e]} (t, j 1-based; integers a, c >= 0, finite
+    b >= 0). Seg-match is (n - 1, n, 0) when T_e = n T, (0, 1, 0) when T >= T_e (other T_e mod T
+    need t-dependent bounds); Min-Dist is (0, 0, T_e).
     PAPER: beyond the horizon W(t) = {s^e_{T_e}}.
     DEVIATION: we apply that rule when the window lies past T_e (floor(b t) - a > T_e), not when
     t > T_e: the two agree for Seg-match-like strides, and ours keeps Min-Dist (b = 0) a special
@@ -420,18 +385,13 @@ def squash(r, alpha: float = 1.0, beta: float = 1.0) -> np.ndarray:
 
 
 def best_expert_rewards(
-    states,
-    experts: Sequence[np.ndarray],
-    labeler: Callable[[np.ndarray, np.ndarray], np.ndarray],
-    squash_fn: Callable[[np.ndarray], np.ndarray],
-    traj_bounds: np.ndarray | None = None,
+    states, experts: Sequence[np.ndarray], labeler: Labeler, squash_fn: Squash, traj_bounds=None
 ) -> np.ndarray:
     """Label against every expert and keep the squashed rewards with the highest return.
 
-    PAPER: §5.3 / OTR's aggregate_top_k with k = 1: rewards of one expert, never averaged; the
-    first expert wins a tie. `traj_bounds` (trajectory starts, then len(states)): `states` holds
-    several trajectories and each gets its own best expert; this is only right for a labeler that
-    labels each state on its own (Min-Dist), and lets it label all of them in one pass.
+    PAPER: §5.3 / OTR's aggregate_top_k with k = 1: one expert's rewards, never averaged; the first
+    wins a tie. `traj_bounds` (trajectory starts, then len(states)): each of several trajectories
+    gets its own best expert, in one pass: only right for a per-state labeler (Min-Dist).
     """
     if len(experts) == 0:
         raise ValueError("best_expert_rewards needs at least one expert trajectory")
@@ -444,10 +404,8 @@ def best_expert_rewards(
 
 
 def gaussian_smooth(r, std: float = 0.5, radius: int | None = None) -> np.ndarray:
-    """Gaussian-kernel smoothing of an episode's rewards (App. B.1: std 0.5, radius T/2).
-
-    The edges are reflected (scipy's default) so that the first and last steps are not pulled to 0.
-    """
+    """Gaussian-kernel smoothing of an episode's rewards (App. B.1: std 0.5, radius T/2); the
+    edges are reflected (scipy's default) so that the first and last steps are not pulled to 0."""
     r = _finite_1d(r, "rewards to smooth")
     if r.ndim != 1 or r.size == 0:
         raise ValueError(f"rewards must be a non-empty 1-D array, got shape {r.shape}")
@@ -458,9 +416,8 @@ def gaussian_smooth(r, std: float = 0.5, radius: int | None = None) -> np.ndarra
 
 
 # ===== 6. Relabeling pipeline =====
-# PAPER §5.1 / App. A.1, OTR's train_offline.py: drop the true rewards, take the top-K trajectories
-# of the same dataset as experts, relabel every trajectory with the best expert's squashed rewards,
-# then rescale by 1000 / (max - min relabeled trajectory return) and add the domain's bias.
+# PAPER §5.1 / App. A.1, OTR's train_offline.py: drop the true rewards, take the dataset's top-K
+# trajectories as experts, label each with its best expert's squashed rewards, scale, add a bias.
 REWARDS = ("oracle", *LABELERS)
 DOMAINS = ("mujoco", "adroit", "antmaze")
 
@@ -480,59 +437,38 @@ def _check_bounds(bounds, n: int) -> np.ndarray:
     return bounds
 
 
-def _start_xy(start_xy) -> np.ndarray:
-    xy = np.zeros(2) if start_xy is None else np.asarray(start_xy, dtype=np.float64)
-    if xy.shape != (2,) or not np.isfinite(xy).all():
-        raise ValueError(f"start_xy must be two finite numbers (x, y), got {start_xy!r}")
-    return xy
-
-
 def select_experts(dataset: dict, domain: str, n_experts: int = 1, start_xy=None) -> np.ndarray:
     """Indices of the top-K trajectories by true return, best first.
 
-    PAPER/OTR: AntMaze ranks by return / (1e-4 + |xy of the first observation|): trajectories that
-    succeed and start near the origin, D4RL's start cell. (OTR uses np.argpartition, i.e. the same
-    set, unordered.) We rank by return / (1e-4 + |first xy - start_xy|), where start_xy is the
-    evaluation start in the dataset's own frame (None: (0, 0), OTR's rule), so that the rule picks
-    the same experts in D4RL's and in gymnasium-robotics' (Minari's) frame.
+    PAPER/OTR: AntMaze ranks by return / (1e-4 + |xy of the first observation|), i.e. success near
+    D4RL's start cell, the origin (OTR's np.argpartition: the same set, unordered). We use
+    |first xy - start_xy|, start_xy the evaluation start in the dataset's frame (None: (0, 0),
+    OTR's rule), to pick the same experts in D4RL's and gymnasium-robotics' (Minari's) frame.
     """
     bounds = dataset["traj_bounds"]
     score = _traj_returns(dataset["rewards"], bounds)
     if domain == "antmaze":
+        xy = np.zeros(2) if start_xy is None else np.asarray(start_xy, dtype=np.float64)
+        if xy.shape != (2,) or not np.isfinite(xy).all():
+            raise ValueError(f"start_xy must be two finite numbers (x, y), got {start_xy!r}")
         first_xy = np.asarray(dataset["observations"])[bounds[:-1], :2]
-        score = score / (1e-4 + np.linalg.norm(first_xy - _start_xy(start_xy), axis=1))
+        score = score / (1e-4 + np.linalg.norm(first_xy - xy, axis=1))
     n_experts = _as_int(n_experts, "n_experts", 1)
     if n_experts > len(score):
         raise ValueError(f"n_experts must be in [1, {len(score)}] (trajectories), got {n_experts}")
     return np.argsort(-score, kind="stable")[:n_experts]
 
 
-def _spearman(x: np.ndarray, y: np.ndarray) -> float:
-    if len(x) < 2 or np.ptp(x) == 0 or np.ptp(y) == 0:
-        return float("nan")
-    from scipy.stats import spearmanr
-
-    return float(spearmanr(x, y).statistic)
-
-
-def _pearson(x: np.ndarray, y: np.ndarray) -> float:
-    if len(x) < 2 or np.ptp(x) == 0 or np.ptp(y) == 0:
-        return float("nan")
-    return float(np.corrcoef(x, y)[0, 1])
-
-
-def _squash_fn(reward: str, T: int, S: int, antmaze: bool) -> Callable[[np.ndarray], np.ndarray]:
+def _squash_fn(reward: str, T: int, S: int, antmaze: bool) -> Squash:
     """The squashing of App. A.1 / Table 3 for one trajectory of length T (S: obs size).
 
     PAPER (Table 3): OT and TemporalOT use 5 exp(5 T r / S) with T = 1000, OTR's episode_length;
     Seg-match and Min-Dist exp(r).
-    DEVIATION: T is the trajectory's own length n, not the constant 1000. This reproduces OTR:
-    OTR pads the trajectory and the expert to 1000 atoms, gives every real atom mass 1/1000 and
-    its last Sinkhorn update makes each plan row sum to 1/1000, so 1000 r_i is minus the
-    plan-weighted mean cost of state i. Scaling the marginals scales the plan: OTR's plan is
-    (n/1000) times ours (masses 1/n), so 1000 r_OTR = n r_ours (checked against an OTT-style loop
-    to 1e-9, the 1e-8 ridge of OTT's cosine alone). The literal 1000 with our 1/n masses would
-    sharpen the exponent by 1000/n (5-10x for Adroit's 100-200-step episodes).
+    DEVIATION: T is the trajectory's own length n. This reproduces OTR: it pads both trajectories
+    to 1000 atoms of mass 1/1000, so its plan rows sum to 1/1000, its plan is (n/1000) times ours
+    (masses 1/n) and 1000 r_OTR = n r_ours = minus the plan-weighted mean cost (checked against an
+    OTT-style loop to 1e-9, the 1e-8 ridge of OTT's cosine alone). The literal 1000 with 1/n
+    masses would sharpen the exponent by 1000/n (5-10x for Adroit's 100-200-step episodes).
     DEVIATION: AntMaze uses beta = 1 without /S (OTR's AntMaze config, normalize_by_atom=False);
     Table 3 and App. A.1 say 5 exp(5 T r / S) "throughout all experiments".
     """
@@ -570,52 +506,71 @@ def _label_all(obs, bounds, experts, reward, metric, antmaze, verbose) -> tuple[
     return r, max(errors)
 
 
-def _print_report(stats: dict, reward: str, metric: str, name: str, lengths) -> None:
-    print(
-        f"[relabel] {reward} ({metric}, K={max(1, len(stats['expert_indices']))}) on {name}: "
-        f"{len(lengths)} trajectories, {lengths.sum()} transitions labeled in "
-        f"{stats['labeling_seconds']:.2f} s"
-    )
-    for j, k in enumerate(stats["expert_indices"]):
-        print(
-            f"[relabel]   expert {j + 1}: trajectory #{k}, length {lengths[k]}, "
-            f"true return {stats['true_returns'][k]:.1f}"
-        )
-    if stats["constant_returns"]:
-        print("[relabel]   WARNING: all trajectories have the same return; scale set to 1")
-    print(
-        f"[relabel]   scale {stats['scale']:.4g}, bias {stats['bias']:g}; Spearman rho(relabeled, "
-        f"true trajectory returns) = {stats['spearman']:.3f} "
-        f"(per-step means: {stats['spearman_per_step']:.3f})"
-    )
-    print(
-        f"[relabel]   per-step reward {stats['reward_mean']:.3f} +- {stats['reward_std']:.3f} "
-        f"(true reward {stats['true_reward_mean']:.3f} +- {stats['true_reward_std']:.3f}); "
-        f"Pearson r(per-step relabeled, true) = {stats['pearson_per_step']:.3f}"
-    )
-    if reward in ("ot", "temporalOT"):
-        print(f"[relabel]   largest Sinkhorn column-marginal error {stats['sinkhorn_error']:.3g}")
+def _correlation(x: np.ndarray, y: np.ndarray, rank: bool) -> float:
+    """Spearman's rho (rank) or Pearson's r; NaN for fewer than 2 points or a constant side."""
+    if len(x) < 2 or np.ptp(x) == 0 or np.ptp(y) == 0:
+        return float("nan")
+    if not rank:
+        return float(np.corrcoef(x, y)[0, 1])
+    from scipy.stats import spearmanr
+
+    return float(spearmanr(x, y).statistic)
 
 
-def _warn_unconverged(error: float) -> None:
-    if error > SINKHORN_WARN_ERROR:
-        warnings.warn(
-            f"Sinkhorn did not converge: a plan's column marginals are off by {error:.3g} (L1) "
-            f"> {SINKHORN_WARN_ERROR}; the OT rewards differ from the converged ones. Raise "
-            "n_iters or epsilon (the paper: eps = 0.01, 100 iterations).",
-            RuntimeWarning,
-            stacklevel=3,
-        )
+def _rescale(r, true_r, bounds, reward: str, antmaze: bool, error) -> tuple[np.ndarray, dict]:
+    """r * scale + bias, and stats of how well the relabeled returns rank the true ones.
 
-
-def _scale_and_bias(reward: str, returns: np.ndarray, antmaze: bool) -> tuple[float, float]:
-    """PAPER App. A.1: scale 1000 / (max_return - min_return) over the (relabeled) trajectories,
+    PAPER App. A.1: scale 1000 / (max_return - min_return) over the (relabeled) trajectories,
     bias -2 for AntMaze, 0 otherwise. OTR's oracle (use_dataset_reward): AntMaze scale 1, bias -1.
+    Returns grow with length (alive bonuses): the per-step means' rank correlation shows ranking
+    beyond length; a small per-step spread weakly correlated to the true reward is an alive bonus
+    (README: the Min-Dist/OT collapse on hopper-medium-replay-local).
     """
+    lengths, oracle_antmaze = np.diff(bounds), reward == "oracle" and antmaze
+    returns, true_returns = _traj_returns(r, bounds), _traj_returns(true_r, bounds)
     spread = returns.max() - returns.min()
-    scale = 1.0 if (reward == "oracle" and antmaze) or spread <= 0 else 1000.0 / spread
+    scale = 1.0 if oracle_antmaze or spread <= 0 else 1000.0 / spread
     bias = (-1.0 if reward == "oracle" else -2.0) if antmaze else 0.0
-    return scale, bias
+    final = r * scale + bias
+    return final, dict(
+        spearman=_correlation(returns, true_returns, rank=True),
+        spearman_per_step=_correlation(returns / lengths, true_returns / lengths, rank=True),
+        pearson_per_step=_correlation(final, true_r, rank=False),
+        reward_mean=float(final.mean()),
+        reward_std=float(final.std()),
+        true_reward_mean=float(true_r.mean()),
+        true_reward_std=float(true_r.std()),
+        sinkhorn_error=error,
+        scale=scale,
+        bias=bias,
+        constant_returns=bool(returns.max() == returns.min() and not oracle_antmaze),
+        relabeled_returns=returns,
+        true_returns=true_returns,
+    )
+
+
+def _print_report(s: dict, reward: str, metric: str, name: str, lengths) -> None:
+    lines = [
+        f"{reward} ({metric}, K={max(1, len(s['expert_indices']))}) on {name}: {len(lengths)} "
+        f"trajectories, {lengths.sum()} transitions labeled in {s['labeling_seconds']:.2f} s"
+    ]
+    for j, k in enumerate(s["expert_indices"]):
+        lines.append(
+            f"  expert {j + 1}: trajectory #{k}, length {lengths[k]}, "
+            f"true return {s['true_returns'][k]:.1f}"
+        )
+    if s["constant_returns"]:
+        lines.append("  WARNING: all trajectories have the same return; scale set to 1")
+    lines += [
+        f"  scale {s['scale']:.4g}, bias {s['bias']:g}; Spearman rho(relabeled, true trajectory "
+        f"returns) = {s['spearman']:.3f} (per-step means: {s['spearman_per_step']:.3f})",
+        f"  per-step reward {s['reward_mean']:.3f} +- {s['reward_std']:.3f} (true reward "
+        f"{s['true_reward_mean']:.3f} +- {s['true_reward_std']:.3f}); Pearson r(per-step "
+        f"relabeled, true) = {s['pearson_per_step']:.3f}",
+    ]
+    if reward in ("ot", "temporalOT"):
+        lines.append(f"  largest Sinkhorn column-marginal error {s['sinkhorn_error']:.3g}")
+    print("\n".join(f"[relabel] {line}" for line in lines))
 
 
 def relabel(
@@ -632,11 +587,10 @@ def relabel(
     """Per-transition rewards (N,) float32 for `dataset` after squash, scale and bias, and stats.
 
     dataset: "observations" (N, S), "rewards" (N,), "traj_bounds" (trajectory starts, then N), as
-    offline_data.load_dataset returns them. reward: "oracle" (the true rewards, OTR's
-    use_dataset_reward scaling) or a LABELERS name. domain: "mujoco", "adroit" or "antmaze" (the
-    squashing, expert rule and bias depend on it). obs_size: S of OT's squashing (default: the
-    observation size); name: printed in the report. start_xy: AntMaze's evaluation start in the
-    dataset's frame, for select_experts (None: (0, 0), D4RL's frame).
+    from offline_data.load_dataset. reward: "oracle" (true rewards, OTR's use_dataset_reward
+    scaling) or a LABELERS name. domain: "mujoco", "adroit" or "antmaze" (sets squashing, expert
+    rule, bias). obs_size: S of OT's squashing (default: the observation size); name: for the
+    report; start_xy: AntMaze's evaluation start in the dataset's frame (None: (0, 0), D4RL's).
     """
     if reward not in REWARDS:
         raise ValueError(f"unknown reward {reward!r}; choose one of {REWARDS}")
@@ -644,51 +598,28 @@ def relabel(
         raise ValueError(f"unknown domain {domain!r}; choose one of {DOMAINS}")
     obs = np.asarray(dataset["observations"])
     bounds = _check_bounds(dataset["traj_bounds"], len(obs))
-    lengths, antmaze = np.diff(bounds), domain == "antmaze"
-    true_r = np.asarray(dataset["rewards"], dtype=np.float64)
-    true_returns = _traj_returns(true_r, bounds)
+    true_r, antmaze = np.asarray(dataset["rewards"], dtype=np.float64), domain == "antmaze"
     stats = {"expert_indices": [], "expert_lengths": [], "expert_returns": []}
-    t0, error = time.perf_counter(), 0.0
-    if reward == "oracle":
-        r = true_r
-    else:
+    t0, r, error = time.perf_counter(), true_r, 0.0
+    if reward != "oracle":
         idx = select_experts(dataset, domain, n_experts, start_xy)
         stats["expert_indices"] = idx.tolist()
-        stats["expert_lengths"] = lengths[idx].tolist()
-        stats["expert_returns"] = true_returns[idx].tolist()
+        stats["expert_lengths"] = np.diff(bounds)[idx].tolist()
+        stats["expert_returns"] = _traj_returns(true_r, bounds)[idx].tolist()
         experts = [obs[bounds[k] : bounds[k + 1]] for k in idx]
         if obs_size is not None and obs_size != obs.shape[1]:
             raise ValueError(f"obs_size {obs_size} != observation size {obs.shape[1]}")
         r, error = _label_all(obs, bounds, experts, reward, metric, antmaze, verbose)
-    seconds = time.perf_counter() - t0
-    returns = _traj_returns(r, bounds)
-    scale, bias = _scale_and_bias(reward, returns, antmaze)
-    final = r * scale + bias
-    # How well relabeled returns rank the true ones. Returns grow with length (alive bonuses), so
-    # the rank correlation of per-step means shows whether a labeler ranks beyond length; a small
-    # per-step spread with a weak correlation to the true reward is a labeler that acts as an
-    # alive bonus (README: the Min-Dist/OT collapse on hopper-medium-replay-local).
-    stats.update(
-        labeling_seconds=seconds,
-        spearman=_spearman(returns, true_returns),
-        spearman_per_step=_spearman(returns / lengths, true_returns / lengths),
-        pearson_per_step=_pearson(final, true_r),
-        reward_mean=float(final.mean()),
-        reward_std=float(final.std()),
-        true_reward_mean=float(true_r.mean()),
-        true_reward_std=float(true_r.std()),
-        sinkhorn_error=error,
-        scale=scale,
-        bias=bias,
-        constant_returns=bool(
-            returns.max() == returns.min() and not (reward == "oracle" and antmaze)
-        ),
-        relabeled_returns=returns,
-        true_returns=true_returns,
-    )
+    stats["labeling_seconds"] = time.perf_counter() - t0
+    final, scores = _rescale(r, true_r, bounds, reward, antmaze, error)
+    stats.update(scores)
     if verbose:
-        _print_report(stats, reward, metric, name, lengths)
-    _warn_unconverged(error)
+        _print_report(stats, reward, metric, name, np.diff(bounds))
+    if error > SINKHORN_WARN_ERROR:
+        msg = f"Sinkhorn did not converge: a plan's column marginals are off by {error:.3g} (L1) "
+        msg += f"> {SINKHORN_WARN_ERROR}; the OT rewards differ from the converged ones. Raise "
+        msg += "n_iters or epsilon (the paper: eps = 0.01, 100 iterations)."
+        warnings.warn(msg, RuntimeWarning, stacklevel=2)
     return final.astype(np.float32), stats
 
 
@@ -700,27 +631,20 @@ ONLINE_SCALE_TARGET = 10.0  # PAPER/TemporalOT: auto_rew_scale_factor
 SEG_WINDOW = (5, 4)  # segWindow: W(t) = [floor(b t) - 5, floor(b t) + 4], 10 expert states
 
 
-def online_labeler(
-    reward: str, metric: str = "cosine"
-) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+def online_labeler(reward: str, metric: str = "cosine") -> Labeler:
     """The raw labeler of an online reward: (episode states (T, d), demo (T_e, d)) -> r (T,).
-
-    TemporalOT: k_c = 3, k_m = 10 (Table 13). Seg-match: smoothed with gaussian_smooth(std 0.5).
-    segWindow (Table 13's Seg-window, window size 10): window_reward with (a, b, c) = (5, T_e/T, 4),
-    the 10 expert states around the time-aligned one, floor(t T_e / T).
-    """
+    TemporalOT: k_c = 3, k_m = 10 (Table 13); Seg-match: gaussian_smooth(std 0.5); segWindow (Table
+    13's Seg-window, size 10): window_reward (5, T_e/T, 4), around floor(t T_e / T)."""
     if reward not in ONLINE_REWARDS:
         raise ValueError(f"unknown online reward {reward!r}; choose one of {ONLINE_REWARDS}")
-    if reward == "ot":
-        return lambda s, e: ot_reward(s, e, metric)
-    if reward == "temporalOT":
-        return lambda s, e: temporal_ot_reward(s, e, metric, context=3, mask_width=10)
-    if reward == "segMatch":
-        return lambda s, e: gaussian_smooth(seg_match_reward(s, e, metric), std=0.5)
-    if reward == "segWindow":
-        a, c = SEG_WINDOW
-        return lambda s, e: window_reward(s, e, a, len(e) / len(s), c, metric)
-    return lambda s, e: min_dist_reward(s, e, metric)
+    a, c = SEG_WINDOW
+    return {
+        "ot": lambda s, e: ot_reward(s, e, metric),
+        "temporalOT": lambda s, e: temporal_ot_reward(s, e, metric, context=3, mask_width=10),
+        "segMatch": lambda s, e: gaussian_smooth(seg_match_reward(s, e, metric), std=0.5),
+        "segWindow": lambda s, e: window_reward(s, e, a, len(e) / len(s), c, metric),
+        "minDist": lambda s, e: min_dist_reward(s, e, metric),
+    }[reward]
 
 
 def first_episode_scale(raw: np.ndarray, target: float = ONLINE_SCALE_TARGET) -> float:

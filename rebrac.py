@@ -20,17 +20,14 @@ the ReBRAC repo's tuned per-dataset β_a instead (see TD3BC below); --grid: the 
 App. A.3 for one dataset (rebrac_grid.py, a driver around this file).
 
 Reading order: the presets (data), Args, the data, the networks, the pure losses, `update` (one
-ReBRAC step), the training loop. The run's bookkeeping (flag checks, the run-folder
-lock, checkpoints and resume checks, summary.json, TensorBoard, W&B) is bookkeeping.py's.
+ReBRAC step), the training loop; checks, checkpoints, summary.json, TensorBoard: bookkeeping.py.
+Outputs in <out>/<env>__<algo>__<reward>__<seed>/ (algo: rebrac, rebrac-tuned, td3bc or
+td3bc-tuned), as iql.py's; --resume ends bitwise equal to an uninterrupted run.
 
 IMPL NOTES
 - Speed (benchmarks/rebrac_update.py): fused Adam; the actor's loss is backpropagated only into
   the actor's weights (`backward(inputs=...)`), so the critic weight gradients that a plain port
   computes and throws away are skipped; batches are gathered on-device from one packed tensor.
-
-Outputs in <out>/<env>__<algo>__<reward>__<seed>/ (algo: rebrac, rebrac-tuned or td3bc), as
-iql.py: TensorBoard events, summary.json, checkpoint.pt (at every evaluation; --resume ends
-bitwise equal to an uninterrupted run).
 
 Example: python rebrac.py --env hopper-medium-replay-local --reward segMatch --preset tuned
 """
@@ -38,19 +35,18 @@ Example: python rebrac.py --env hopper-medium-replay-local --reward segMatch --p
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import sys
 import time
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Literal
 
 import numpy as np
 import torch
 import torch.nn as nn
 import tyro
-from torch.utils.tensorboard import SummaryWriter
 
 import bookkeeping as bk
 import offline_data
@@ -143,19 +139,8 @@ EVAL = {"mujoco": (10_000, 10), "adroit": (10_000, 10), "antmaze": (50_000, 100)
 
 
 @dataclass
-class Args(bk.RunFlags):
-    # The run flags (--out, --resume, --device, --track, ...) are bookkeeping.RunFlags's.
-    env: str = "hopper-medium-v2"  # dataset id (D4RL, Minari or '<env>-<kind>-local')
-    dataset: str | None = None  # HDF5 path (default: the id's file in the D4RL dataset dir)
-    reward: Literal["oracle", "ot", "temporalOT", "segMatch", "minDist"] = "oracle"  # or true r
-    n_experts: int = 1  # expert trajectories for the labelers (best-matching one per episode)
-    metric: Literal["cosine", "euclidean"] = "cosine"  # state distance used by the labelers
-    seed: int = 0  # seeds torch, numpy, python and the batch sampler
-    steps: int = 1_000_000  # gradient updates
-    eval_every: int | None = None  # updates between evaluations (None: 1e4 / AntMaze 5e4)
-    eval_episodes: int | None = None  # episodes per evaluation (None: 10 / AntMaze 100)
-    eval_max_steps: int | None = None  # cap on evaluation episode length (smoke tests only)
-    deterministic: bool = True  # torch deterministic algorithms on CUDA (CPU kernels already are)
+class Args(bk.OfflineFlags):
+    # Inherited (bookkeeping.py): --out, --resume, --device, ..., --env, --reward, --seed, --steps
     preset: Literal["default", "tuned"] = "default"  # CORL's configs, or the paper's Tables 9-10
     td3bc: bool = False  # TD3+BC (Table 8): β_c 0, β_a 1 (--preset tuned: the repo's tuned β_a)
     grid: bool = False  # run App. A.3's actor_bc x critic_bc grid (rebrac_grid.py), its avg4 table
@@ -180,10 +165,9 @@ class Args(bk.RunFlags):
 
 
 UsageError = bk.UsageError
-# flag: (what it must be, the test); None (a preset not yet filled) is not checked.
-AT_LEAST_1 = ["steps", "eval_every", "eval_episodes", "eval_max_steps", "batch_size", "n_experts"]
-AT_LEAST_1 += ["threads", "log_every", "hidden_dim", "n_layers", "policy_freq", "grid_seeds"]
+AT_LEAST_1 = ["batch_size", "hidden_dim", "n_layers", "policy_freq", "grid_seeds"]
 CHECKS = {
+    **bk.OFFLINE_CHECKS,
     **dict.fromkeys(AT_LEAST_1, bk.AT_LEAST_1),
     **dict.fromkeys(["actor_lr", "critic_lr", "reward_scale"], bk.POSITIVE),
     **dict.fromkeys(["actor_bc", "critic_bc", "policy_noise", "noise_clip"], bk.NON_NEGATIVE),
@@ -212,8 +196,9 @@ def preset_key(info: offline_data.DatasetInfo) -> str:
 FALLBACK = "CORL's ReBRAC config: Tables 9-10 have no entry, with the tuned preset's batch, γ, lr"
 
 
-def coefficients(args: Args, info, key: str) -> tuple[tuple[float, float], str]:
+def coefficients(args: Args, info) -> tuple[tuple[float, float], str]:
     """(actor_bc, critic_bc) of the chosen preset for this dataset and reward, and their source."""
+    key = preset_key(info)
     table = "Table 9" if key in T9 else "Table 10"
     if args.td3bc and args.preset == "default":
         found, source = TD3BC_PAPER, TD3BC_SOURCE
@@ -241,7 +226,7 @@ def coefficients_source(args: Args) -> str:
     """Where a resolved run's (actor_bc, critic_bc) came from: its preset's source, or the flags."""
     info = offline_data.dataset_info(args.env)
     try:
-        found, source = coefficients(args, info, preset_key(info))
+        found, source = coefficients(args, info)
     except UsageError:
         return "--actor-bc / --critic-bc"
     return source if found == (args.actor_bc, args.critic_bc) else "--actor-bc / --critic-bc"
@@ -264,9 +249,7 @@ def resolve(args: Args) -> Args:
             preset.update(gamma=0.99, actor_lr=3e-4, critic_lr=3e-4)
     source = None
     if args.actor_bc is None or args.critic_bc is None:
-        (preset["actor_bc"], preset["critic_bc"]), source = coefficients(
-            args, info, preset_key(info)
-        )
+        (preset["actor_bc"], preset["critic_bc"]), source = coefficients(args, info)
     filled = {k: v for k, v in preset.items() if getattr(args, k) is None}
     args = dataclasses.replace(args, **filled)
     bk.check_flags(args, CHECKS)
@@ -283,46 +266,19 @@ def resolve(args: Args) -> Args:
 
 
 # ===== Data =====
-@dataclass
-class Buffer:
-    """All transitions as rows [obs, act, reward, mask, next_obs, next_act] of one tensor."""
-
-    rows: torch.Tensor
-    obs_mean: torch.Tensor  # state normalization (zeros/ones when off), also used in evaluation
-    obs_std: torch.Tensor
-    labels: bk.Labels  # the rewards trained on (saved in the checkpoint), their statistics, hash
-
-
-def split_batch(batch: torch.Tensor, obs_dim: int, act_dim: int):
-    """Buffer rows -> obs, act, reward, mask, next_obs, next_act."""
-    d, a = obs_dim, act_dim
-    r = d + a
-    obs, act, reward, mask = batch[:, :d], batch[:, d:r], batch[:, r], batch[:, r + 1]
-    return obs, act, reward, mask, batch[:, r + 2 : r + 2 + d], batch[:, r + 2 + d :]
-
-
-def load_buffer(args: Args, info, rewards: np.ndarray | None = None) -> Buffer:
-    """Load and relabel the dataset (unless `rewards` is given, e.g. on resume) into a Buffer."""
-    data, labels = bk.load_labeled(args, info, rewards)
-    if rewards is None and args.reward == "oracle":
+def load_buffer(args: Args, info, ckpts: list | None = None) -> bk.Buffer:
+    """The dataset relabeled by --reward (on resume: the checkpoint's rewards) as one tensor of
+    rows [obs, act, reward, mask = 1 − terminal, next_obs, next_act] (bk.pack_buffer)."""
+    data, labels = bk.load_labeled(args, info, ckpts)
+    if ckpts is None and args.reward == "oracle":
         # PAPER: the ReBRAC oracle is ReBRAC's own setup (CORL): the dataset's rewards, AntMaze
         # x100 (normalize_reward), not IQL's 1000 / (max - min return) scaling.
         labels.rewards = torch.as_tensor((data["rewards"] * args.reward_scale).astype(np.float32))
         labels.label_info.update(scale=args.reward_scale, bias=0.0)
-    obs, next_obs = data["observations"], data["next_observations"]
-    mean, std = np.zeros(obs.shape[1], np.float32), np.ones(obs.shape[1], np.float32)
-    if args.normalize_states:
-        mean, std = obs.mean(0), obs.std(0) + 1e-3
-    act, next_act = data["actions"], data["next_actions"]
     # DEVIATION: on D4RL's AntMaze files the transitions dropped as episode ends are those where
     # infos/goal changes (OTR's timeout fix, offline_data.load_dataset), the same episodes the
     # labelers see; CORL's ReBRAC drops the ones its `timeouts` flag, so a few transitions differ.
-    mask = 1.0 - data["terminals"]  # bootstrap through timeouts, not terminals
-    reward = labels.rewards.numpy()[:, None]
-    cols = [(obs - mean) / std, act, reward, mask[:, None], (next_obs - mean) / std]
-    rows = np.concatenate([*cols, next_act], 1).astype(np.float32)
-    as_tensor = lambda x: torch.as_tensor(x, device=args.device)  # noqa: E731
-    return Buffer(as_tensor(rows), as_tensor(mean), as_tensor(std), labels)
+    return bk.pack_buffer(args, data, labels, extra=(data["next_actions"],))
 
 
 # ===== Networks =====
@@ -343,9 +299,7 @@ class Actor(nn.Module):
     def __init__(self, obs_dim: int, act_dim: int, hidden: int, n_layers: int):
         super().__init__()
         dims = [obs_dim] + [hidden] * n_layers + [act_dim]
-        self.layers = nn.ModuleList(
-            nn.Linear(i, o) for i, o in zip(dims[:-1], dims[1:], strict=True)
-        )
+        self.layers = nn.ModuleList(map(nn.Linear, dims[:-1], dims[1:]))
         for k, layer in enumerate(self.layers):
             last = k == len(self.layers) - 1
             edac_init_(layer.weight, layer.bias, layer.in_features, 1e-3 if last else None)
@@ -377,12 +331,9 @@ def critic_mlp(in_dim: int, hidden: int, n_layers: int, layer_norm: bool) -> nn.
 
 
 class TwinCritic(nn.Module):
-    """Two critics on [s, a]: (obs, act) -> (2, B), as Flax's vmapped pair.
-
-    Two modules, not one batched-matmul ensemble as iql.py: at batch 1024 a stacked (2, B, 256)
-    activation (2 MB) no longer fits this CPU's L2 cache and the ReLU/LayerNorm passes over it
-    ran 3-4x slower (benchmarks/rebrac_update.py).
-    """
+    """Two critics on [s, a]: (obs, act) -> (2, B), as Flax's vmapped pair. Two modules, not one
+    batched-matmul ensemble as iql.py: at batch 1024 a stacked (2, B, 256) activation (2 MB) no
+    longer fits this CPU's L2 cache and its ReLU/LayerNorm passes ran 3-4x slower (benchmark)."""
 
     def __init__(self, in_dim: int, hidden: int, n_layers: int, layer_norm: bool):
         super().__init__()
@@ -391,13 +342,6 @@ class TwinCritic(nn.Module):
     def forward(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
         x = torch.cat([obs, act], -1)
         return torch.stack([q(x).squeeze(-1) for q in self.qs]).float()  # as Actor.forward
-
-
-def autocast(args: Args):
-    """--precision bf16: the networks' matmuls in bfloat16 (AMX on this CPU), with float32 master
-    weights, outputs, losses and optimizer; float32: a no-op context."""
-    device = args.device.split(":")[0]
-    return torch.autocast(device, dtype=torch.bfloat16, enabled=args.precision == "bf16")
 
 
 # ===== Losses (pure) =====
@@ -463,11 +407,11 @@ def polyak_update(target: nn.Module, online: nn.Module, tau: float) -> None:
 def critic_step(agent: Agent, obs, act, reward, mask, next_obs, next_act, args) -> torch.Tensor:
     with torch.no_grad():
         noise = (torch.randn_like(act) * args.policy_noise).clamp(-args.noise_clip, args.noise_clip)
-        with autocast(args):
+        with bk.autocast(args):
             next_pi = (agent.actor_target(next_obs) + noise).clamp(-1.0, 1.0)
             next_q = agent.critic_target(next_obs, next_pi).min(0).values
         y = critic_target(reward, mask, next_q, next_pi, next_act, args.gamma, args.critic_bc)
-    with autocast(args):
+    with bk.autocast(args):
         q = agent.critic(obs, act)
     loss = critic_loss(q, y)
     agent.critic_opt.zero_grad(set_to_none=True)
@@ -481,7 +425,7 @@ def actor_step(agent: Agent, obs, act, args) -> torch.Tensor:
     the actor target toward the actor *before* this step's update (incremental_update on the old
     actor.params), the critic target toward the critic after this step's critic update."""
     polyak_update(agent.actor_target, agent.actor, args.tau)
-    with autocast(args):
+    with bk.autocast(args):
         pi = agent.actor(obs)
         q_min = agent.critic(obs, pi).min(0).values
     loss = actor_loss(pi, act, q_min, args.actor_bc)
@@ -495,138 +439,94 @@ def actor_step(agent: Agent, obs, act, args) -> torch.Tensor:
 def update(agent: Agent, batch: torch.Tensor, args: Args, step: int) -> dict:
     """One ReBRAC step (1-based `step`): the critic, then on steps 1, 1 + policy_freq, ... (CORL's
     delayed_updates) the actor and both targets. Returns detached losses (no host sync)."""
-    obs, act, reward, mask, next_obs, next_act = split_batch(batch, agent.obs_dim, agent.act_dim)
+    obs, act, reward, mask, next_obs, next_act = bk.split_batch(batch, agent.obs_dim, agent.act_dim)
     losses = {"critic_loss": critic_step(agent, obs, act, reward, mask, next_obs, next_act, args)}
     if (step - 1) % args.policy_freq == 0:
         losses["actor_loss"] = actor_step(agent, obs, act, args)
     return losses
 
 
-# ===== Evaluation =====
-@torch.no_grad()
-def evaluate(actor: Actor, env, buffer: Buffer, args: Args, step: int) -> float:
-    """Mean return of the deterministic policy over --eval-episodes (offline_data's protocol)."""
-    policy = lambda obs: actor.act(obs, buffer.obs_mean, buffer.obs_std)  # noqa: E731
-    key = (args.seed, step)
-    returns = offline_data.evaluate(env, policy, args.eval_episodes, key, args.eval_max_steps)
-    return float(np.mean(returns))
-
-
 # ===== Training =====
-@dataclass
-class Run:
-    """One training run: what it trains, on what, and where it writes."""
+class Run(bk.OfflineRun):
+    """One training run: args, info, agent, buffer and, as `out`, the seed's outputs (bk.SeedRun:
+    its folder, batch sampler, eval env, TensorBoard and progress)."""
 
-    args: Args
-    info: offline_data.DatasetInfo
-    agent: Agent
-    buffer: Buffer
-    gen: torch.Generator  # the batch sampler's RNG
-    env: object  # the gymnasium evaluation env
-    writer: SummaryWriter
-    progress: dict  # step, history, timings: saved in the checkpoint
-    dir: Path
-    started: float  # time.perf_counter() at start, for wall_seconds
+    @property
+    def out(self) -> bk.SeedRun:
+        return self.seeds[0]
 
-    def save(self) -> None:
-        """Checkpoint and summary.json, both written atomically."""
-        p, b = self.progress, self.buffer
-        p["wall_seconds"] = p["wall_before"] + time.perf_counter() - self.started
-        state = {name: getattr(self.agent, name).state_dict() for name in Agent.STATE}
-        state.update(rng=bk.rng_state(self.args.device, self.gen), progress=p)
-        state.update(rewards=b.labels.rewards, data_hash=b.labels.data_hash)
-        bk.save_checkpoint(self.dir / bk.CHECKPOINT, state, self.args)
-        bk.write_summary(self.dir / bk.SUMMARY, self.summary())
-
-    def summary(self) -> dict:
+    def save(self) -> dict:
+        """The checkpoint and summary.json (with where the BC coefficients came from)."""
+        nets = {name: getattr(self.agent, name).state_dict() for name in Agent.STATE}
         source = coefficients_source(self.args)  # Tables 9-10, CORL, the flags, ...
-        return bk.score_summary(algo_name(self.args), self.args, self.progress,
+        return bk.save_seed_run(self.out, nets, self.buffer.labels, algo_name(self.args),
                                 coefficients_source=source)  # fmt: skip
 
 
-def evaluate_and_save(run: Run, step: int) -> float:
-    t_eval = time.perf_counter()
-    ret = evaluate(run.agent.actor, run.env, run.buffer, run.args, step)
-    score = offline_data.normalized_score(run.info, ret)
-    run.progress["eval_seconds"] += time.perf_counter() - t_eval
-    run.progress["history"].append({"step": step, "normalized_score": score, "return": ret})
-    run.progress["step"] = step
-    run.writer.add_scalar("charts/normalized_score", score, step)
-    run.writer.add_scalar("charts/episodic_return", ret, step)
+@torch.no_grad()
+def evaluate_and_save(run: Run, step: int, train_seconds: float) -> float:
+    """The deterministic policy over --eval-episodes, then the checkpoint."""
+    t_eval, b = time.perf_counter(), run.buffer
+    policy = functools.partial(run.agent.actor.act, mean=b.obs_mean, std=b.obs_std)
+    score = bk.evaluate_seed(run.out, run.info, policy, step)
+    bk.record_interval([run.out], step, train_seconds, time.perf_counter() - t_eval)
     run.save()
     return score
 
 
 def train(run: Run) -> None:
-    args, progress, rows = run.args, run.progress, run.buffer.rows
-    desc = f"{args.env} {algo_name(args)} {args.reward}"
-    t0, n0, sps, losses = time.perf_counter(), progress["step"], 0.0, {}
-    with bk.progress_bar(args.steps, progress["step"], desc) as bar:
-        for step in range(progress["step"] + 1, args.steps + 1):
-            idx = torch.randint(
-                len(rows), (args.batch_size,), generator=run.gen, device=rows.device
-            )
+    args, start, rows = run.args, run.out.progress["step"], run.buffer.rows
+    bar = bk.progress_bar(args.steps, start, f"{args.env} {algo_name(args)} {args.reward}")
+    t0, n0, sps, losses = time.perf_counter(), start, 0.0, {}
+    with bar:  # closed (its line ended) also when a check stops the run
+        for step in range(start + 1, args.steps + 1):
+            idx = torch.randint(len(rows), (args.batch_size,), generator=run.out.gen,
+                                device=rows.device)  # fmt: skip
             losses.update(update(run.agent, rows.index_select(0, idx), args, step))
             if step == 1:  # kept in summary.json: same seed -> same first losses
-                progress["first_losses"] = {k: v.item() for k, v in losses.items()}
+                run.out.progress["first_losses"] = {k: v.item() for k, v in losses.items()}
             if step % args.log_every == 0 or step == args.steps:
                 bk.check_finite(losses, step)
                 sps = (step - n0) / (time.perf_counter() - t0)
-                for k, v in losses.items():
-                    run.writer.add_scalar(f"losses/{k}", v.item(), step)
-                run.writer.add_scalar("charts/SPS", sps, step)
+                bk.log_scalars(run.out, step, losses, SPS=sps)
                 bar.update(step - bar.n)
                 bar.set_postfix(SPS=f"{sps:.0f}", refresh=False)
             if step % args.eval_every == 0 or step == args.steps:
                 bk.check_finite(losses, step)  # a diverged run writes no checkpoint
-                progress["train_seconds"] += time.perf_counter() - t0
-                score = evaluate_and_save(run, step)
+                score = evaluate_and_save(run, step, time.perf_counter() - t0)
                 bar.set_postfix(SPS=f"{sps:.0f}", score=f"{score:.1f}")
                 t0, n0 = time.perf_counter(), step
 
 
-def run_dir(args: Args) -> Path:
-    return Path(args.out) / f"{args.env}__{algo_name(args)}__{args.reward}__{args.seed}"
-
-
 def start_run(args: Args) -> Run:
     """Resolve flags, claim the run folder, load (or resume) everything and open the outputs."""
-    started = time.perf_counter()
-    args = resolve(args)
+    started, args = time.perf_counter(), resolve(args)
     bk.setup_device(args)
     info = offline_data.dataset_info(args.env)
-    folder = run_dir(args)
-    bk.claim_run_dir(folder, args)
-    path = folder / bk.CHECKPOINT
-    ckpt = bk.load_checkpoint(path, args, UNCHECKED) if args.resume and path.exists() else None
-    if args.resume and ckpt is None:
-        print(f"rebrac.py: no checkpoint in {folder}, starting from scratch", file=sys.stderr)
+    folder = bk.run_dir(args, algo_name(args))
+    ckpts = bk.claim_and_resume([folder], [args], UNCHECKED, "rebrac.py")
     bk.seed_everything(args.seed)
-    buffer = load_buffer(args, info, None if ckpt is None else ckpt["rewards"].numpy())
-    progress = bk.new_progress(buffer.labels.label_info)
+    buffer = load_buffer(args, info, ckpts)
     bk.seed_everything(args.seed)
     agent = make_agent(info.obs_dim, info.act_dim, args)
     gen = torch.Generator(device=args.device).manual_seed(args.seed)
-    if ckpt is not None:
-        bk.check_data_hash(ckpt, buffer.labels.data_hash, path)
-        for name in Agent.STATE:
-            getattr(agent, name).load_state_dict(ckpt[name])
-        bk.set_rng_state(ckpt["rng"], args.device, gen)
-        progress = ckpt["progress"]
-    progress["wall_before"] = progress["wall_seconds"]
+    if ckpts is None:
+        progress = bk.new_progress(buffer.labels.label_info)
+    else:
+        nets = {name: getattr(agent, name) for name in Agent.STATE}
+        (progress,) = bk.restore(ckpts, nets, [gen], args.device)
     env = offline_data.make_env(info, seed=args.seed)
-    writer = bk.open_writer(folder, args, progress["step"])
-    return Run(args, info, agent, buffer, gen, env, writer, progress, folder, started)
+    return Run(
+        args, info, agent, buffer, [bk.open_seed_run(args, folder, gen, env, progress, started)]
+    )
 
 
 def main(args: Args) -> dict:
     """Train as configured by `args`; return the summary (also written to summary.json)."""
     run = start_run(args)
     train(run)
-    bk.close_writer(run.writer, run.args)
-    run.env.close()
-    run.save()
-    return run.summary()
+    bk.close_seed_run(run.out)
+    return run.save()
 
 
 def cli() -> None:

@@ -24,7 +24,12 @@ import tyro
 
 import bookkeeping as bk
 import offline_data
-from rebrac import UNCHECKED, Args, UsageError, algo_name, main, resolve, run_dir
+from rebrac import UNCHECKED, Args, UsageError, algo_name, main, resolve
+
+
+def run_dir(args: Args) -> Path:
+    return bk.run_dir(args, algo_name(args))
+
 
 # PAPER App. A.3 grids (actor_bc x critic_bc) per domain.
 GRIDS = {

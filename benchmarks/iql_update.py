@@ -57,6 +57,7 @@ import tyro
 from torch.distributions import Normal
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import bookkeeping as bk  # noqa: E402
 import iql  # noqa: E402
 
 
@@ -212,7 +213,7 @@ class ManualIQL:
     @torch.no_grad()
     def train(self, batch: torch.Tensor) -> None:
         d, a, n = self.d, self.a, len(batch)
-        obs, act, rew, mask, nxt = iql.split_batch(batch, d, a)
+        obs, act, rew, mask, nxt = bk.split_batch(batch, d, a)
         sa = batch[:, : d + a].expand(2, n, d + a)
         q = self.forward(sa, *self.qt)[-1].squeeze(-1).amin(0)
         hv = self.forward(obs, *self.v)
@@ -415,7 +416,7 @@ class FuncIQL:
         return self
 
     def update(self, batch: torch.Tensor) -> dict:
-        obs, act, reward, mask, next_obs = iql.split_batch(batch, self.d, self.a)
+        obs, act, reward, mask, next_obs = bk.split_batch(batch, self.d, self.a)
         value_fn, policy_and_q_fn = self.losses
         q, v_loss = value_fn(obs, act)
         iql.optimizer_step(self.v_opt, v_loss.sum())

@@ -31,7 +31,7 @@ def test_episode_end_relabel_rewards_the_state_after_each_step():
     rng = np.random.default_rng(0)
     demo = rng.normal(size=(3, 39)) + 3.0
     args = drqv2.Args(reward="minDist")
-    labeler = drqv2.Labeler(args, [{"states": demo}])
+    labeler = online_data.Labeler(args, [{"states": demo}])
     off = demo[1].copy()
     off[:3] += 1.0  # only transition 1's next state is away from every demo state
     next_states = np.stack([demo[0], off, demo[2]])
@@ -44,7 +44,7 @@ def test_episode_end_relabel_rewards_the_state_after_each_step():
     assert labeler.scale == pytest.approx(10.0 / d, rel=1e-6)
     r2 = labeler(np.stack([off, off, off]), np.zeros(3))  # the scale stays the first episode's
     np.testing.assert_allclose(r2, -10.0 * np.ones(3), rtol=1e-5)
-    oracle = drqv2.Labeler(drqv2.Args(reward="oracle"), [])
+    oracle = online_data.Labeler(drqv2.Args(reward="oracle"), [])
     assert oracle(next_states, np.array([0.0, 1.0, 1.0])).tolist() == [0.0, 1.0, 1.0]
 
 
@@ -287,6 +287,11 @@ def test_resume_refuses_other_demos_and_an_old_checkpoint(tmp_path, monkeypatch)
     del ckpt["replay"]  # as drqv2.py wrote it before the replay file was versioned
     torch.save(ckpt, ckpt_path)
     with pytest.raises(drqv2.UsageError, match="before the replay file was versioned"):
+        drqv2.main(dataclasses.replace(again, demo_dir=args.demo_dir))
+    ckpt["replay"] = "replay_500.npz"
+    torch.save(ckpt, ckpt_path)
+    (tmp_path / "run" / RUN / "replay_500.npz").write_bytes(b"truncated")
+    with pytest.raises(drqv2.UsageError, match="replay_500.npz is not a readable replay buffer"):
         drqv2.main(dataclasses.replace(again, demo_dir=args.demo_dir))
 
 

@@ -109,7 +109,7 @@ def test_update_equals_sequential_otr_steps():
     batches[..., 11 + 3 + 1] = (batches[..., 11 + 3 + 1] > -1).float()  # mask in {0, 1}
     for t, batch in enumerate(batches):
         iql.update(ours, batch, args)
-        obs, act, rew, mask, nxt = iql.split_batch(batch, 11, 3)
+        obs, act, rew, mask, nxt = bk.split_batch(batch, 11, 3)
         q = ref.q_target(obs, act).min(1).values.detach()
         iql.optimizer_step(opt["v"], iql.expectile_loss(q - ref.vf(obs).squeeze(-1), 0.7).sum())
         w = iql.awr_weights(q - ref.vf(obs).squeeze(-1).detach(), 3.0)

@@ -1,6 +1,6 @@
 """online_data.py: the MetaWorld wrapper (horizon, action repeat, frame stack, final-step success,
-upright camera, seeding), the scripted demos and their cache (a corrupt file is refused naming it),
-the ResNet-50 features' requirements."""
+upright camera, seeding, task names), episodes and evaluation, the scripted demos and their cache
+(a corrupt file is refused naming it), .npz files, the ResNet-50 features' requirements."""
 
 from __future__ import annotations
 
@@ -103,6 +103,49 @@ def test_resnet_features_need_torchvision_and_weights_on_disk():
         online_data.ResNetFeatures()
     except ValueError as e:
         assert "torchvision" in str(e) or "weights" in str(e)
+
+
+def test_v2_names_are_aliases_and_unknown_tasks_are_refused(capsys):
+    assert online_data.v3_task("door-open-v2") == "door-open-v3"
+    assert "MetaWorld 3's door-open-v3" in capsys.readouterr().out
+    assert online_data.v3_task("door-open-v3") == "door-open-v3"
+    with pytest.raises(ValueError, match="unknown task 'door-close-v3'"):
+        online_data.v3_task("door-close-v3")
+
+
+def test_run_episode_records_the_episode_and_evaluate_its_successes():
+    """run_episode: T + 1 observations, T actions, next states and success flags, the policy
+    asked with the steps taken so far; evaluate: the final-step success and the successful steps
+    per episode, each episode seeded from (seed, step, episode)."""
+    env, calls = online_data.MetaWorld("button-press-topdown-v3", pixels=False), []
+
+    def policy(obs, t):
+        calls.append(t)
+        return np.full(4, 0.5, np.float32)
+
+    ep = online_data.run_episode(env, policy, seed=3)
+    T = online_data.agent_horizon("button-press-topdown-v3")
+    assert calls == list(range(T)) and ep["obs"].shape == (T + 1, 39) and ep["act"].shape == (T, 4)
+    assert ep["next"].shape == (T, 39) and ep["succ"].shape == (T,)
+    np.testing.assert_array_equal(ep["obs"][1:], ep["next"].astype(np.float32))  # obs = state
+    assert ep["success"] == bool(ep["succ"][-1])
+    again = online_data.run_episode(env, lambda obs, t: np.full(4, 0.5, np.float32), seed=3)
+    np.testing.assert_array_equal(again["obs"], ep["obs"])
+    assert online_data.seed_of(0, 5) == int(np.random.SeedSequence([0, 5]).generate_state(1)[0])
+    result = online_data.evaluate(env, lambda obs, t: np.zeros(4, np.float32), 2, 0, 100)
+    assert result == {"step": 100, "success_rate": 0.0, "mean_return": 0.0}  # the arm stays put
+    env.close()
+
+
+def test_an_unreadable_npz_is_refused_naming_it(tmp_path):
+    path = tmp_path / "x.npz"
+    online_data.save_npz(path, {"a": np.arange(3)})
+    assert online_data.load_npz(path, "thing", "fix it")["a"].tolist() == [0, 1, 2]
+    path.write_bytes(b"junk")
+    with pytest.raises(ValueError, match=r"x.npz is not a readable thing \(.*\); fix it"):
+        online_data.load_npz(path, "thing", "fix it")
+    with pytest.raises(ValueError, match="missing.npz is not a readable thing"):
+        online_data.load_npz(tmp_path / "missing.npz", "thing", "fix it")
 
 
 def test_an_episode_depends_on_its_seed_only():

@@ -326,7 +326,7 @@ def test_oracle_rewards_are_the_datasets_own(tiny, tmp_path):
     buffer = rebrac.load_buffer(args, rebrac.offline_data.dataset_info(ENV))
     data = rebrac.offline_data.load_dataset(ENV, str(tiny))
     torch.testing.assert_close(buffer.labels.rewards, torch.as_tensor(data["rewards"]))
-    _, _, reward, _, _, next_act = rebrac.split_batch(buffer.rows, 11, 3)
+    _, _, reward, _, _, next_act = bk.split_batch(buffer.rows, 11, 3)
     torch.testing.assert_close(reward, torch.as_tensor(data["rewards"]))
     torch.testing.assert_close(next_act, torch.as_tensor(data["next_actions"]))
 
