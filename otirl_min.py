@@ -242,17 +242,8 @@ def band_mask(T: int, Te: int, mask_width: int) -> np.ndarray:
     return band | overlap
 
 
-def temporal_ot_reward(
-    states,
-    expert,
-    metric="cosine",
-    context=3,
-    mask_width=10,
-    epsilon=0.01,
-    n_iters=100,
-    tol=None,
-    return_error=False,
-):
+def temporal_ot_reward(states, expert, metric="cosine", context=3, mask_width=10, epsilon=0.01,
+                       n_iters=100, tol=None, return_error=False):  # fmt: skip
     """TemporalOT (paper §3.2): context cost, band-masked Sinkhorn, r_i = -sum_j C~_ij mu*_ij.
     tol and return_error as in `ot_reward`."""
     C = context_cost(cost_matrix(states, expert, metric), context)
@@ -573,17 +564,9 @@ def _print_report(s: dict, reward: str, metric: str, name: str, lengths) -> None
     print("\n".join(f"[relabel] {line}" for line in lines))
 
 
-def relabel(
-    dataset: dict,
-    reward: str,
-    domain: str = "mujoco",
-    n_experts: int = 1,
-    metric: str = "cosine",
-    obs_size: int | None = None,
-    name: str = "dataset",
-    verbose: bool = True,
-    start_xy=None,
-) -> tuple[np.ndarray, dict]:
+def relabel(dataset: dict, reward: str, domain: str = "mujoco", n_experts: int = 1,
+            metric: str = "cosine", obs_size: int | None = None, name: str = "dataset",
+            verbose: bool = True, start_xy=None) -> tuple[np.ndarray, dict]:  # fmt: skip
     """Per-transition rewards (N,) float32 for `dataset` after squash, scale and bias, and stats.
 
     dataset: "observations" (N, S), "rewards" (N,), "traj_bounds" (trajectory starts, then N), as
