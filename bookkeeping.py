@@ -124,10 +124,8 @@ AT_LEAST_1 = (">= 1", lambda v: v >= 1)
 POSITIVE = ("> 0 and finite", lambda v: 0 < v < math.inf)
 NON_NEGATIVE = (">= 0 and finite", lambda v: 0 <= v < math.inf)
 
-OFFLINE_CHECKS = dict.fromkeys(
-    ["steps", "eval_every", "eval_episodes", "eval_max_steps"], AT_LEAST_1
-)
-OFFLINE_CHECKS |= dict.fromkeys(["n_experts", "threads", "log_every"], AT_LEAST_1)
+_COUNTS = ["steps", "eval_every", "eval_episodes", "eval_max_steps", "n_experts", "threads"]
+OFFLINE_CHECKS = dict.fromkeys([*_COUNTS, "log_every"], AT_LEAST_1)  # OfflineFlags' and RunFlags'
 
 
 def check_flags(args, checks: dict) -> None:
@@ -326,12 +324,8 @@ def pack_buffer(args, data: dict, labels: Labels, extra: tuple = ()) -> Buffer:
 def split_batch(batch: torch.Tensor, obs_dim: int, act_dim: int) -> tuple:
     """Buffer rows (..., row) -> obs, act, reward, mask, next_obs, then the extra columns."""
     d, a = obs_dim, act_dim
-    obs, act, reward, mask = (
-        batch[..., :d],
-        batch[..., d : d + a],
-        batch[..., d + a],
-        batch[..., d + a + 1],
-    )
+    obs, act = batch[..., :d], batch[..., d : d + a]
+    reward, mask = batch[..., d + a], batch[..., d + a + 1]
     next_obs, extra = batch[..., d + a + 2 : 2 * d + a + 2], batch[..., 2 * d + a + 2 :]
     return (obs, act, reward, mask, next_obs) + ((extra,) if extra.shape[-1] else ())
 

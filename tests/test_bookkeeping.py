@@ -170,3 +170,43 @@ def test_track_mirrors_tensorboard_to_wandb_offline(tmp_path, monkeypatch):
     runs = list((tmp_path / "wandb").glob("offline-run-*"))
     assert len(runs) == 1 and list(runs[0].glob("*.wandb"))
     assert list(tmp_path.glob("events.out.tfevents.*"))
+
+
+def test_pack_buffer_rows_and_split_batch():
+    """Hand-computed rows: normalized states, mask = 1 - terminal, the labels' rewards, extras."""
+    obs = np.array([[1.0, 2.0], [3.0, 2.0], [5.0, 8.0]], np.float32)
+    data = {"observations": obs, "next_observations": obs[::-1].copy(),
+            "actions": np.array([[0.5], [-0.5], [0.25]], np.float32),
+            "terminals": np.array([0.0, 1.0, 0.0], np.float32),
+            "next_actions": np.array([[0.1], [0.2], [0.3]], np.float32)}  # fmt: skip
+    labels = bk.Labels(torch.tensor([1.0, 2.0, 3.0]), {"labeling_seconds": None}, "hash")
+    args = dataclasses.make_dataclass("A", [("normalize_states", bool), ("device", str)])
+    buffer = bk.pack_buffer(args(True, "cpu"), data, labels, extra=(data["next_actions"],))
+    mean, std = np.array([3.0, 4.0]), np.array([np.sqrt(8 / 3), np.sqrt(8.0)]) + 1e-3
+    obs_t, act, reward, mask, next_obs, next_act = bk.split_batch(buffer.rows, 2, 1)
+    torch.testing.assert_close(obs_t, torch.tensor((obs - mean) / std, dtype=torch.float32))
+    torch.testing.assert_close(
+        next_obs, torch.tensor((obs[::-1] - mean) / std, dtype=torch.float32)
+    )
+    assert act.flatten().tolist() == [0.5, -0.5, 0.25] and reward.tolist() == [1.0, 2.0, 3.0]
+    assert mask.tolist() == [1.0, 0.0, 1.0] and next_act.flatten().tolist() == pytest.approx(
+        [0.1, 0.2, 0.3]
+    )
+    plain = bk.pack_buffer(args(False, "cpu"), data, labels)
+    assert plain.rows.shape == (3, 2 + 1 + 1 + 1 + 2) and len(bk.split_batch(plain.rows, 2, 1)) == 5
+    assert plain.obs_mean.tolist() == [0.0, 0.0] and plain.obs_std.tolist() == [1.0, 1.0]
+    stacked = bk.split_batch(plain.rows.expand(4, 3, 7), 2, 1)  # (S, B, row) of stacked seeds
+    assert stacked[0].shape == (4, 3, 2) and stacked[2].shape == (4, 3)
+
+
+def test_stacked_seed_state_slices_and_stacks_back():
+    """seed_slice / seed_stack: seed k's rows of every member-axis tensor; scalars stay."""
+    net = torch.nn.Linear(2, 3)
+    stacked = {"w": torch.arange(12.0).reshape(4, 3), "step": torch.tensor(7.0), "lr": 0.1}
+    parts = [bk.seed_slice(stacked, k, 2) for k in range(2)]
+    assert parts[1]["w"].tolist() == [[6.0, 7.0, 8.0], [9.0, 10.0, 11.0]]
+    assert parts[0]["step"].item() == 7.0 and parts[0]["lr"] == 0.1
+    back = bk.seed_stack(parts)
+    assert torch.equal(back["w"], stacked["w"]) and back["lr"] == 0.1
+    state = net.state_dict()
+    assert all(torch.equal(v, state[k]) for k, v in bk.seed_stack([state]).items())
