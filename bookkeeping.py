@@ -18,7 +18,8 @@ API (in the order a learner meets it)
 - claim_run_dir(run_dir, args): the robustness rules of a run folder: one process per folder
   (an fcntl lock held until the process exits) and one configuration per folder (without
   --resume an existing run is refused unless --overwrite, which removes its files).
-- atomic_write(path, write): write(tmp) then rename; tmp is `<name>.<pid>.tmp`.
+- atomic_write(path, write): write(tmp) then rename; tmp is `<name>.<pid>.tmp`, removed if the
+  write fails.
 - offline_info(args, rewards): --reward and --env checked (one line), the dataset's DatasetInfo;
   load_labeled(args, info, ckpts): the dataset and Labels (the rewards to train on, relabeled
   by --reward's labeler or on resume the checkpoints', their statistics and the data hash);
@@ -241,10 +242,14 @@ def release_run_dirs() -> None:
 
 
 def atomic_write(path: Path, write) -> None:
-    """write(tmp), then rename onto path; tmp is per process, so writers never share it."""
+    """write(tmp), then rename onto path: a reader never sees a half-written file, and a failed
+    write leaves path as it was and no tmp behind; tmp is per process, so writers never share it."""
     tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-    write(tmp)
-    os.replace(tmp, path)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 # ===== An offline run's dataset and the rewards its checkpoint records =====

@@ -15,7 +15,6 @@ import dataclasses
 import hashlib
 import json
 import math
-import os
 import re
 import sys
 import time
@@ -29,6 +28,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 import tyro
 
+import bookkeeping as bk
 from offline_data import LOCAL_IDS, dataset_dir
 
 ENVS = {"hopper": "Hopper-v5", "halfcheetah": "HalfCheetah-v5", "walker2d": "Walker2d-v5"}
@@ -230,19 +230,8 @@ def open_buffer(out_dir: Path, env: gym.Env, n: int, mode: str) -> dict[str, np.
     }
 
 
-def write_atomic(path: Path, write) -> None:
-    """write(tmp) to a temporary file of this process, then rename it to `path`; the temporary
-    file never stays behind, and a reader never sees a half-written `path`."""
-    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")  # concurrent writers never share it
-    try:
-        write(tmp)
-        tmp.replace(path)
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
 def write_json(path: Path, obj) -> None:
-    write_atomic(path, lambda tmp: tmp.write_text(json.dumps(obj, indent=1)))
+    bk.atomic_write(path, lambda tmp: tmp.write_text(json.dumps(obj, indent=1)))
 
 
 def check_limits(limits: list[tuple[str, bool, str]], args) -> None:
@@ -359,7 +348,7 @@ def close_interrupted_episode(buf: dict, step: int) -> None:
 def save_checkpoint(out_dir, sac, buf, log, step, episode, returns, metrics, stats) -> None:
     """The actor (weights only) with its eval return in log.json, and the full training state."""
     ckpt = f"actor_{step:07d}.pt"
-    torch.save(sac.actor.state_dict(), out_dir / ckpt)
+    bk.atomic_write(out_dir / ckpt, lambda tmp: torch.save(sac.actor.state_dict(), tmp))
     q_loss, pi_loss, alpha = metrics.tolist()
     row = dict(step=step, file=ckpt, return_mean=returns.mean(), return_std=returns.std())
     row |= dict(q_loss=q_loss, pi_loss=pi_loss, alpha=alpha, episode=episode) | stats
@@ -369,7 +358,8 @@ def save_checkpoint(out_dir, sac, buf, log, step, episode, returns, metrics, sta
     for v in buf.values():
         v.flush()
     state = {"sac": sac.state_dict(), "rng": torch.get_rng_state(), "step": step}
-    torch.save(state | {"episode": episode}, out_dir / "train_state.pt")
+    state |= {"episode": episode}
+    bk.atomic_write(out_dir / "train_state.pt", lambda tmp: torch.save(state, tmp))
     log["steps_done"] = step
     write_json(out_dir / "log.json", log)
 
@@ -567,7 +557,7 @@ def write_hdf5(path: Path, data: dict, metadata: dict) -> None:
             for k, v in metadata.items():
                 meta.attrs[k] = v
 
-    write_atomic(path, write)
+    bk.atomic_write(path, write)
 
 
 def output_path(args: BuildArgs) -> Path:

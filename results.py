@@ -398,10 +398,14 @@ def _csv(v) -> str:
 
 
 def atomic_write(path: Path, text: str) -> None:
+    """bookkeeping.atomic_write for text, kept here so that results.py imports no torch."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    try:
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def tables(runs: list[Run], excluded: list, paper: dict) -> list[Table]:

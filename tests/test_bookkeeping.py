@@ -85,6 +85,19 @@ def test_atomic_write_uses_a_per_process_temporary(tmp_path, monkeypatch):
     assert seen == [f"f.json.{os.getpid()}.tmp"] and (tmp_path / "f.json").read_text() == "{}"
 
 
+def test_a_failed_atomic_write_keeps_the_old_file_and_leaves_no_temporary(tmp_path):
+    path = tmp_path / "checkpoint.pt"
+    path.write_text("old")
+
+    def write_half_then_fail(tmp):
+        tmp.write_text("half")
+        raise OSError("disk full")
+
+    with pytest.raises(OSError, match="disk full"):
+        bk.atomic_write(path, write_half_then_fail)
+    assert path.read_text() == "old" and sorted(p.name for p in tmp_path.iterdir()) == [path.name]
+
+
 def test_a_run_folder_holds_one_configuration(tmp_path):
     run = tmp_path / "env__algo__ot__0"
     bk.claim_run_dir(run, Args())  # a fresh folder
