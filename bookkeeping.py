@@ -8,7 +8,8 @@ API (in the order a learner meets it)
   OfflineFlags adds what both offline learners share (env, dataset, reward, n_experts, metric,
   seed, steps, eval_*, deterministic); OFFLINE_CHECKS are their checks.
 - UsageError: bad input, printed in one line with exit code 2 by `one_line_errors`; Diverged, a
-  run whose losses went non-finite, one line with exit code 1.
+  run whose losses went non-finite, one line with exit code 1. data_errors(errors): a block
+  whose data-layer errors (default ValueError) become UsageErrors.
 - check_flags(args, checks): the CHECKS-table pattern, {flag: (what it must be, test)}; AT_LEAST_1,
   POSITIVE and NON_NEGATIVE are the common entries. None (a preset not yet filled) is skipped.
 - setup_device(args): --threads, then --device checked (one line for `cuda` on a CPU build,
@@ -118,6 +119,15 @@ def one_line_errors(prog: str):
     except UsageError as e:
         print(f"{prog}: error: {e}", file=sys.stderr)
         sys.exit(e.exit_code)
+
+
+@contextlib.contextmanager
+def data_errors(errors: tuple[type[Exception], ...] = (ValueError,)):
+    """The data layers' `errors` (a bad id, flag or file) raised in the block as a UsageError."""
+    try:
+        yield
+    except errors as e:
+        raise UsageError(str(e)) from e
 
 
 # ===== Flags =====
@@ -268,10 +278,8 @@ def offline_info(args, rewards: tuple):
 
     if args.reward not in rewards:
         raise UsageError(f"unknown reward {args.reward!r}; choose from {', '.join(rewards)}")
-    try:
+    with data_errors():
         return offline_data.dataset_info(args.env)
-    except ValueError as e:
-        raise UsageError(str(e)) from e
 
 
 def load_labeled(args, info, ckpts: list | None = None) -> tuple[dict, Labels]:
@@ -283,15 +291,13 @@ def load_labeled(args, info, ckpts: list | None = None) -> tuple[dict, Labels]:
 
     rewards = None if ckpts is None else ckpts[0]["rewards"].numpy()
     label_info: dict = {"labeling_seconds": None}  # on resume: taken from the checkpoint
-    try:
+    with data_errors((ValueError, FileNotFoundError)):
         data = offline_data.load_dataset(args.env, args.dataset)
         if rewards is None:
             rewards, label_info = otirl_min.relabel(
                 data, args.reward, info.domain, args.n_experts, args.metric, info.obs_dim,
                 info.name, start_xy=info.start_xy,
             )  # fmt: skip
-    except (ValueError, FileNotFoundError) as e:
-        raise UsageError(str(e)) from e
     if len(rewards) != len(data["rewards"]):
         raise UsageError(f"{len(rewards)} saved rewards for {len(data['rewards'])} transitions")
     labels = Labels(torch.as_tensor(rewards), label_info, offline_data.dataset_hash(data))

@@ -40,7 +40,6 @@ Example: python drqv2.py --task button-press-topdown-v3 --reward segMatch --step
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import json
 import time
@@ -124,17 +123,9 @@ CHECKS = {  # flag: (what it must be, the test); NaN fails every test
 UNCHECKED = {"capture_video", "demo_dir"}  # with bookkeeping's: resuming may change these
 
 
-@contextlib.contextmanager
-def data_errors():  # online_data's errors (unknown task, corrupt file, no ResNet-50 weights)
-    try:
-        yield
-    except ValueError as e:
-        raise UsageError(str(e)) from e
-
-
 def resolve(args: Args) -> Args:
     """Check every flag; the paper's -v2 task names become MetaWorld 3's -v3 ones."""
-    with data_errors():
+    with bk.data_errors():  # online_data's: unknown task, corrupt file, no ResNet-50 weights
         args = dataclasses.replace(args, task=online_data.v3_task(args.task))
     bk.check_flags(args, CHECKS)
     if args.nstep > (horizon := agent_horizon(args.task)):
@@ -399,7 +390,7 @@ def load_checkpoint(run_dir: Path, args: Args, demos_hash: str) -> tuple[dict, d
             "may be newer than it): it cannot resume exactly; start again with --overwrite"
         )
     bk.check_data_hash(ckpt, demos_hash, path)
-    with data_errors():
+    with bk.data_errors():
         return ckpt, online_data.load_npz(
             run_dir / ckpt["replay"], f"replay buffer of {path}", "start again with --overwrite"
         )
@@ -431,7 +422,7 @@ def start_run(args: Args) -> Run:
     run_dir = Path(args.out) / f"{args.task}__{algo_name(args)}__{args.reward}__{args.seed}"
     bk.claim_run_dir(run_dir, args)
     resnet, pixels = args.cost_features == "resnet", args.obs == "pixels"
-    with data_errors():
+    with bk.data_errors():
         demos = online_data.labeler_demos(args)
     demos_hash = online_data.demos_hash(demos)
     resume = args.resume and (run_dir / bk.CHECKPOINT).exists()
@@ -445,7 +436,7 @@ def start_run(args: Args) -> Run:
     bk.seed_everything(args.seed)
     agent = make_agent(obs.shape, act_dim, args)
     replay = Replay(args.buffer_size, T, obs.shape, act_dim, pixels)
-    with data_errors():  # after the agent: ResNet-50's construction draws from torch's RNG
+    with bk.data_errors():  # after the agent: ResNet-50's construction draws from torch's RNG
         labeler = Labeler(args, demos)
     rng = np.random.default_rng(args.seed)
     progress = new_progress(args)
