@@ -509,7 +509,8 @@ def _versus_k(plt, folder: Path, same: list[Table]) -> Path:
             continue
         ks = sorted(by_k)
         ys = [sum(float(np.mean(by_k[k][e][m])) for e in envs) for k in ks]
-        ax.plot(ks, ys, marker="o", label=f"{m} ({len(envs)} datasets)")
+        label = f"{m} ({len(envs)} dataset{'s' * (len(envs) > 1)})"
+        ax.plot(ks, ys, marker="o", label=label)
     ax.set_xlabel("number of experts K")
     ax.set_ylabel("sum of normalized scores (avg4)")
     ax.set_title(f"{same[0].learner}, {budget(same[0].steps)} steps: score against K", fontsize=9)
