@@ -234,36 +234,27 @@ def write_json(path: Path, obj) -> None:
     bk.atomic_write(path, lambda tmp: tmp.write_text(json.dumps(obj, indent=1)))
 
 
-def check_limits(limits: list[tuple[str, bool, str]], args) -> None:
-    """The first (flag, holds, requirement) that does not hold, as a ValueError naming the flag."""
-    for name, holds, requirement in limits:
-        if not holds:  # `not` also catches NaN, for which every comparison is False
-            flag = f"--{name.replace('_', '-')}"
-            raise ValueError(f"{flag} must be {requirement}, got {getattr(args, name)}")
-
-
-def check_train_args(args: TrainArgs) -> None:
-    """Refuse out-of-range flags before any work (one line, exit code 2 from cli)."""
-    limits = [
-        ("total_steps", args.total_steps >= 1, ">= 1"),
-        ("learning_starts", args.learning_starts >= 0, ">= 0"),
-        ("batch_size", args.batch_size >= 1, ">= 1"),
-        ("lr", args.lr > 0, "> 0"),
-        ("gamma", 0 <= args.gamma <= 1, "in [0, 1]"),
-        ("tau", 0 < args.tau <= 1, "in (0, 1]"),
-        ("hidden", args.hidden >= 1, ">= 1"),
-        ("eval_every", args.eval_every >= 1, ">= 1"),
-        ("eval_episodes", args.eval_episodes >= 1, ">= 1"),
-        ("time_budget_min", args.time_budget_min >= 0, ">= 0 (0 = no budget)"),
-        ("seed", args.seed >= 0, ">= 0"),
-    ]
-    check_limits(limits, args)
-    if args.out_dir is not None and Path(args.out_dir).is_file():
-        raise ValueError(f"--out-dir {args.out_dir} is a file; give a folder")
+TRAIN_CHECKS = {  # bk.check_flags: refused in one line before any work (exit code 2 from cli)
+    **dict.fromkeys(["total_steps", "batch_size", "hidden", "eval_every"], bk.AT_LEAST_1),
+    "eval_episodes": bk.AT_LEAST_1,
+    "learning_starts": (">= 0", lambda v: v >= 0),
+    "lr": bk.POSITIVE,
+    "gamma": ("in [0, 1]", lambda v: 0 <= v <= 1),
+    "tau": ("in (0, 1]", lambda v: 0 < v <= 1),
+    "time_budget_min": (">= 0 (0 = no budget)", lambda v: 0 <= v < math.inf),
+    "seed": (">= 0", lambda v: v >= 0),
+}
+BUILD_CHECKS = {
+    "size": (">= 1 transitions", lambda v: v >= 1),  # None (the default, 1M) is not checked
+    "seed": (">= 0", lambda v: v >= 0),
+    "num_envs": (">= 1 sub-envs", lambda v: v >= 1),
+}
 
 
 def train(args: TrainArgs) -> None:
-    check_train_args(args)
+    bk.check_flags(args, TRAIN_CHECKS)
+    if args.out_dir is not None and Path(args.out_dir).is_file():
+        raise ValueError(f"--out-dir {args.out_dir} is a file; give a folder")
     torch.set_num_threads(1)
     out_dir = Path(args.out_dir or f"data/behaviour/{args.env.split('-')[0].lower()}")
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -288,6 +279,8 @@ def train(args: TrainArgs) -> None:
         torch.set_rng_state(state["rng"])
         step, episode = int(state["step"]), int(state["episode"])
         log = json.loads((out_dir / "log.json").read_text())
+        # log.json is written before train_state.pt: rows past the state are from a killed save
+        log["checkpoints"] = [c for c in log["checkpoints"] if c["step"] <= step]
         print(f"resumed at step {step}")
         log.setdefault("resumed", []).append({"step": step, "args": dataclasses.asdict(args)})
         # DEVIATION: a resumed run starts a fresh episode (the simulator state is not saved), so
@@ -355,13 +348,13 @@ def save_checkpoint(out_dir, sac, buf, log, step, episode, returns, metrics, sta
     log["checkpoints"].append(
         {k: v if isinstance(v, str | int) else float(v) for k, v in row.items()}
     )
+    log["steps_done"] = step
+    write_json(out_dir / "log.json", log)  # first: a kill before the state only repeats this save
     for v in buf.values():
         v.flush()
     state = {"sac": sac.state_dict(), "rng": torch.get_rng_state(), "step": step}
     state |= {"episode": episode}
     bk.atomic_write(out_dir / "train_state.pt", lambda tmp: torch.save(state, tmp))
-    log["steps_done"] = step
-    write_json(out_dir / "log.json", log)
 
 
 # ----------------------------------------------------------------------------- export
@@ -571,19 +564,9 @@ def output_path(args: BuildArgs) -> Path:
     return out
 
 
-def check_build_args(args: BuildArgs) -> None:
-    """Refuse out-of-range flags before any work (one line, exit code 2 from cli)."""
-    limits = [
-        ("size", args.size is None or args.size >= 1, ">= 1 transitions"),
-        ("seed", args.seed >= 0, ">= 0"),
-        ("num_envs", args.num_envs >= 1, ">= 1 sub-envs"),
-    ]
-    check_limits(limits, args)
-
-
 def build(args: BuildArgs) -> Path:
     short, recipe = parse_id(args.env)
-    check_build_args(args)
+    bk.check_flags(args, BUILD_CHECKS)
     out = output_path(args)
     env_name, t0 = ENVS[short], time.monotonic()
     size = args.size or 1_000_000  # PAPER: D4RL MuJoCo sets hold 1M transitions
@@ -643,7 +626,7 @@ def cli(argv: list[str] | None = None) -> None:
     """main, with a user error printed as one line and exit code 2 (as tyro and the learners)."""
     try:
         main(argv)
-    except (ValueError, FileNotFoundError) as e:  # a user error: the message, not a traceback
+    except (ValueError, FileNotFoundError, bk.UsageError) as e:  # the message, not a traceback
         print(f"make_dataset.py: error: {e}", file=sys.stderr)
         sys.exit(2)
 

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 
+import bookkeeping as bk
 import make_dataset as md
 
 N = 3000  # transitions per tiny build
@@ -146,7 +147,7 @@ def test_rollout_keeps_every_stream_step_and_partial_episodes():
 @pytest.mark.parametrize("size", [0, -5])
 def test_sizes_below_one_are_refused(tmp_path, size):
     for env in ("hopper-random-local", "hopper-medium-replay-local"):
-        with pytest.raises(ValueError, match="--size must be >= 1"):
+        with pytest.raises(bk.UsageError, match="--size must be >= 1"):
             build(tmp_path, env, size=size)
     with pytest.raises(ValueError, match="medium-replay buffer holds"):
         build(tmp_path, "hopper-medium-replay-local", size=10**9)
@@ -159,11 +160,15 @@ def test_resumed_training_closes_the_interrupted_episode(tmp_path):
     md.train(md.TrainArgs(**common, time_budget_min=1e-9))  # stops after its first step
     buf = {k: np.load(tmp_path / f"buffer_{k}.npy") for k in ("terminals", "timeouts")}
     assert buf["terminals"][0] == 0 and buf["timeouts"][0] == 0  # the episode was running
+    log = json.loads((tmp_path / "log.json").read_text())  # a kill after log.json, before the
+    log["checkpoints"].append(log["checkpoints"][0] | {"step": 60})  # state: a row the state lacks
+    (tmp_path / "log.json").write_text(json.dumps(log))
     md.train(md.TrainArgs(**common))  # resumes at step 1 and runs to 120
     buf = {k: np.load(tmp_path / f"buffer_{k}.npy") for k in ("terminals", "timeouts")}
     assert buf["timeouts"][0] == 1
     log = json.loads((tmp_path / "log.json").read_text())
     assert [r["step"] for r in log["resumed"]] == [1]  # the export lists the resumed command too
+    assert [r["step"] for r in log["checkpoints"]] == [1, 120]  # the killed save's row is dropped
     ended = {"terminals": np.array([0.0, 1.0]), "timeouts": np.zeros(2)}
     md.close_interrupted_episode(ended, 2)  # the episode had terminated: nothing to flag
     assert ended["timeouts"].tolist() == [0.0, 0.0]
@@ -200,7 +205,7 @@ def test_export_writes_the_manifest_row(tmp_path):
 @pytest.mark.parametrize("env", ["hopper-random-local", "hopper-medium-replay-local"])
 def test_out_of_range_build_flags_are_refused_before_any_work(tmp_path, env, flags, message):
     args = md.BuildArgs(env=env, size=100, out=str(tmp_path / "x.hdf5"), **flags)
-    with pytest.raises(ValueError, match=f"^{message}"):
+    with pytest.raises(bk.UsageError, match=f"^{message}"):
         md.build(args)
     assert list(tmp_path.iterdir()) == []
 
@@ -213,7 +218,7 @@ def test_out_of_range_train_flags_are_refused_before_any_work(tmp_path):
         (dict(tau=float("nan")), r"--tau must be in \(0, 1\], got nan"),
         (dict(total_steps=0), "--total-steps must be >= 1"),
     ]:
-        with pytest.raises(ValueError, match=message):
+        with pytest.raises(bk.UsageError, match=message):
             md.train(md.TrainArgs(**common | flags))
     assert not (tmp_path / "run").exists()
 
