@@ -154,7 +154,8 @@ def test_sizes_below_one_are_refused(tmp_path, size):
 
 
 def test_resumed_training_closes_the_interrupted_episode(tmp_path):
-    """A run cut mid-episode and resumed: the cut row is a timeout, so the loader splits there."""
+    """A run cut mid-episode and resumed: the cut row is a timeout, so the loader splits there;
+    a save killed between log.json and train_state.pt leaves no row the state lacks."""
     common = dict(env="Hopper-v5", total_steps=120, learning_starts=10_000, eval_every=10_000,
                   eval_episodes=1, hidden=16, out_dir=str(tmp_path))  # fmt: skip
     md.train(md.TrainArgs(**common, time_budget_min=1e-9))  # stops after its first step
