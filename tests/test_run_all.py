@@ -278,8 +278,14 @@ def test_ctrl_c_stops_the_runs_it_started(tmp_path):
         "--out",
         str(tmp_path / "r"),
     ]
+    # SIGINT as a terminal delivers it: a shell that starts with it ignored (pytest launched
+    # with `cmd &` from a script) cannot trap it, and this test would hang instead.
     proc = subprocess.Popen(
-        cmd, env={**os.environ, "PYTHON": stub}, stderr=subprocess.PIPE, text=True
+        cmd,
+        env={**os.environ, "PYTHON": stub},
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     deadline = time.time() + 30
     while len(list(pids.iterdir())) < 2 and time.time() < deadline:
