@@ -235,18 +235,18 @@ def write_json(path: Path, obj) -> None:
 
 
 TRAIN_CHECKS = {  # bk.check_flags: refused in one line before any work (exit code 2 from cli)
-    **dict.fromkeys(["total_steps", "batch_size", "hidden", "eval_every"], bk.AT_LEAST_1),
-    "eval_episodes": bk.AT_LEAST_1,
-    "learning_starts": (">= 0", lambda v: v >= 0),
+    **dict.fromkeys(
+        ["total_steps", "batch_size", "hidden", "eval_every", "eval_episodes"], bk.AT_LEAST_1
+    ),
+    **dict.fromkeys(["learning_starts", "seed"], bk.NON_NEGATIVE),
     "lr": bk.POSITIVE,
     "gamma": ("in [0, 1]", lambda v: 0 <= v <= 1),
     "tau": ("in (0, 1]", lambda v: 0 < v <= 1),
     "time_budget_min": (">= 0 (0 = no budget)", lambda v: 0 <= v < math.inf),
-    "seed": (">= 0", lambda v: v >= 0),
 }
 BUILD_CHECKS = {
     "size": (">= 1 transitions", lambda v: v >= 1),  # None (the default, 1M) is not checked
-    "seed": (">= 0", lambda v: v >= 0),
+    "seed": bk.NON_NEGATIVE,
     "num_envs": (">= 1 sub-envs", lambda v: v >= 1),
 }
 
