@@ -248,13 +248,15 @@ suite_jobs() {  # suite -> job lines
 REPRO_ENVS="hopper-medium-replay-local,hopper-medium-local,walker2d-medium-replay-local,"
 REPRO_ENVS+="walker2d-medium-local"
 REPRO_TASK=door-open-v3  # online: one task on which the paper's OT, TemporalOT and Seg-match learn
-cpu_repro_jobs() {  # parts 1 (K = 1), 2 (K = 10), 3 (online), then the extras; --envs subset
+REPRO_REBRAC=hopper-medium-replay-local  # ReBRAC where IQL's OT, TemporalOT and Min-Dist collapse
+cpu_repro_jobs() {  # parts 1 (K = 1), 2 (K = 10), 3 (online), K = 10 extra, ReBRAC, halfcheetah
   local want e r k line rewards=${REWARDS:-oracle,ot,temporalOT,segMatch,minDist}
   want=",$(expand_envs "${ENVS:-$REPRO_ENVS,halfcheetah-medium-local,$REPRO_TASK}"),"
   for e in ${REPRO_ENVS//,/ } hopper-medium-replay-local/10 "$REPRO_TASK" \
-    walker2d-medium-replay-local/10 halfcheetah-medium-local; do
+    walker2d-medium-replay-local/10 "$REPRO_REBRAC/rebrac" halfcheetah-medium-local; do
     k=1
     [[ "$e" == */10 ]] && e=${e%/10} k=10
+    if [[ "$e" == */rebrac ]]; then rebrac_repro_jobs "${e%/rebrac}" "$want"; continue; fi
     [[ "$want" == *",$e,"* ]] || continue
     for r in ${rewards//,/ }; do
       [ "$k" = 1 ] || [ "$r" != oracle ] || continue  # K experts change no true reward
@@ -263,6 +265,15 @@ cpu_repro_jobs() {  # parts 1 (K = 1), 2 (K = 10), 3 (online), then the extras; 
       line=$(OBS=state job_line drqv2 "$e" "$r" 0 1)
       echo "${line/ --compile/}"
     done
+  done
+}
+
+rebrac_repro_jobs() {  # dataset want -> ReBRAC, Table 6's tuned preset, seeds 0 .. N-1
+  local r s
+  [[ "$2" == *",$1,"* ]] || return 0
+  for r in ot segMatch temporalOT minDist oracle; do  # OT and Seg-match first (the paper's contrast)
+    [[ ",${REWARDS:-$r}," == *",$r,"* ]] || continue
+    for ((s = 0; s < SEEDS; s++)); do job_line rebrac-tuned "$1" "$r" "$s" 1; done
   done
 }
 
