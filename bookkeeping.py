@@ -131,6 +131,29 @@ def data_errors(errors: tuple[type[Exception], ...] = (ValueError,)):
 
 
 # ===== Flags =====
+PATH_FLAGS = ("out", "dataset", "demo_dir", "out_dir", "run_dir", "policy_dir")  # recorded_path
+
+
+def recorded_path(path: str | None) -> str | None:
+    """A path as run records keep it: one below the working directory relative to it (an absolute
+    one there would name this machine's folders), any other as the user gave it."""
+    if path is None or not os.path.isabs(path):
+        return path
+    try:
+        return str(Path(path).relative_to(Path.cwd())) or "."
+    except ValueError:
+        return path
+
+
+def config_of(args) -> dict:
+    """The run's flags as summary.json, checkpoints and TensorBoard record them."""
+    config = dataclasses.asdict(args)
+    for name in PATH_FLAGS:
+        if name in config:
+            config[name] = recorded_path(config[name])
+    return config
+
+
 AT_LEAST_1 = (">= 1", lambda v: v >= 1)
 POSITIVE = ("> 0 and finite", lambda v: 0 < v < math.inf)
 NON_NEGATIVE = (">= 0 and finite", lambda v: 0 <= v < math.inf)
@@ -168,6 +191,29 @@ def autocast(args):
     weights, outputs, losses and optimizer; fp32: a no-op context."""
     device = args.device.split(":")[0]
     return torch.autocast(device, dtype=torch.bfloat16, enabled=args.precision == "bf16")
+
+
+def machine() -> dict:
+    """The CPU a run or benchmark ran on (speeds differ ~2x between the machines used here)."""
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+        field = lambda name: next(x.split(":", 1)[1].strip() for x in lines if x.startswith(name))  # noqa: E731
+        cpu, flags = field("model name"), field("flags").split()
+    except (OSError, StopIteration):
+        import platform
+
+        cpu, flags = platform.processor() or platform.machine(), []
+    bf16 = "AMX" if "amx_bf16" in flags else "AVX512-BF16" if "avx512_bf16" in flags else "none"
+    isa = torch.backends.cpu.get_cpu_capability()  # the kernels torch picked: AVX512, AVX2, ...
+    return {"cpu": cpu, "isa": isa, "native_bf16": bf16, "cores": os.cpu_count(),
+            "torch": torch.__version__}  # fmt: skip
+
+
+def machine_line() -> str:
+    """machine() as the first line a benchmark prints."""
+    m = machine()
+    return (f"machine: {m['cpu']}, torch ISA {m['isa']}, native bf16 {m['native_bf16']}, "
+            f"{m['cores']} cores, torch {m['torch']}")  # fmt: skip
 
 
 def seed_everything(seed: int) -> None:
@@ -344,7 +390,7 @@ def split_batch(batch: torch.Tensor, obs_dim: int, act_dim: int) -> tuple:
 # ===== Checkpoints =====
 def save_checkpoint(path: Path, state: dict, args) -> None:
     """`state` (state_dicts, RNG states, progress, ...) plus the run's config, atomically."""
-    state = {**state, "config": dataclasses.asdict(args)}
+    state = {**state, "config": config_of(args)}
     atomic_write(path, lambda tmp: torch.save(state, tmp))
 
 
@@ -359,7 +405,7 @@ def load_checkpoint(path: Path, args, unchecked: set = frozenset()) -> dict:
             f"{path} is not a readable checkpoint ({type(e).__name__}: {str(e)[:120]}); "
             "delete it to start again, or run without --resume"
         ) from e
-    now, free = dataclasses.asdict(args), UNCHECKED | set(unchecked)
+    now, free = config_of(args), UNCHECKED | set(unchecked)
     same = lambda old, new: old == new or (isinstance(old, list) and tuple(old) == new)  # noqa: E731
     diff = {
         k: (v, now.get(k)) for k, v in config.items() if k not in free and not same(v, now.get(k))
@@ -556,8 +602,9 @@ def score_summary(algo: str, args, progress: dict, **extra) -> dict:
         "updates_per_second": progress["step"] / train_s if train_s > 0 else None,
         "first_losses": progress.get("first_losses"),
         "label_info": json.loads(progress["label_info"]),
-        "config": dataclasses.asdict(args),
+        "config": config_of(args),
         "torch": torch.__version__,
+        "machine": machine(),
     }
 
 
@@ -585,7 +632,7 @@ def _jsonable(x):
 def open_writer(run_dir: Path, args, step: int) -> SummaryWriter:
     """The run's TensorBoard writer (events after `step` are dropped on resume); with --track,
     first a W&B run that mirrors its scalars (CleanRL: wandb.init(sync_tensorboard=True))."""
-    config = dataclasses.asdict(args)
+    config = config_of(args)
     if getattr(args, "track", False):
         import wandb  # optional extra: pip install -e '.[wandb]'
 

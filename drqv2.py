@@ -410,8 +410,8 @@ def summary(run: Run) -> dict:
         "env_steps_per_second": per_second("env_steps", "wall_train"),
         "updates_per_second": per_second("updates", "update_seconds"),
         "seconds": {k: p[k] for k in TIMES}, "reward_scale": run.labeler.scale,
-        "replay_mb": p.get("replay_mb"), "config": dataclasses.asdict(args),
-        "torch": torch.__version__,
+        "replay_mb": p.get("replay_mb"), "config": bk.config_of(args),
+        "torch": torch.__version__, "machine": bk.machine(),
     }  # fmt: skip
 
 

@@ -282,13 +282,13 @@ def train(args: TrainArgs) -> None:
         # log.json is written before train_state.pt: rows past the state are from a killed save
         log["checkpoints"] = [c for c in log["checkpoints"] if c["step"] <= step]
         print(f"resumed at step {step}")
-        log.setdefault("resumed", []).append({"step": step, "args": dataclasses.asdict(args)})
+        log.setdefault("resumed", []).append({"step": step, "args": bk.config_of(args)})
         # DEVIATION: a resumed run starts a fresh episode (the simulator state is not saved), so
         # the interrupted one ends here, as a timeout (else the loader would merge the two).
         close_interrupted_episode(buf, step)
     else:
         step, episode = 0, 0
-        log = {"env": args.env, "args": dataclasses.asdict(args), "checkpoints": []}
+        log = {"env": args.env, "args": bk.config_of(args), "checkpoints": []}
     tensors = {k: torch.from_numpy(v) for k, v in buf.items()}  # shares memory with the memmaps
     obs, _ = env.reset(seed=args.seed + episode)
     ep_ret, t0, metrics, step0, recent = 0.0, time.monotonic(), torch.zeros(3), step, [0.0]

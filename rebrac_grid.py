@@ -84,7 +84,7 @@ def check_grid_run(args: Args) -> None:
         return
     except (ValueError, KeyError, TypeError) as e:
         raise UsageError(f"{path} is unreadable ({e}); delete it") from e
-    now = dataclasses.asdict(args)
+    now = bk.config_of(args)
     keys = sorted((set(config) | set(now)) - UNCHECKED - bk.UNCHECKED)
     diff = {k: (config.get(k), now.get(k)) for k in keys if config.get(k) != now.get(k)}
     if diff:

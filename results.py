@@ -17,8 +17,13 @@ than the cell's, and `rebrac.py --grid` runs (their own table is the grid's grid
 Totals add the same rows on both sides: per domain, the rows on which every reward in the table has
 a score, beside the paper's sum over those rows ("k of n rows"). A score is bold when it is within
 BOLD_POINTS normalized points (5% of the 0-100 scale the paper reports) of its row's best IRL score.
-Figures: per-domain totals (Figure 1), learning curves with seed bands (Figures 2-3) and the score
-against the number of experts K (Figure 4).
+Figures: per-domain totals (Figure 1), learning curves with seed bands (Figures 2-3), the score
+against the number of experts K (Figure 4) and performance profiles.
+
+Statistics (rliable): per table and reward, the mean and IQM over its (dataset, seed) runs, P(X >
+OT) and P(X > oracle), and per dataset the difference of means, each with a 95% stratified-
+bootstrap interval (`tables/statistics.md`); from them the paper's five claims are decided by the
+README's rules (`tables/verdicts.md`). The bootstrap is seeded: a rerun writes the same bytes.
 """
 
 from __future__ import annotations
@@ -427,6 +432,326 @@ def write_tables(out: Path, all_tables: list[Table], excluded: list) -> list[Pat
     return written + [out / "tables" / "excluded.md"]
 
 
+# ----- statistics: rliable's stratified bootstrap, and the verdicts it gives -----
+# Agarwal et al. (2021), rliable: a run is one (dataset, seed) score; the bootstrap resamples the
+# seeds within each dataset (stratified), 95% percentile intervals. Every interval draws from its
+# own RandomState(CI_SEED), so a rerun writes the same bytes and adding a reward moves no other's.
+REPS = 2000  # bootstrap replications (rliable's own default for its performance profiles)
+CI_SEED = 0
+# Equivalence margin of "competitive" and "near the oracle", in normalized points (success-rate
+# points online): the tables' bold rule (BOLD_POINTS), 5% of the 0-100 scale the paper reports,
+# about the seed-to-seed std of an IQL score on D4RL's MuJoCo sets in the paper's tables.
+MARGIN = BOLD_POINTS
+LABELERS = ("ot", "temporalOT", "segMatch", "minDist")
+NAMES = {"oracle": "oracle", "ot": "OT", "temporalOT": "TemporalOT", "segMatch": "Seg-match"}
+NAMES["minDist"] = "Min-Dist"
+
+
+def cell_scores(runs: list[Run], table: tuple) -> dict[tuple[str, str], list[float]]:
+    """(dataset, reward) -> the table's avg4 scores, in seed order."""
+    cells = defaultdict(list)
+    for r in sorted(runs, key=lambda r: r.seed):
+        if r.table == table:
+            cells[(r.env, r.reward)].append(r.score)
+    return cells
+
+
+def score_matrices(cells: dict, rewards: tuple) -> tuple[list[str], dict[str, np.ndarray]]:
+    """reward -> (seeds, datasets) scores over the datasets that every one of `rewards` has, the
+    first n seeds of each cell (n: the fewest any of those cells has); none if a reward has none."""
+    envs = sorted({e for e, _ in cells if all((e, r) in cells for r in rewards)})
+    if not envs:
+        return [], {}
+    n = min(len(cells[(e, r)]) for e in envs for r in rewards)
+    matrix = lambda r: np.array([[cells[(e, r)][i] for e in envs] for i in range(n)])  # noqa: E731
+    return envs, {r: matrix(r) for r in rewards}
+
+
+@dataclass(frozen=True)
+class Estimate:
+    point: float
+    low: float  # the 95% interval
+    high: float
+
+    def __str__(self) -> str:
+        return f"{num(self.point)} [{num(self.low)}, {num(self.high)}]"
+
+
+def estimate(scores, func) -> Estimate:
+    """rliable's point estimate and 95% stratified-bootstrap interval of func(scores); a tuple of
+    matrices is resampled independently (two rewards' runs are not paired)."""
+    point, ci = seeded_intervals(scores, func)
+    return Estimate(float(np.ravel(point)[0]), *map(float, np.ravel(ci)))
+
+
+def seeded_intervals(scores, func) -> tuple[np.ndarray, np.ndarray]:
+    """rliable.library.get_interval_estimates of one entry, from RandomState(CI_SEED). rliable's
+    independent (two-sample) bootstrap draws from NumPy's global RNG, so that is seeded too for
+    the call and restored after; arch's warning that random_state is deprecated is silenced."""
+    import warnings
+
+    from rliable import library as rly  # imports seaborn and arch: only when statistics are made
+
+    saved = np.random.get_state()  # noqa: NPY002
+    np.random.seed(CI_SEED)  # noqa: NPY002
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", FutureWarning)
+            point, ci = rly.get_interval_estimates(
+                {"x": scores}, func, reps=REPS, random_state=np.random.RandomState(CI_SEED)
+            )
+    finally:
+        np.random.set_state(saved)  # noqa: NPY002
+    return point["x"], ci["x"]
+
+
+def aggregate_mean(x: np.ndarray) -> np.ndarray:
+    return np.array([np.mean(x)])
+
+
+def aggregate_iqm(x: np.ndarray) -> np.ndarray:
+    """The interquartile mean of all runs (rliable's metrics.aggregate_iqm)."""
+    from rliable import metrics
+
+    return np.array([metrics.aggregate_iqm(x)])
+
+
+def probability_of_improvement(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """P(X > Y) of runs x (n, datasets) and y (m, datasets): per dataset the share of (x, y) pairs
+    with x > y, ties counting half (the Mann-Whitney U / nm of rliable's
+    metrics.probability_of_improvement, tested equal), averaged over the datasets. Vectorized:
+    rliable's scipy call per dataset made results.py 40 s slower on the 88 committed runs."""
+    greater = (x[:, None, :] > y[None, :, :]).mean((0, 1))
+    ties = (x[:, None, :] == y[None, :, :]).mean((0, 1))
+    return np.array([np.mean(greater + 0.5 * ties)])
+
+
+def mean_difference(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    return np.array([np.mean(x) - np.mean(y)])
+
+
+@dataclass
+class Statistics:
+    """One table's aggregates: per reward over all its (dataset, seed) runs, and per dataset."""
+
+    table: Table
+    envs: dict[str, list[str]]  # reward -> the datasets its mean and IQM are over
+    runs: dict[str, int]  # reward -> its (dataset, seed) runs in them
+    seeds: dict[str, int]  # reward -> the seeds per dataset used (the fewest any cell has)
+    mean: dict[str, Estimate]
+    iqm: dict[str, Estimate]
+    improvement: dict[tuple[str, str], Estimate]  # (X, Y) -> P(X > Y)
+    difference: dict[tuple[str, str], Estimate]  # (X, Y) -> mean(X) - mean(Y), all datasets
+    per_dataset: dict[tuple[str, str, str], Estimate]  # (env, X, Y) -> mean(X) - mean(Y)
+
+
+def statistics(t: Table, runs: list[Run]) -> Statistics:
+    cells = cell_scores(runs, (t.learner, t.k, t.steps))
+    present = [m for m in METHODS if any(r == m for _, r in cells)]
+    st = Statistics(t, {}, {}, {}, {}, {}, {}, {}, {})
+    for m in present:
+        envs, x = score_matrices(cells, (m,))
+        st.envs[m], st.runs[m], st.seeds[m] = envs, x[m].size, x[m].shape[0]
+        st.mean[m], st.iqm[m] = estimate(x[m], aggregate_mean), estimate(x[m], aggregate_iqm)
+    for base in ("ot", "oracle"):
+        for m in present:
+            if m == base or base not in present or m not in LABELERS:
+                continue
+            envs, x = score_matrices(cells, (m, base))
+            if not envs:
+                continue
+            st.improvement[(m, base)] = estimate((x[m], x[base]), probability_of_improvement)
+            st.difference[(m, base)] = estimate((x[m], x[base]), mean_difference)
+            for i, env in enumerate(envs):
+                pair = (x[m][:, i : i + 1], x[base][:, i : i + 1])
+                st.per_dataset[(env, m, base)] = estimate(pair, mean_difference)
+    for m in LABELERS:  # claim 1: Seg-match against every other labeler
+        if m != "segMatch" and {m, "segMatch"} <= set(present):
+            envs, x = score_matrices(cells, ("segMatch", m))
+            if envs:
+                st.difference[("segMatch", m)] = estimate((x["segMatch"], x[m]), mean_difference)
+    return st
+
+
+def k_differences(k1: Table, kn: Table, runs: list[Run]) -> dict[str, Estimate]:
+    """reward -> mean(K = n) - mean(K = 1) over the datasets run at both K (Fig. 4's claim)."""
+    one, many = (cell_scores(runs, (t.learner, t.k, t.steps)) for t in (k1, kn))
+    out = {}
+    for m in LABELERS:
+        envs = sorted({e for e, r in many if r == m and (e, m) in one})
+        if envs:
+            n = min(min(len(one[(e, m)]), len(many[(e, m)])) for e in envs)
+            x = np.array([[many[(e, m)][i] for e in envs] for i in range(n)])
+            y = np.array([[one[(e, m)][i] for e in envs] for i in range(n)])
+            out[m] = estimate((x, y), mean_difference)
+    return out
+
+
+# ----- the paper's five claims, decided by rules fixed before the runs they judge (README) -----
+REPRODUCES, DOES_NOT, CANNOT_TELL = "reproduces", "does not reproduce", "cannot tell"
+
+
+def above(e: Estimate, bound: float) -> bool:
+    return e.low > bound
+
+
+def below(e: Estimate, bound: float) -> bool:
+    return e.high < bound
+
+
+def all_of(parts: list[str]) -> str:
+    """A claim made of parts: reproduces if every part does, does not if any part does not."""
+    if DOES_NOT in parts:
+        return DOES_NOT
+    return REPRODUCES if parts and all(p == REPRODUCES for p in parts) else CANNOT_TELL
+
+
+def decide(good: bool, bad: bool) -> str:
+    return REPRODUCES if good else DOES_NOT if bad else CANNOT_TELL
+
+
+def claim_1(st: Statistics) -> tuple[str, str] | None:
+    """Seg-match is the best or competitive: for every other labeler Y, the interval of
+    mean(Seg-match) - mean(Y) lies above -MARGIN; does not if one lies below -MARGIN."""
+    diffs = {y: st.difference.get(("segMatch", y)) for y in LABELERS if y != "segMatch"}
+    if None in diffs.values():
+        return None
+    parts = [decide(above(e, -MARGIN), below(e, -MARGIN)) for e in diffs.values()]
+    shown = ", ".join(f"− {NAMES[y]} {e}" for y, e in diffs.items())
+    return all_of(parts), f"mean(Seg-match) {shown}"
+
+
+def claim_2(st: Statistics) -> tuple[str, str] | None:
+    """Min-Dist does well offline: the interval of P(Min-Dist > OT) lies above 0.5 (below: not)."""
+    e = st.improvement.get(("minDist", "ot"))
+    if e is None:
+        return None
+    return decide(above(e, 0.5), below(e, 0.5)), f"P(Min-Dist > OT) {e}"
+
+
+def claim_3(st: Statistics) -> tuple[str, str] | None:
+    """IRL rewards come near the oracle: for every labeler X, the interval of mean(X) - mean(oracle)
+    lies above -MARGIN; does not if one lies below -MARGIN."""
+    diffs = {x: st.difference.get((x, "oracle")) for x in LABELERS}
+    if None in diffs.values():
+        return None
+    parts = [decide(above(e, -MARGIN), below(e, -MARGIN)) for e in diffs.values()]
+    shown = ", ".join(f"{NAMES[x]} {e}" for x, e in diffs.items())
+    return all_of(parts), f"mean(X) − mean(oracle): {shown}"
+
+
+def claim_4(diffs: dict[str, Estimate]) -> tuple[str, str] | None:
+    """Temporal alignment holds up with K while OT and Min-Dist decline: the intervals of
+    mean(K) - mean(K = 1) lie above -MARGIN for Seg-match and TemporalOT and below 0 for OT and
+    Min-Dist; does not if one of the first lies below -MARGIN or one of the second above 0."""
+    if set(diffs) != set(LABELERS):
+        return None
+    parts = [decide(above(diffs[m], -MARGIN), below(diffs[m], -MARGIN)) for m in ("segMatch",
+             "temporalOT")] + [decide(below(diffs[m], 0), above(diffs[m], 0)) for m in ("ot",
+             "minDist")]  # fmt: skip
+    shown = ", ".join(f"{NAMES[m]} {diffs[m]}" for m in LABELERS)
+    return all_of(parts), f"mean(K) − mean(K = 1): {shown}"
+
+
+def claim_5(st: Statistics) -> tuple[str, str] | None:
+    """Online, Seg-match ≈ TemporalOT ≫ OT and Min-Dist fails: P(Seg-match > OT) above 0.5
+    (below: not); mean(Seg-match) - mean(TemporalOT) inside ±MARGIN (wholly outside: not); the
+    mean success of Min-Dist below MARGIN (above: not)."""
+    p, d = st.improvement.get(("segMatch", "ot")), st.difference.get(("segMatch", "temporalOT"))
+    fail = st.mean.get("minDist")
+    if None in (p, d, fail):
+        return None
+    parts = [decide(above(p, 0.5), below(p, 0.5)),
+             decide(above(d, -MARGIN) and below(d, MARGIN), below(d, -MARGIN) or above(d, MARGIN)),
+             decide(below(fail, MARGIN), above(fail, MARGIN))]  # fmt: skip
+    shown = f"P(Seg-match > OT) {p}; mean(Seg-match) − mean(TemporalOT) {d}; Min-Dist's mean {fail}"
+    return all_of(parts), shown
+
+
+CLAIMS = {
+    1: "Seg-match is the best or competitive overall (Table 2, Fig. 1)",
+    2: "Min-Dist does well offline, above OT (Table 2)",
+    3: "IRL rewards come near the oracle (Table 2)",
+    4: "temporal alignment holds up with K while OT and Min-Dist decline (Fig. 4)",
+    5: "online, Seg-match ≈ TemporalOT ≫ OT and Min-Dist fails (Table 12)",
+}
+
+
+def verdicts(all_tables: list[Table], all_stats: dict[str, Statistics], runs: list[Run]) -> list:
+    """(table heading, [(claim, verdict, evidence)]) per learner and budget: claims 1-3 offline,
+    4 where the same learner and budget ran at K > 1, 5 online."""
+    out = []
+    for t in all_tables:
+        if t.k != 1:
+            continue
+        st, found = all_stats[t.name], []
+        if t.learner.startswith("drqv2"):
+            found.append((5, claim_5(st)))
+        else:
+            found += [(1, claim_1(st)), (2, claim_2(st)), (3, claim_3(st))]
+            for kn in (u for u in all_tables if (u.learner, u.steps) == (t.learner, t.steps)):
+                if kn.k != 1:
+                    found.append((4, claim_4(k_differences(t, kn, runs))))
+        rows = [(c, *v) for c, v in found if v is not None]
+        if rows:
+            out.append((f"{t.learner}, {budget(t.steps)} steps", rows))
+    return out
+
+
+def verdicts_markdown(found: list) -> str:
+    lines = ["# The paper's claims, decided by the README's rules (results.py)", "",
+             f"95% stratified-bootstrap intervals (rliable, {REPS} replications, seed "
+             f"{CI_SEED}) over each table's (dataset, seed) runs; margin {MARGIN:g} normalized "
+             "points."]  # fmt: skip
+    for heading, rows in found:
+        lines += ["", f"## {heading}", ""]
+        lines += [f"- Claim {c} ({heading}), {CLAIMS[c]}: *{verdict}*; {shown}."
+                  for c, verdict, shown in rows]  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
+def statistics_markdown(st: Statistics) -> str:
+    t = st.table
+    lines = [f"## {t.learner}, K = {t.k}, {budget(t.steps)} steps", "",
+             "| reward | datasets | runs | mean [95% CI] | IQM [95% CI] | P(X > OT) | "
+             "P(X > oracle) |", "|---|---|---|---|---|---|---|"]  # fmt: skip
+    for m in st.mean:
+        p_ot, p_or = st.improvement.get((m, "ot")), st.improvement.get((m, "oracle"))
+        lines.append(f"| {NAMES.get(m, m)} | {len(st.envs[m])} | {st.runs[m]} | {st.mean[m]} | "
+                     f"{st.iqm[m]} | {p_ot or ''} | {p_or or ''} |")  # fmt: skip
+    pairs = sorted({(x, y) for _, x, y in st.per_dataset}, key=lambda p: (p[1] != "ot", p))
+    if pairs:
+        lines += ["", "Per dataset, mean(X) − mean(Y) over seeds [95% CI]:", ""]
+        heads = " | ".join(f"{NAMES[x]} − {NAMES[y]}" for x, y in pairs)
+        lines.append(f"| dataset | {heads} |")
+        lines.append("|---|" + "---|" * len(pairs))
+        for env in sorted({e for e, _, _ in st.per_dataset}):
+            cells = [str(st.per_dataset.get((env, x, y), "")) for x, y in pairs]
+            lines.append(f"| {row_label(env)} | " + " | ".join(cells) + " |")
+        widths = [e.high - e.low for e in st.per_dataset.values()]
+        n = min(st.seeds.values())
+        lines += ["", f"Median width of these intervals: {num(float(np.median(widths)))} points, "
+                  f"from {n} seed(s) per cell. A cell of n seeds has only C(2n − 1, n) distinct "
+                  f"bootstrap resamples ({math.comb(2 * n - 1, n)} here), so with few seeds "
+                  "these intervals are narrower than a true 95% one (they under-cover): they "
+                  "describe the seeds that ran, they are not a test."]  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
+def write_statistics(out: Path, all_tables: list[Table], runs: list[Run]) -> list[Path]:
+    """tables/statistics.md (every table's intervals) and tables/verdicts.md (the claims)."""
+    all_stats = {t.name: statistics(t, runs) for t in all_tables}
+    text = "# Aggregates with 95% stratified-bootstrap intervals (rliable)\n\n"
+    text += (f"{REPS} replications, seed {CI_SEED}; a run is one (dataset, seed) avg4 score. "
+             "IQM: the interquartile mean. P(X > Y): the probability that a run of X scores above "
+             "a run of Y on the same dataset, averaged over datasets.\n\n")  # fmt: skip
+    text += "\n".join(statistics_markdown(st) for st in all_stats.values())
+    paths = [out / "tables" / "statistics.md", out / "tables" / "verdicts.md"]
+    atomic_write(paths[0], text)
+    atomic_write(paths[1], verdicts_markdown(verdicts(all_tables, all_stats, runs)))
+    return paths
+
+
 # ----- figures -----
 def write_figures(out: Path, all_tables: list[Table], runs: list[Run]) -> list[Path]:
     import matplotlib
@@ -441,6 +766,7 @@ def write_figures(out: Path, all_tables: list[Table], runs: list[Run]) -> list[P
             written.append(_bars(plt, folder, t))
         if t.k == 1:
             written.append(_curves(plt, folder, t, runs))
+        written.append(_profile(plt, folder, t, runs))
     for learner_, steps in sorted({(t.learner, t.steps) for t in all_tables}):
         same = [t for t in all_tables if (t.learner, t.steps) == (learner_, steps)]
         if len(same) > 1:
@@ -518,6 +844,28 @@ def _versus_k(plt, folder: Path, same: list[Table]) -> Path:
     return _save(plt, fig, folder / f"{same[0].learner}_{budget(same[0].steps)}_versus_K.png")
 
 
+def _profile(plt, folder: Path, t: Table, runs: list[Run]) -> Path:
+    """Performance profiles (rliable): the fraction of (dataset, seed) runs scoring above τ, per
+    reward, with its 95% stratified-bootstrap band."""
+    from rliable import library as rly
+
+    cells = cell_scores(runs, (t.learner, t.k, t.steps))
+    top = max(max(v) for v in cells.values())
+    taus = np.linspace(min(0.0, min(min(v) for v in cells.values())), max(top, 1.0), 101)
+    fig, ax = plt.subplots(figsize=(4.8, 3.4))
+    for m in [m for m in METHODS if any(r == m for _, r in cells)]:
+        _, x = score_matrices(cells, (m,))
+        point, ci = seeded_intervals(x[m], lambda s: rly.score_distributions(s, taus))
+        ax.plot(taus, point, label=f"{NAMES[m]} ({x[m].size} runs)")
+        ax.fill_between(taus, ci[0], ci[1], alpha=0.2)
+    ax.set_xlabel("normalized score τ" if not t.learner.startswith("drqv2") else "success rate τ")
+    ax.set_ylabel("fraction of runs with score > τ")
+    title = f"{t.learner}, K = {t.k}, {budget(t.steps)} steps: performance profile"
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7)
+    return _save(plt, fig, folder / f"{t.name}_profile.png")
+
+
 def _save(plt, fig, path: Path) -> Path:
     fig.tight_layout()
     tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.png")
@@ -542,6 +890,7 @@ def main(argv: list[str] | None = None) -> list[Path]:
         raise UsageError(f"no finished summary.json under {out} ({len(excluded)} left out)")
     all_tables = tables(runs, excluded, load_paper())
     written = write_tables(out, all_tables, excluded)
+    written += write_statistics(out, all_tables, runs)
     written += [] if args.no_figures else write_figures(out, all_tables, runs)
     for path in written:
         print(path)

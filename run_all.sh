@@ -19,7 +19,7 @@ ROOT=$(pwd)
 
 SUITE=offline ALGOS="" ENVS="" REWARDS="" SEEDS="" STEPS="" EXPERTS="" OUT=results METRIC="" OBS=""
 SUITE_SET="" OUT_SET="" JOBS=1 DRY=0 LAUNCHER=local QUICK=0 STACK=0 COMPILE=0
-EVAL_EVERY="" EVAL_EPISODES="" PYTHON=${PYTHON:-python} PARTITION="" TIME="" CPUS=1 MEM="" GRES=""
+EVAL_EVERY="" EVAL_EPISODES="" PYTHON=${PYTHON:-} PARTITION="" TIME="" CPUS=1 MEM="" GRES=""
 
 usage() {
   sed -n '2,15p' "$0" | sed 's/^# \{0,1\}//'
@@ -166,8 +166,21 @@ for flag in --stack-seeds:$STACK --compile:$COMPILE; do
   [ "${ALGOS:-iql}" = iql ] || note "${flag%%:*}: applied to the IQL lines only"
 done
 
+# ----- the project's environment, in every mode -----
+# $PYTHON when the caller names one; else the activated venv; else $VENV (default .venv), set up
+# by setup_env.sh (as run_tests.sh does) when it is missing. A missing package is one line.
+if [ -z "$PYTHON" ]; then
+  if [ -z "${VIRTUAL_ENV:-}" ]; then . ./setup_env.sh || exit 2; fi
+  PYTHON=python
+fi
+MISSING=$("$PYTHON" -c 'import importlib.util as u
+need = "torch numpy scipy h5py gymnasium mujoco metaworld tyro tensorboard tqdm matplotlib"
+print(" ".join(m for m in need.split() if u.find_spec(m) is None))' 2>&1) \
+  || die "cannot run '$PYTHON' (${MISSING##*$'\n'})"
+[ -z "$MISSING" ] || die "the Python in use ($(command -v "$PYTHON")) lacks $MISSING: install" \
+  "the project into it (pip install torch==2.13.0 && pip install -e .)"
+
 if [ "$QUICK" = 1 ]; then  # smoke scale: the local hopper set, every reward, a short budget
-  if [ -z "${VIRTUAL_ENV:-}" ] && [ "$DRY" = 0 ]; then . ./setup_env.sh || die "set-up failed"; fi
   [ -n "$OUT_SET" ] || OUT=results/quick  # apart from results/cpu-repro's committed runs
   SUITE=offline ALGOS=${ALGOS:-iql} ENVS=${ENVS:-hopper-medium-replay-local} SEEDS=${SEEDS:-1}
   QUICK_ONLINE_STEPS=${STEPS:-15000}
@@ -313,7 +326,7 @@ sbatch_script() {  # job-list path [file to count] -> the sbatch script of one a
   [ -z "$GRES" ] || echo "#SBATCH --gres=$GRES"
   echo "#SBATCH --output=$(dirname "$list")/slurm-%A_%a.log"
   echo "cd $ROOT"
-  echo "[ -f .venv/bin/activate ] && . .venv/bin/activate"
+  [ -z "${VIRTUAL_ENV:-}" ] || echo ". $(printf %q "$VIRTUAL_ENV/bin/activate")"
   echo "export OMP_NUM_THREADS=$CPUS MUJOCO_GL=\${MUJOCO_GL:-egl}"
   echo "eval \"\$(sed -n \"\$((SLURM_ARRAY_TASK_ID + 1))p\" $list)\""
 }

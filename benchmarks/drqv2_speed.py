@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import bookkeeping as bk  # noqa: E402
 import drqv2  # noqa: E402
 import online_data  # noqa: E402
 import otirl_min  # noqa: E402
@@ -91,6 +92,7 @@ def main() -> None:
     p.add_argument("--task", default="button-press-topdown-v3")
     p.add_argument("--updates", type=int, default=10)
     args = p.parse_args()
+    print(bk.machine_line())
     torch.set_num_threads(1)
     sim, render = env_rates(args.task)
     print(f"env: {sim:.0f} agent steps/s ({2 * sim:.0f} env steps/s), {render:.0f} with frames")

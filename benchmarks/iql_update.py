@@ -472,4 +472,5 @@ def func_comparison(cfg: Config) -> dict:
 
 if __name__ == "__main__":
     config = tyro.cli(Config)
+    print(bk.machine_line())
     func_comparison(config) if config.func else main(config)

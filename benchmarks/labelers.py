@@ -20,6 +20,7 @@ import numpy as np
 import ot
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # works uninstalled too
+import bookkeeping as bk  # noqa: E402
 import otirl_min as om  # noqa: E402
 
 
@@ -80,6 +81,7 @@ def main() -> None:
     p.add_argument("--d", type=int, default=17)
     p.add_argument("--ot-trajs", type=int, default=10)
     args = p.parse_args()
+    print(bk.machine_line())
     trajs = synthetic_trajectories(args.n_trajs, args.T, args.d, seed=0)
     expert = synthetic_trajectories(1, args.T, args.d, seed=1)[0]
     n_trans = args.n_trajs * args.T

@@ -222,4 +222,6 @@ def main(cfg: Config) -> dict:
 
 
 if __name__ == "__main__":
-    main(tyro.cli(Config))
+    config = tyro.cli(Config)
+    print(bk.machine_line())
+    main(config)

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import bookkeeping as bk  # noqa: E402
 import offline_data  # noqa: E402
 import otirl_min as om  # noqa: E402
 
@@ -79,6 +80,7 @@ def main():
     p.add_argument("--rewards", nargs="+", default=["segMatch", "minDist", "temporalOT", "ot"])
     p.add_argument("--load", action="store_true")
     args = p.parse_args()
+    print(bk.machine_line())
     if args.load:
         time_load()
     data = synthetic_dataset()

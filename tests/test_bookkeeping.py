@@ -98,6 +98,16 @@ def test_a_failed_atomic_write_keeps_the_old_file_and_leaves_no_temporary(tmp_pa
     assert path.read_text() == "old" and sorted(p.name for p in tmp_path.iterdir()) == [path.name]
 
 
+def test_recorded_paths_are_relative_below_the_working_directory(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert bk.recorded_path(str(tmp_path / "results" / "x")) == "results/x"
+    assert bk.recorded_path(str(tmp_path)) == "."
+    assert bk.recorded_path("results/x") == "results/x" and bk.recorded_path(None) is None
+    assert bk.recorded_path("/elsewhere/data.hdf5") == "/elsewhere/data.hdf5"  # as given
+    config = bk.config_of(bk.OfflineFlags(out=str(tmp_path / "r"), dataset=str(tmp_path / "d")))
+    assert config["out"] == "r" and config["dataset"] == "d"
+
+
 def test_a_run_folder_holds_one_configuration(tmp_path):
     run = tmp_path / "env__algo__ot__0"
     bk.claim_run_dir(run, Args())  # a fresh folder

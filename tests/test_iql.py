@@ -369,8 +369,14 @@ def test_compiled_losses_equal_eager_ones():
 
 
 # ----- the numbers and the run folder's rules (issue 21: the bookkeeping moved, no number moved)
-# A tiny stacked run's first losses and scores, recorded bit for bit from iql.py before it moved
-# onto bookkeeping.py (commit 217688c); a reshaping of the file must reproduce them exactly.
+# A tiny stacked run's first losses and scores, recorded from iql.py before it moved onto
+# bookkeeping.py (commit 217688c) on an Intel Xeon (AVX-512). Another CPU or kernel path rounds
+# differently: ATEN_CPU_CAPABILITY=default moves them by up to 4.1e-6 (relative), an AMD EPYC
+# (AVX2) by 3.5e-6, while a one-term change of a loss moves them by 1e-4 or more (td_target
+# without the mask: 9.9e-5 on seed 1's critic loss; the mean instead of the sum of the two
+# critics' MSEs: 0.5). RECORDED_REL lies between the two. Exactness that is a property of the
+# code (resume, the same seed twice) is tested where both sides run in one test.
+RECORDED_REL = 2e-5
 OLD_CODE_NUMBERS = [
     ({"value_loss": 0.051752179861068726, "actor_loss": 2.0756123065948486,
       "critic_loss": 71287.6484375, "advantage": -0.3179381489753723},
@@ -387,11 +393,29 @@ def tiny_args(tiny: Path, out: Path, **kw) -> iql.Args:
     return iql.Args(**{**base, **kw})
 
 
-def test_numbers_equal_the_old_codes_bit_for_bit(tiny, tmp_path):
+@pytest.mark.recorded
+def test_numbers_equal_the_old_codes(tiny, tmp_path):
     result = iql.main(tiny_args(tiny, tmp_path, reward="segMatch", seeds=(0, 1)))
-    got = [(r["first_losses"], [s["normalized_score"] for s in r["normalized_scores"]])
-           for r in result]  # fmt: skip
-    assert got == OLD_CODE_NUMBERS
+    for r, (losses, scores) in zip(result, OLD_CODE_NUMBERS, strict=True):
+        assert r["first_losses"] == pytest.approx(losses, rel=RECORDED_REL, abs=0)
+        got = [s["normalized_score"] for s in r["normalized_scores"]]
+        assert got == pytest.approx(scores, rel=RECORDED_REL, abs=0)
+
+
+def test_run_records_hold_no_machine_path(tiny, tmp_path, monkeypatch):
+    """Paths below the working directory are recorded relative to it, absolute as given or not."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "data").mkdir()
+    (tmp_path / "data" / "tiny.hdf5").write_bytes(tiny.read_bytes())
+    iql.main(tiny_args(Path("data/tiny.hdf5"), tmp_path / "r", steps=20, eval_every=20))
+    folder = run_dir(tmp_path / "r", "oracle")
+    ckpt = torch.load(folder / "checkpoint.pt", weights_only=True)
+    for text in ((folder / "summary.json").read_text(), json.dumps(ckpt["config"])):
+        assert str(tmp_path) not in text
+        assert '"out": "r"' in text and '"dataset": "data/tiny.hdf5"' in text
+    resumed = iql.main(tiny_args(tmp_path / "data/tiny.hdf5", Path("r"), steps=20, eval_every=20,
+                                 resume=True))  # fmt: skip
+    assert resumed["config"]["dataset"] == "data/tiny.hdf5"  # the same file, named either way
 
 
 def test_a_run_folder_holds_one_configuration(tiny, tmp_path):

@@ -444,9 +444,12 @@ def test_resume_refuses_other_settings(tiny, tmp_path):
 
 # ----- the same numbers as before bookkeeping.py (issue 21) -----
 # Recorded from the code before the move to bookkeeping.py (commit 217688c) on the tiny dataset,
-# 40 updates, evaluations at 20 and 40 (this CPU and torch build; rel 1e-6 allows for another's
-# rounding, a changed update moves them far more). The full-size comparison (summary.json of a
-# 600-update hopper-medium-replay-local run, and resuming the old code's checkpoint) was bitwise.
+# 40 updates, evaluations at 20 and 40, on an Intel Xeon (AVX-512). The full-size comparison
+# (summary.json of a 600-update hopper-medium-replay-local run, and resuming the old code's
+# checkpoint) was bitwise. ATEN_CPU_CAPABILITY=default moves these numbers by up to 3.4e-7
+# (relative); dropping the actor's BC term moves them by 0.15 (OT) and 4.8 (TD3+BC). The
+# tolerance is iql's (tests/test_iql.py: RECORDED_REL, measured there).
+RECORDED_REL = 2e-5
 OLD_CODE = {
     "ot": ({"critic_loss": 116321.046875, "actor_loss": -0.055380187928676605},
            [1.2546904854931566, 1.273851852290312]),
@@ -455,14 +458,15 @@ OLD_CODE = {
 }  # fmt: skip
 
 
+@pytest.mark.recorded
 @pytest.mark.parametrize("name, kw", [("ot", {"reward": "ot"}),
                                       ("td3bc", {"reward": "oracle", "td3bc": True})])  # fmt: skip
 def test_first_losses_and_scores_are_the_old_codes(tiny, tmp_path, name, kw):
     summary = rebrac.main(small_args(tiny, tmp_path, steps=40, eval_every=20, **kw))
     losses, scores = OLD_CODE[name]
-    assert summary["first_losses"] == pytest.approx(losses, rel=1e-6)
+    assert summary["first_losses"] == pytest.approx(losses, rel=RECORDED_REL, abs=0)
     assert [s["normalized_score"] for s in summary["normalized_scores"]] == pytest.approx(
-        scores, rel=1e-6
+        scores, rel=RECORDED_REL, abs=0
     )
 
 

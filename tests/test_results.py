@@ -9,6 +9,9 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
+import pytest
+
 import results
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -205,3 +208,66 @@ def test_paper_rows_and_numbers():
     assert (
         results.num(0.3) == "0.3" and results.num(0.034) == "0.034" and results.num(12.34) == "12.3"
     )
+
+
+# ----- statistics (rliable) and the verdicts -----
+def test_bootstrap_on_a_hand_made_case():
+    """One dataset, seeds [0, 10]: the resampled means are 0, 5 or 10 (1/4, 1/2, 1/4), so the
+    95% percentile interval is [0, 10]; identical seeds give a point."""
+    e = results.estimate(np.array([[0.0], [10.0]]), results.aggregate_mean)
+    assert (e.point, e.low, e.high) == (5.0, 0.0, 10.0)
+    e = results.estimate(np.array([[3.0], [3.0], [3.0]]), results.aggregate_iqm)
+    assert (e.point, e.low, e.high) == (3.0, 3.0, 3.0)
+    # the same inputs give the same interval, whatever ran before (seeded, global RNG restored)
+    x = np.array([[1.0, 4.0], [2.0, 8.0], [6.0, 5.0]])
+    first = results.estimate((x, x[::-1] + 1), results.mean_difference)
+    np.random.seed(123)  # noqa: NPY002
+    assert results.estimate((x, x[::-1] + 1), results.mean_difference) == first
+    assert np.random.randint(1000) == np.random.RandomState(123).randint(1000)  # noqa: NPY002
+
+
+def test_probability_of_improvement_is_rliables():
+    from rliable import metrics
+
+    rng = np.random.default_rng(0)
+    x, y = rng.integers(0, 4, (3, 5)).astype(float), rng.integers(0, 4, (4, 5)).astype(float)
+    ours = results.probability_of_improvement(x, y)[0]
+    assert ours == pytest.approx(metrics.probability_of_improvement(x, y), abs=1e-12)
+    assert results.probability_of_improvement(x, x)[0] == 0.5  # identical score sets
+    assert results.estimate((x, x.copy()), results.probability_of_improvement).point == 0.5
+    assert results.probability_of_improvement(x + 10, x)[0] == 1.0
+
+
+def verdict_fixture(out: Path, segmatch_shift: float) -> str:
+    """Two datasets x 3 seeds x the five rewards; Seg-match's scores shifted by segmatch_shift."""
+    base = {"oracle": 60, "ot": 50, "temporalOT": 52, "segMatch": 51, "minDist": 49}
+    for env_i, env in enumerate(("hopper-medium-v2", "walker2d-medium-v2")):
+        for reward, level in base.items():
+            for seed in range(3):
+                score = level + env_i + seed + (segmatch_shift if reward == "segMatch" else 0)
+                fixture_summary(out, "iql", env, reward, seed, [score] * 4)
+    results.main(["--out", str(out), "--no-figures"])
+    return (out / "tables" / "verdicts.md").read_text()
+
+
+def claim_line(text: str, claim: int) -> str:
+    return next(line for line in text.splitlines() if line.startswith(f"- Claim {claim} "))
+
+
+def test_verdicts_flip_when_scores_move_past_the_margin(tmp_path):
+    level = claim_line(verdict_fixture(tmp_path / "a", 0.0), 1)  # Seg-match within 1 of all
+    assert "*reproduces*" in level
+    far = verdict_fixture(tmp_path / "b", -results.MARGIN - 4)  # 8 below TemporalOT
+    assert "*does not reproduce*" in claim_line(far, 1)
+    near = claim_line(verdict_fixture(tmp_path / "c", -results.MARGIN + 1), 1)  # 5 below: the edge
+    assert "*cannot tell*" in near
+    text = (tmp_path / "a" / "tables" / "verdicts.md").read_text()
+    assert "*does not reproduce*" in claim_line(text, 3)  # every labeler 8-11 below the oracle
+
+
+def test_readme_verdicts_are_the_computed_ones():
+    """The README's verdict lines are tables/verdicts.md's of the committed runs, word for word."""
+    computed = (ROOT / "results" / "cpu-repro" / "tables" / "verdicts.md").read_text()
+    readme = (ROOT / "README.md").read_text()
+    lines = [line for line in computed.splitlines() if line.startswith("- Claim ")]
+    assert lines and all(line in readme for line in lines)

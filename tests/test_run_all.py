@@ -25,10 +25,11 @@ def run_all(*flags: str, env: dict | None = None, timeout: float = 600):
 
 
 def fake_python(tmp_path: Path, body: str) -> str:
-    """A stand-in for `python` in the job lines: results.py goes to the real interpreter, a
-    learner's command line runs `body` (bash, with the learner's flags in $@)."""
+    """A stand-in for `python` in the job lines: results.py, run_plan.py and run_all.sh's own
+    `-c` checks go to the real interpreter, a learner's command line runs `body` (bash, with the
+    learner's flags in $@)."""
     stub = tmp_path / "fake_python"
-    real = f'case "$1" in results.py|run_plan.py) exec {sys.executable} "$@" ;; esac'
+    real = f'case "$1" in results.py|run_plan.py|-c) exec {sys.executable} "$@" ;; esac'
     stub.write_text(f"#!/usr/bin/env bash\n{real}\n{body}\n")
     stub.chmod(0o755)
     return str(stub)
@@ -304,6 +305,54 @@ def alive(pid: int) -> bool:
         return Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0] != "Z"
     except FileNotFoundError:
         return False
+
+
+# ----- the project's environment, found in every mode (no activated venv needed) -----
+def new_shell(**env) -> dict:
+    """The environment of a new shell: no activated venv, no $PYTHON, the venv not on PATH."""
+    clean = {k: v for k, v in os.environ.items() if k not in ("VIRTUAL_ENV", "PYTHON")}
+    venv_bin = str(Path(sys.prefix) / "bin")
+    clean["PATH"] = os.pathsep.join(p for p in clean["PATH"].split(os.pathsep) if p != venv_bin)
+    return {**clean, **env}
+
+
+def run_all_in(env: dict, *flags: str, timeout: float = 600):
+    cmd = ["bash", str(ROOT / "run_all.sh"), *flags]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env)
+
+
+def test_run_all_uses_the_project_venv_without_an_activated_one(tmp_path):
+    if not (Path(sys.prefix) / ".installed").exists():
+        pytest.skip("this interpreter's venv was not made by setup_env.sh")
+    env = new_shell(VENV=sys.prefix, D4RL_DATASET_DIR=str(tmp_path / "d4rl"), OMP_NUM_THREADS="1")
+    flags = ["--envs", "hopper-medium-v2", "--rewards", "segMatch", "--seeds", "2"]
+    res = run_all_in(env, "--dry-run", "--suite", "offline", "--algo", "iql", *flags)
+    assert res.returncode == 0 and "Traceback" not in res.stderr, res.stderr
+    assert len(res.stdout.splitlines()) == 2 and res.stdout.startswith("python iql.py")
+    out = tmp_path / "r"  # a real (tiny) run, in that same new shell
+    res = run_all_in(env, "--envs", "hopper-medium-replay-local", "--rewards", "segMatch",
+                     "--seeds", "1", "--steps", "20", "--eval-every", "20", "--eval-episodes",
+                     "1", "--out", str(out))  # fmt: skip
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert (out / "hopper-medium-replay-local__iql__segMatch__0" / "summary.json").exists()
+
+
+@pytest.mark.slow
+def test_a_venv_without_the_project_is_one_line(tmp_path):
+    """A venv lacking the packages (here: a bare one), and a set-up that cannot install."""
+    bare = tmp_path / "bare"
+    subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(bare)], check=True)
+    (bare / ".installed").touch()
+    res = run_all_in(new_shell(VENV=str(bare)), "--dry-run", "--envs", "hopper-medium-v2")
+    err = res.stderr.strip().splitlines()
+    assert res.returncode == 2 and len(err) == 1 and "Traceback" not in res.stderr
+    assert "lacks torch" in err[0] and "pip install -e ." in err[0]
+    no_index = dict(PIP_NO_INDEX="1", PIP_FIND_LINKS=str(tmp_path / "none"),
+                    PIP_CONFIG_FILE=os.devnull)  # fmt: skip
+    res = run_all_in(new_shell(VENV=str(tmp_path / "new"), **no_index), "--dry-run")
+    err = [line for line in res.stderr.strip().splitlines() if not line.startswith("setting up")]
+    assert res.returncode == 2 and len(err) == 1, res.stderr
+    assert "could not set up" in err[0] and "README" in err[0]
 
 
 # ----- --quick, at a CI budget -----
