@@ -456,11 +456,13 @@ class Run(bk.OfflineRun):
         return self.seeds[0]
 
     def save(self) -> dict:
-        """The checkpoint and summary.json (with where the BC coefficients came from)."""
+        """The checkpoint and summary.json (with where the BC coefficients came from: the table
+        and the dataset whose entry they are, for a -local set the D4RL dataset it follows)."""
         nets = {name: getattr(self.agent, name).state_dict() for name in Agent.STATE}
         source = coefficients_source(self.args)  # Tables 9-10, CORL, the flags, ...
         return bk.save_seed_run(self.out, nets, self.buffer.labels, algo_name(self.args),
-                                coefficients_source=source)  # fmt: skip
+                                coefficients_source=source,
+                                coefficients_dataset=preset_key(self.info))  # fmt: skip
 
 
 @torch.no_grad()

@@ -314,10 +314,11 @@ def test_smoke_runs_in_process(tiny, tmp_path, kw, algo, source):
     d = tmp_path / f"{ENV}__{algo}__{kw['reward']}__0"
     summary = check_summary(d, kw["reward"], 100, 50, algo)
     assert result["normalized_scores"] == summary["normalized_scores"]
-    extra = {"coefficients_source"}  # where (actor_bc, critic_bc) came from
+    extra = {"coefficients_source", "coefficients_dataset"}  # where (actor_bc, critic_bc) are from
     progress = bk.new_progress({"labeling_seconds": 0})
     assert set(summary) == set(bk.score_summary("iql", iql.resolve(iql.Args()), progress)) | extra
     assert summary["coefficients_source"] == source
+    assert summary["coefficients_dataset"] == "hopper-medium"  # the config of hopper-medium-v2
 
 
 def test_oracle_rewards_are_the_datasets_own(tiny, tmp_path):
