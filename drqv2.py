@@ -91,7 +91,8 @@ class Args(bk.RunFlags):
     tau: float = 0.005  # Polyak rate of the target critic
     lr: float = 1e-4  # Adam, actor, critic and encoder
     feature_dim: int = 50
-    hidden_dim: int = 1024
+    hidden_dim: int | None = None  # width of the actor's and critics' MLPs (None: the preset's)
+    preset: Literal["paper", "cpu"] = "paper"  # paper: hidden 1024 (Table 13); cpu: hidden 256
     std_start: float = 0.4  # exploration std, linear in agent steps ...
     std_end: float = 0.0
     std_steps: int = 500_000  # ... over this many agent steps
@@ -103,10 +104,21 @@ class Args(bk.RunFlags):
     update_every: int = 2  # agent steps per update
 
 
+# DEVIATION: --preset cpu narrows the MLPs from Table 13's 1024 to 256 units, everything else
+# the paper's: the 1024-wide critic update is GEMM-bound at 282 ms on an AMD EPYC core (about
+# 14 env steps/s, 20 h per 1M-step run), the 256-wide one ~7x faster (benchmarks/drqv2_speed.py),
+# so a CPU reaches the paper's 1M env steps. Its runs are tagged -h256: a separate experiment.
+HIDDEN = {"paper": 1024, "cpu": 256}
+
+
 def algo_name(args: Args) -> str:
-    """drqv2, tagged -pixels / -resnet outside the default state mode (another experiment)."""
+    """drqv2, tagged -pixels / -resnet outside the default state mode and -h<width> with --preset
+    cpu (each another experiment; another --hidden-dim alone is recorded in the config)."""
     pixels = "-pixels" if args.obs == "pixels" else ""
-    return f"drqv2{pixels}" + ("-resnet" if args.cost_features == "resnet" else "")
+    name = f"drqv2{pixels}" + ("-resnet" if args.cost_features == "resnet" else "")
+    if args.preset == "cpu":
+        name += f"-h{HIDDEN['cpu'] if args.hidden_dim is None else args.hidden_dim}"
+    return name
 
 
 UsageError = bk.UsageError
@@ -127,6 +139,8 @@ def resolve(args: Args) -> Args:
     """Check every flag; the paper's -v2 task names become MetaWorld 3's -v3 ones."""
     with bk.data_errors():  # online_data's: unknown task, corrupt file, no ResNet-50 weights
         args = dataclasses.replace(args, task=online_data.v3_task(args.task))
+    if args.hidden_dim is None:
+        args = dataclasses.replace(args, hidden_dim=HIDDEN[args.preset])
     bk.check_flags(args, CHECKS)
     if args.nstep > (horizon := agent_horizon(args.task)):
         raise UsageError(f"--nstep must be <= {horizon} (the episode), got {args.nstep}")
@@ -486,12 +500,15 @@ def evaluate_and_save(run: Run) -> float:
     gif = run.dir / f"eval_{step}.gif" if args.capture_video and step >= args.steps else None
     t0 = time.perf_counter()
     policy = lambda obs, t: act(run.agent, obs, args, None)  # noqa: E731  (PAPER: deterministic)
-    result = online_data.evaluate(run.eval_env, policy, args.eval_episodes, args.seed, step, gif)
+    labeler = run.labeler if run.labeler.scale is not None or args.reward == "oracle" else None
+    result = online_data.evaluate(run.eval_env, policy, args.eval_episodes, args.seed, step, gif,
+                                  labeler)  # fmt: skip
     p["eval_seconds"] += time.perf_counter() - t0
     p["history"].append(result)
     p["next_eval"] += args.eval_every
-    run.writer.add_scalar("eval/success_rate", result["success_rate"], step)
-    run.writer.add_scalar("eval/mean_return", result["mean_return"], step)
+    for name in ("success_rate", "dense_return", "success_steps", "labeled_return"):
+        if name in result:
+            run.writer.add_scalar(f"eval/{name}", result[name], step)
     replay_file = save_checkpoint(run)
     p["replay_mb"] = round(replay_file.stat().st_size / 2**20, 2)
     bk.write_summary(run.dir / bk.SUMMARY, summary(run))

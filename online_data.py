@@ -123,8 +123,10 @@ class MetaWorld:
     def step(self, action: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, bool, bool]:
         """One agent step (ACTION_REPEAT raw steps, fewer at the horizon): observation, state,
         success flag after the step (the sparse oracle reward), done, success at the final step."""
+        self.dense_reward = 0.0  # MetaWorld's own (dense) reward of this agent step's raw steps
         for _ in range(ACTION_REPEAT):
-            state, _, _, _, info = self.env.step(np.clip(action, -1.0, 1.0))
+            state, reward, _, _, info = self.env.step(np.clip(action, -1.0, 1.0))
+            self.dense_reward += float(reward)
             self.t += 1
             if self.t == self.horizon:
                 break
@@ -162,10 +164,12 @@ def seed_of(*keys: int) -> int:
 # ===== Episodes =====
 def run_episode(env: MetaWorld, policy, seed: int, video: list | None = None) -> dict:
     """One episode of action = policy(observation, steps taken so far): observations (T + 1;
-    pixels: the newest frame of each stack), actions, next states (224 frames with large_frames)
-    and success flags of each step, "success" at the final step; video gets each step's frame."""
+    pixels: the newest frame of each stack), actions, next states (224 frames with large_frames),
+    success flags and MetaWorld's dense rewards of each step, "success" at the final step; video
+    gets each step's frame."""
     obs, state = env.reset(seed)
     record = {"obs": [env.frames[-1] if env.pixels else obs], "act": [], "next": [], "succ": []}
+    record["dense"] = []
     done, final_success = False, False
     while not done:
         action = policy(obs, len(record["act"]))
@@ -174,28 +178,37 @@ def run_episode(env: MetaWorld, policy, seed: int, video: list | None = None) ->
         record["act"].append(action)
         record["next"].append(env.frame(224) if env.large_frames else state)
         record["succ"].append(success)
+        record["dense"].append(env.dense_reward)
         if video is not None:
             video.append(env.frame().transpose(1, 2, 0))
     return {k: np.array(v) for k, v in record.items()} | {"success": final_success}
 
 
-def evaluate(env: MetaWorld, policy, episodes: int, seed: int, step: int, gif=None) -> dict:
-    """PAPER: success = the success flag at the final step, per episode; mean_return = successful
-    steps per episode. Seeds from (seed, step, episode); gif: the first episode is written there
-    (needs MetaWorld(video=True))."""
-    results, video = [], [] if gif else None
+def evaluate(env: MetaWorld, policy, episodes: int, seed: int, step: int, gif=None,
+             labeler=None) -> dict:  # fmt: skip
+    """PAPER: success = the success flag at the final step, per episode. Beside it, per episode
+    and averaged: MetaWorld's dense return (the task's own progress, which shows learning before
+    any success), the steps with the success flag up, and with `labeler` the labeled return (the
+    rewards the agent is trained on). Seeds from (seed, step, episode); gif: the first episode is
+    written there (needs MetaWorld(video=True))."""
+    rows, video = [], [] if gif else None
     for ep in range(episodes):
         episode = run_episode(env, policy, seed_of(seed, step, ep, 1), video if ep == 0 else None)
-        results.append((episode["success"], float(episode["succ"].sum())))
+        row = {"success": float(episode["success"]), "dense": float(episode["dense"].sum()),
+               "success_steps": float(episode["succ"].sum())}  # fmt: skip
+        if labeler is not None:
+            row["labeled"] = float(labeler(episode["next"], episode["succ"]).sum())
+        rows.append(row)
     if video:
         import imageio  # comes with metaworld
 
         imageio.mimsave(gif, video, duration=0.1)
-    return {
-        "step": step,
-        "success_rate": float(np.mean([s for s, _ in results])),
-        "mean_return": float(np.mean([r for _, r in results])),
-    }
+    mean = lambda k: float(np.mean([r[k] for r in rows]))  # noqa: E731
+    result = {"step": step, "success_rate": mean("success"), "dense_return": mean("dense"),
+              "success_steps": mean("success_steps")}  # fmt: skip
+    if labeler is not None:
+        result["labeled_return"] = mean("labeled")
+    return result | {"dense_returns": [r["dense"] for r in rows]}
 
 
 # ===== Expert demos =====

@@ -51,6 +51,7 @@ BOLD_POINTS = 5.0  # PAPER: bold marks the best; we bold within 5 points of it (
 NOT_RESULT = {"out", "dataset", "device", "resume", "threads", "log_every", "seed", "seeds"}
 NOT_RESULT |= {"compile", "grid", "grid_seeds", "capture_video", "demo_dir", "deterministic"}
 NOT_RESULT |= {"overwrite", "track", "wandb_project", "wandb_entity"}
+NOT_RESULT |= {"preset"}  # a preset is the values it resolves to (recorded too) and its algo tag
 DOMAINS = {"hopper": "MuJoCo", "halfcheetah": "MuJoCo", "walker2d": "MuJoCo", "pen": "Adroit"}
 DOMAINS |= {"door": "Adroit", "hammer": "Adroit", "relocate": "Adroit", "antmaze": "Antmaze"}
 # MetaWorld task -> the paper's row name (Table 12 writes the v2 names, basketball v3).

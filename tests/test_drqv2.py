@@ -111,6 +111,11 @@ def test_state_and_pixel_runs_are_tagged_apart():
     assert (
         drqv2.algo_name(drqv2.Args(obs="pixels", cost_features="resnet")) == "drqv2-pixels-resnet"
     )
+    # --preset cpu (hidden 256) and any other width: an experiment of its own, tagged -h<width>
+    cpu = drqv2.resolve(drqv2.Args(preset="cpu"))
+    assert cpu.hidden_dim == 256 and drqv2.algo_name(cpu) == "drqv2-h256"
+    assert drqv2.resolve(drqv2.Args()).hidden_dim == 1024  # the paper's (Table 13)
+    assert drqv2.algo_name(drqv2.Args(hidden_dim=512, preset="cpu")) == "drqv2-h512"
 
 
 def test_truncated_normal_stays_inside_and_clips_noise():
@@ -160,6 +165,10 @@ def test_smoke_runs_in_a_subprocess(obs, tmp_path):
     events.Reload()
     tags = set(events.Tags()["scalars"])
     assert {"losses/critic_loss", "losses/actor_loss", "charts/SPS", "eval/success_rate"} <= tags
+    assert {"eval/dense_return", "eval/labeled_return", "eval/success_steps"} <= tags
+    first = s["evaluations"][0]  # the task's own progress, beside success and the training reward
+    assert first["dense_return"] >= 0 and len(first["dense_returns"]) == TINY["eval_episodes"]
+    assert isinstance(first["labeled_return"], float) and "mean_return" not in first
     assert len(events.Scalars("charts/SPS")) == int(steps) // TINY["log_every"]
     again = subprocess.run(cmd, capture_output=True, text=True, timeout=300)  # one config a folder
     assert again.returncode == 2 and "--resume" in again.stderr and "Traceback" not in again.stderr

@@ -132,8 +132,14 @@ def test_run_episode_records_the_episode_and_evaluate_its_successes():
     again = online_data.run_episode(env, lambda obs, t: np.full(4, 0.5, np.float32), seed=3)
     np.testing.assert_array_equal(again["obs"], ep["obs"])
     assert online_data.seed_of(0, 5) == int(np.random.SeedSequence([0, 5]).generate_state(1)[0])
+    assert ep["dense"].shape == (T,) and np.all(ep["dense"] >= 0)  # MetaWorld's own reward
     result = online_data.evaluate(env, lambda obs, t: np.zeros(4, np.float32), 2, 0, 100)
-    assert result == {"step": 100, "success_rate": 0.0, "mean_return": 0.0}  # the arm stays put
+    assert (result["success_rate"], result["success_steps"]) == (0.0, 0.0)  # the arm stays put
+    assert result["dense_return"] == np.mean(result["dense_returns"]) > 0  # near, not at, the goal
+    assert "labeled_return" not in result
+    labeled = online_data.evaluate(env, lambda obs, t: np.zeros(4, np.float32), 2, 0, 100,
+                                   labeler=lambda states, succ: np.ones(len(succ)))  # fmt: skip
+    assert labeled["labeled_return"] == T and labeled["dense_return"] == result["dense_return"]
     env.close()
 
 
