@@ -21,8 +21,10 @@ run's bookkeeping (flag checks, run-folder lock, checkpoints, summary.json, Tens
   TemporalOT evaluates every 10k agent steps (20k env steps) x 100 episodes.
 - Rewards: transition t's reward is labeled from the state *after* the step (TemporalOT: agent
   state t+1 against expert state t); --reward oracle: MetaWorld's sparse success flag. Costs on
-  --cost-features state (39 dims, the goal zeroed as TemporalOT recorded demo states) or frozen
-  ImageNet ResNet-50 features of 224x224 frames (needs torchvision and its weights on disk).
+  --cost-features state (39 dims, the goal zeroed as TemporalOT recorded demo states), state-z
+  (those z-scored with the demos' mean and std: a DEVIATION, see online_data.StandardizedStates)
+  or frozen ImageNet ResNet-50 features of 224x224 frames (needs torchvision and its weights on
+  disk), compared by --metric (cosine, the paper's, or euclidean).
 - DEVIATION: the defaults (--obs state --cost-features state) are this project's CPU mode, not
   the paper's Table 12 experiment (PAPER App. B.2, Table 13: pixels, costs on ResNet-50 features
   of the frames): a pixel update takes seconds on this CPU and no pretrained weights can be
@@ -74,7 +76,8 @@ class Args(bk.RunFlags):
     task: str = "button-press-topdown-v3"  # MetaWorld v3 task (the paper's -v2 names are aliases)
     obs: Literal["state", "pixels"] = "state"  # policy input: 39-dim state, or 3 stacked frames
     reward: Literal["oracle", "ot", "temporalOT", "segMatch", "segWindow", "minDist"] = "segMatch"
-    cost_features: Literal["state", "resnet"] = "state"  # what the labelers compare
+    cost_features: Literal["state", "state-z", "resnet"] = "state"  # what the labelers compare
+    metric: Literal["cosine", "euclidean"] = "cosine"  # the labelers' distance (PAPER: cosine)
     seed: int = 0  # seeds torch, numpy, python and the env resets (not the demos)
     demo_seed: int = 0  # seeds the demos' episodes: PAPER, fixed per task for every --seed
     steps: int = 1_000_000  # environment steps (the paper's unit; 2 per agent step)
@@ -115,7 +118,8 @@ def algo_name(args: Args) -> str:
     """drqv2, tagged -pixels / -resnet outside the default state mode and -h<width> with --preset
     cpu (each another experiment; another --hidden-dim alone is recorded in the config)."""
     pixels = "-pixels" if args.obs == "pixels" else ""
-    name = f"drqv2{pixels}" + ("-resnet" if args.cost_features == "resnet" else "")
+    costs = {"state": "", "state-z": "-z", "resnet": "-resnet"}[args.cost_features]
+    name = f"drqv2{pixels}{costs}"  # (results.py adds -euclidean from the config's metric)
     if args.preset == "cpu":
         name += f"-h{HIDDEN['cpu'] if args.hidden_dim is None else args.hidden_dim}"
     return name
@@ -144,8 +148,8 @@ def resolve(args: Args) -> Args:
     bk.check_flags(args, CHECKS)
     if args.nstep > (horizon := agent_horizon(args.task)):
         raise UsageError(f"--nstep must be <= {horizon} (the episode), got {args.nstep}")
-    if args.reward == "oracle" and args.cost_features != "state":
-        raise UsageError("--cost-features only matters for the labelers, not --reward oracle")
+    if args.reward == "oracle" and (args.cost_features, args.metric) != ("state", "cosine"):
+        raise UsageError("--cost-features and --metric are the labelers', not --reward oracle's")
     for flag in ("out", "demo_dir"):  # the first existing folder on the way must be a folder
         path = Path(getattr(args, flag))
         there = next(p for p in (path, *path.parents) if p.exists())
@@ -491,7 +495,13 @@ def train_episode(run: Run) -> None:
     p["episodes"] += 1
     p["agent_steps"] += T
     p["env_steps"] += run.env.t
+    # The task's own progress per training episode, beside the labeled return it trained on
+    # (kept in the checkpoint's progress: the replay holds states, not MetaWorld's reward).
+    p.setdefault("episode_dense_returns", []).append(float(episode["dense"].sum()))
     run.writer.add_scalar("charts/episode_return", float(rewards.sum()), p["env_steps"])
+    run.writer.add_scalar(
+        "charts/episode_dense_return", float(episode["dense"].sum()), p["env_steps"]
+    )
     run.writer.add_scalar("charts/episode_success", float(episode["success"]), p["env_steps"])
 
 

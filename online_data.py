@@ -347,6 +347,23 @@ def state_features(states: np.ndarray) -> np.ndarray:
     return x
 
 
+Z_STD_FLOOR = 0.01  # state units (metres for positions): a demo-constant dim is not a blow-up
+
+
+class StandardizedStates:
+    """DEVIATION (--cost-features state-z): state_features z-scored per dimension with the demos'
+    mean and std, the std floored at Z_STD_FLOOR, so that every dimension's cost is in units of
+    the experts' own spread (raw-state cosine costs are tiny and barely discriminate). TemporalOT
+    compares ResNet-50 features of frames instead, which cannot be had here."""
+
+    def __init__(self, demo_states: list[np.ndarray]):
+        x = np.concatenate([state_features(d) for d in demo_states])
+        self.mean, self.std = x.mean(0), np.maximum(x.std(0), Z_STD_FLOOR)
+
+    def __call__(self, states: np.ndarray) -> np.ndarray:
+        return (state_features(states) - self.mean) / self.std
+
+
 class ResNetFeatures:
     """PAPER/TemporalOT: frozen ImageNet ResNet-50 (conv1 .. layer4, eval mode) on 224x224 frames,
     ImageNet-normalised, flattened to 2048 x 7 x 7 = 100352 dims. Only when torchvision and the
@@ -381,9 +398,11 @@ class Labeler:
 
     def __init__(self, args, demos: list[dict], scale: float | None = None):
         self.reward, self.scale = args.reward, scale
-        resnet = args.cost_features == "resnet"
-        self.features = ResNetFeatures() if resnet else state_features
+        self.metric = getattr(args, "metric", "cosine")
         key = "frames" if args.cost_features == "resnet" else "states"
+        self.features = {"resnet": ResNetFeatures, "state": lambda: state_features,
+                         "state-z": lambda: StandardizedStates([d["states"] for d in demos])}[
+            args.cost_features]()  # fmt: skip
         self.demos = [self.features(d[key]) for d in demos] if args.reward != "oracle" else []
 
     def __call__(self, next_states: np.ndarray, successes: np.ndarray) -> np.ndarray:
@@ -391,7 +410,8 @@ class Labeler:
         from state t + 1, TemporalOT's convention."""
         if self.reward == "oracle":
             return successes.astype(np.float32)
-        raw = otirl_min.online_episode_rewards(self.features(next_states), self.demos, self.reward)
+        raw = otirl_min.online_episode_rewards(self.features(next_states), self.demos, self.reward,
+                                               self.metric)  # fmt: skip
         if self.scale is None:
             self.scale = otirl_min.first_episode_scale(raw)  # PAPER App. B.1: fixed from now on
         return (self.scale * raw).astype(np.float32)

@@ -262,14 +262,18 @@ REPRO_ENVS="hopper-medium-replay-local,hopper-medium-local,walker2d-medium-repla
 REPRO_ENVS+="walker2d-medium-local"
 REPRO_TASK=door-open-v3  # online: one task on which the paper's OT, TemporalOT and Seg-match learn
 REPRO_REBRAC=hopper-medium-replay-local  # ReBRAC where IQL's OT, TemporalOT and Min-Dist collapse
-cpu_repro_jobs() {  # parts 1 (K = 1), 2 (K = 10), 3 (online), K = 10 extra, ReBRAC, halfcheetah
+# Online at --preset cpu: first short Seg-match runs whose replay buffers pick the cost space
+# (label_check.py); screening and the grid follow in the space it picks (README).
+REPRO_COST_TASKS="stick-push-v3 basketball-v3 door-lock-v3"
+cpu_repro_jobs() {  # parts 1-3, K = 10 extra, ReBRAC, the cost-check runs, halfcheetah
   local want e r k line rewards=${REWARDS:-oracle,ot,temporalOT,segMatch,minDist}
-  want=",$(expand_envs "${ENVS:-$REPRO_ENVS,halfcheetah-medium-local,$REPRO_TASK}"),"
+  want=",$(expand_envs "${ENVS:-$REPRO_ENVS,halfcheetah-medium-local,$REPRO_TASK,${REPRO_COST_TASKS// /,}}"),"
   for e in ${REPRO_ENVS//,/ } hopper-medium-replay-local/10 "$REPRO_TASK" \
-    walker2d-medium-replay-local/10 "$REPRO_REBRAC/rebrac" halfcheetah-medium-local; do
+    walker2d-medium-replay-local/10 "$REPRO_REBRAC/rebrac" costs halfcheetah-medium-local; do
     k=1
     [[ "$e" == */10 ]] && e=${e%/10} k=10
     if [[ "$e" == */rebrac ]]; then rebrac_repro_jobs "${e%/rebrac}" "$want"; continue; fi
+    if [ "$e" = costs ]; then cost_check_jobs "$want"; continue; fi
     [[ "$want" == *",$e,"* ]] || continue
     for r in ${rewards//,/ }; do
       [ "$k" = 1 ] || [ "$r" != oracle ] || continue  # K experts change no true reward
@@ -290,9 +294,18 @@ rebrac_repro_jobs() {  # dataset want -> ReBRAC, Table 6's tuned preset, seeds 0
   done
 }
 
-quick_online_job() {  # --quick: one short state-based MetaWorld run
+cost_check_jobs() {  # want -> Seg-match, seed 0, --preset cpu, on the cost-check tasks
+  local t line
+  for t in $REPRO_COST_TASKS; do
+    [[ "$1" == *",$t,"* ]] || continue
+    line=$(OBS=state job_line drqv2 "$t" segMatch 0 1)
+    echo "${line/ --compile/} --preset cpu"
+  done
+}
+
+quick_online_job() {  # --quick: one short state-based MetaWorld run, --preset cpu (hidden 256)
   local steps=${QUICK_ONLINE_STEPS:-15000}
-  local cmd="$PYTHON drqv2.py --task button-press-topdown-v3 --obs state --reward segMatch"
+  local cmd="$PYTHON drqv2.py --task button-press-topdown-v3 --obs state --preset cpu --reward segMatch"
   cmd+=" --seed 0 --out $OUT --threads 1 --steps $steps --eval-every $((steps / 2))"
   echo "$cmd --eval-episodes ${EVAL_EPISODES:-10}"
 }

@@ -4,7 +4,8 @@ Measures, on one thread: MetaWorld simulation (env steps/s, random actions), ren
 frames, labeling one finished episode against 2 demos (each reward), one DrQ-v2 update (state and
 pixels, fp32 and bf16 autocast), and the GEMM-only time of a state-mode update at the same shapes;
 then the env steps/s of a whole run in steady state (one update per 2 agent steps = 4 env steps)
-and the largest budget that fits in 2 hours on one core.
+and the largest budget that fits in 2 hours on one core. First, --preset paper (hidden 1024)
+against --preset cpu (hidden 256), alone and with the other core busy (--widths: only that).
 
 Example: OMP_NUM_THREADS=1 python benchmarks/drqv2_speed.py --task button-press-topdown-v3
 """
@@ -12,6 +13,8 @@ Example: OMP_NUM_THREADS=1 python benchmarks/drqv2_speed.py --task button-press-
 from __future__ import annotations
 
 import argparse
+import contextlib
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -51,8 +54,8 @@ def env_rates(task: str) -> tuple[float, float]:
     return rates[0], rates[1]
 
 
-def update_ms(obs: str, precision: str, updates: int) -> float:
-    args = drqv2.resolve(drqv2.Args(obs=obs))
+def update_ms(obs: str, precision: str, updates: int, preset: str = "paper") -> float:
+    args = drqv2.resolve(drqv2.Args(obs=obs, preset=preset))
     shape = (9, 84, 84) if obs == "pixels" else (39,)
     agent = drqv2.make_agent(shape, 4, args)
     replay = drqv2.Replay(args.buffer_size, 63, shape, 4, obs == "pixels")
@@ -87,15 +90,50 @@ def gemm_ms(batch: int = 512, hidden: int = 1024, feat: int = 50, act: int = 4) 
     return 1e3 * per_call(run, 10)
 
 
+@contextlib.contextmanager
+def other_core_busy(busy: bool):
+    """A one-thread GEMM loop in another process while the block runs (a second training job)."""
+    if not busy:
+        yield
+        return
+    loop = "import torch; torch.set_num_threads(1); a = torch.randn(512, 512)\nwhile True: a @ a"
+    proc = subprocess.Popen([sys.executable, "-c", loop])
+    time.sleep(2)  # its imports done
+    try:
+        yield
+    finally:
+        proc.kill()
+        proc.wait()
+
+
+def widths(sim: float, updates: int) -> None:
+    """--preset paper (hidden 1024) against --preset cpu (hidden 256), state mode, fp32: the
+    update, its GEMM bound and a run's steady env steps/s, alone and with the other core busy."""
+    for busy in (False, True):
+        with other_core_busy(busy):
+            for preset in ("paper", "cpu"):
+                hidden = drqv2.HIDDEN[preset]
+                ms, bound = update_ms("state", "fp32", updates, preset), gemm_ms(hidden=hidden)
+                steady = 1.0 / (1.0 / (2 * sim) + ms / 1e3 / 4)
+                other = "busy" if busy else "idle"
+                print(f"--preset {preset:5} (hidden {hidden:4}), other core {other}: update "
+                      f"{ms:6.1f} ms (GEMM bound {bound:5.1f}), ~{steady:.0f} env steps/s, "
+                      f"1M env steps ~{1e6 / steady / 3600:.1f} h")  # fmt: skip
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--task", default="button-press-topdown-v3")
     p.add_argument("--updates", type=int, default=10)
+    p.add_argument("--widths", action="store_true", help="only --preset paper against cpu")
     args = p.parse_args()
     print(bk.machine_line())
     torch.set_num_threads(1)
     sim, render = env_rates(args.task)
     print(f"env: {sim:.0f} agent steps/s ({2 * sim:.0f} env steps/s), {render:.0f} with frames")
+    widths(sim, args.updates)
+    if args.widths:
+        return
     demos = online_data.load_demos(args.task, 2, 0, "/tmp/otirl-demos", frames=False)
     feats = [online_data.state_features(d["states"]) for d in demos]
     episode = online_data.state_features(np.random.default_rng(0).normal(size=(63, 39)))

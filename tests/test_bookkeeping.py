@@ -131,6 +131,7 @@ def test_a_run_folder_holds_one_configuration(tmp_path):
     bk.release_run_dirs()
 
 
+@pytest.mark.slow
 def test_one_process_per_run_folder(tmp_path):
     run = tmp_path / "run"
     bk.claim_run_dir(run, Args())
@@ -181,6 +182,7 @@ def test_summary_is_strict_json(tmp_path):
     assert "NaN" not in path.read_text()
 
 
+@pytest.mark.slow
 def test_track_mirrors_tensorboard_to_wandb_offline(tmp_path, monkeypatch):
     pytest.importorskip("wandb")
     monkeypatch.setenv("WANDB_MODE", "offline")

@@ -130,6 +130,7 @@ def cli(out: Path, *extra: str) -> list[str]:
     return [sys.executable, str(ROOT / "drqv2.py"), "--out", str(out), *flags, *extra]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("obs", ["state", "pixels"])
 def test_smoke_runs_in_a_subprocess(obs, tmp_path):
     steps = "500" if obs == "state" else "250"
@@ -174,6 +175,7 @@ def test_smoke_runs_in_a_subprocess(obs, tmp_path):
     assert again.returncode == 2 and "--resume" in again.stderr and "Traceback" not in again.stderr
 
 
+@pytest.mark.slow
 def test_resume_continues_exactly(tmp_path, monkeypatch):
     args = drqv2.Args(
         task="button-press-topdown-v3",
@@ -216,6 +218,7 @@ def test_resume_continues_exactly(tmp_path, monkeypatch):
         (["--steps", "0"], "--steps must be >= 1"),
         (["--gamma", "1.5"], "gamma"),
         (["--reward", "oracle", "--cost-features", "resnet"], "oracle"),
+        (["--reward", "oracle", "--metric", "euclidean"], "not --reward oracle"),
         (["--std-steps", "0"], "--std-steps must be >= 1"),
         (["--std-start", "nan"], "--std-start must be"),
         (["--std-end", "-0.1"], "--std-end must be"),
@@ -251,6 +254,7 @@ def tiny_args(tmp_path, name: str, **kw) -> drqv2.Args:
     return drqv2.Args(reward="segMatch", demo_dir=str(tmp_path / "demos"), **kw)
 
 
+@pytest.mark.slow
 def test_a_kill_between_replay_and_checkpoint_resumes_exactly(tmp_path, monkeypatch):
     """The second save is killed after the replay file is written, before checkpoint.pt: the
     resume takes the older pair (the checkpoint names its replay file) and ends as the full run."""

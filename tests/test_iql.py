@@ -208,6 +208,7 @@ def assert_same_state(c1: dict, c2: dict) -> None:
     assert c1["scheduler"]["last_epoch"] == c2["scheduler"]["last_epoch"]
 
 
+@pytest.mark.slow
 def test_cli_smoke_and_resume_after_kill(tiny, tmp_path):
     """Command-line smoke run (segMatch) = the uninterrupted reference; a second run of the same
     seed is SIGKILLed after its first checkpoint and resumed: both must end bitwise equal."""
@@ -322,6 +323,7 @@ def test_polyak_update_moves_targets_by_tau():
         torch.testing.assert_close(t, 0.75 * b + 0.25 * p.detach())
 
 
+@pytest.mark.slow
 def test_stacked_seeds_write_single_seed_folders_and_resume_exactly(tiny, tmp_path, monkeypatch):
     args = iql.Args(env=ENV, dataset=str(tiny), out=str(tmp_path / "full"), seeds=(0, 1),
                     steps=200, eval_every=100, eval_episodes=1, eval_max_steps=20,
@@ -357,6 +359,7 @@ def test_stacked_seeds_write_single_seed_folders_and_resume_exactly(tiny, tmp_pa
         iql.main(dataclasses.replace(args, seeds=(2, 2)))
 
 
+@pytest.mark.slow
 def test_compiled_losses_equal_eager_ones():
     """--compile runs the same maths (torch.compile of the two loss computations)."""
     args = iql.resolve(iql.Args(steps=10, hidden_dims=(16, 16)))
@@ -427,6 +430,7 @@ def test_a_run_folder_holds_one_configuration(tiny, tmp_path):
     assert len(list(run_dir(tmp_path, "oracle").glob("events.out.tfevents.*"))) == 1
 
 
+@pytest.mark.slow
 def test_one_process_per_run_folder(tiny, tmp_path):
     holder = subprocess.Popen(
         [sys.executable, "-c", "import bookkeeping as bk, sys, time; from pathlib import Path; "
@@ -473,6 +477,7 @@ def test_seeds_without_values_and_unusable_devices(flags, message, tmp_path, mon
     assert exit_info.value.code == 2 and message in err and len(err.strip().splitlines()) == 1
 
 
+@pytest.mark.slow
 def test_track_mirrors_the_run_to_wandb_offline(tiny, tmp_path, monkeypatch):
     pytest.importorskip("wandb")
     monkeypatch.setenv("WANDB_MODE", "offline")

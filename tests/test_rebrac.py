@@ -332,6 +332,7 @@ def test_oracle_rewards_are_the_datasets_own(tiny, tmp_path):
     torch.testing.assert_close(next_act, torch.as_tensor(data["next_actions"]))
 
 
+@pytest.mark.slow
 def test_cli_smoke_and_resume_after_kill(tiny, tmp_path):
     """Command-line run (segMatch, tuned) = the uninterrupted reference; a second run of the same
     seed is SIGKILLed after its first checkpoint and resumed: both must end bitwise equal."""

@@ -17,6 +17,12 @@ import results
 ROOT = Path(__file__).resolve().parents[1]
 
 
+@pytest.fixture(autouse=True)
+def fewer_bootstrap_replications(monkeypatch):
+    """200 replications keep these tests at seconds; the committed tables use results.REPS."""
+    monkeypatch.setattr(results, "REPS", 200)
+
+
 def fixture_summary(folder: Path, algo, env, reward, seed, scores, k=1, **config):
     """A finished run's summary.json, as the learners write it (scores at every 1000 steps)."""
     d = folder / f"{env}__{algo}__{reward}__{seed}"
@@ -271,3 +277,17 @@ def test_readme_verdicts_are_the_computed_ones():
     readme = (ROOT / "README.md").read_text()
     lines = [line for line in computed.splitlines() if line.startswith("- Claim ")]
     assert lines and all(line in readme for line in lines)
+
+
+@pytest.mark.slow
+def test_the_committed_tables_rebuild_from_the_committed_summaries(tmp_path, monkeypatch):
+    """results/cpu-repro/tables/ are what results.py makes of the summaries beside them."""
+    monkeypatch.setattr(results, "REPS", 2000)  # the committed tables' replications
+    committed = ROOT / "results" / "cpu-repro"
+    for summary in committed.rglob("summary.json"):
+        copy = tmp_path / summary.relative_to(committed)
+        copy.parent.mkdir(parents=True, exist_ok=True)
+        copy.write_bytes(summary.read_bytes())
+    results.main(["--out", str(tmp_path), "--no-figures"])
+    for table in (committed / "tables").iterdir():
+        assert (tmp_path / "tables" / table.name).read_bytes() == table.read_bytes(), table.name

@@ -16,6 +16,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+pytestmark = pytest.mark.slow  # every test here runs run_all.sh (pytest -m "not slow" skips them)
 
 
 def run_all(*flags: str, env: dict | None = None, timeout: float = 600):
@@ -337,7 +338,6 @@ def test_run_all_uses_the_project_venv_without_an_activated_one(tmp_path):
     assert (out / "hopper-medium-replay-local__iql__segMatch__0" / "summary.json").exists()
 
 
-@pytest.mark.slow
 def test_a_venv_without_the_project_is_one_line(tmp_path):
     """A venv lacking the packages (here: a bare one), and a set-up that cannot install."""
     bare = tmp_path / "bare"
@@ -376,9 +376,9 @@ def test_quick_end_to_end(tmp_path):
     summaries = sorted(out.glob("*/summary.json"))
     assert len(summaries) == 6  # oracle and the four labelers, and one online MetaWorld run
     online = json.loads(
-        (out / "button-press-topdown-v3__drqv2__segMatch__0" / "summary.json").read_text()
+        (out / "button-press-topdown-v3__drqv2-h256__segMatch__0" / "summary.json").read_text()
     )
-    assert online["algo"] == "drqv2" and online["steps"] >= 60
+    assert online["algo"] == "drqv2-h256" and online["steps"] >= 60
     assert (out / "tables" / "iql_60.md").exists() and (
         out / "figures" / "iql_60_curves.png"
     ).exists()
