@@ -443,6 +443,7 @@ CI_SEED = 0
 # points online): the tables' bold rule (BOLD_POINTS), 5% of the 0-100 scale the paper reports,
 # about the seed-to-seed std of an IQL score on D4RL's MuJoCo sets in the paper's tables.
 MARGIN = BOLD_POINTS
+MIN_SEEDS = 3  # fewer seeds per cell: every verdict is "cannot tell" (1 seed: a point interval)
 LABELERS = ("ot", "temporalOT", "segMatch", "minDist")
 NAMES = {"oracle": "oracle", "ot": "OT", "temporalOT": "TemporalOT", "segMatch": "Seg-match"}
 NAMES["minDist"] = "Min-Dist"
@@ -694,6 +695,9 @@ def verdicts(all_tables: list[Table], all_stats: dict[str, Statistics], runs: li
                 if kn.k != 1:
                     found.append((4, claim_4(k_differences(t, kn, runs))))
         rows = [(c, *v) for c, v in found if v is not None]
+        if rows and min(st.seeds.values()) < MIN_SEEDS:
+            few = f" ({min(st.seeds.values())} seed(s) per cell, fewer than {MIN_SEEDS})"
+            rows = [(c, CANNOT_TELL, shown + few) for c, _, shown in rows]
         if rows:
             out.append((f"{t.learner}, {budget(t.steps)} steps", rows))
     return out

@@ -8,9 +8,11 @@ import math
 import sys
 from pathlib import Path
 
+import pytest
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
+pytestmark = pytest.mark.slow  # the benchmarks at tiny sizes (pytest -m "not slow" skips them)
 
 
 def load(name: str):

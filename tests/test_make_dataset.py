@@ -83,6 +83,7 @@ def test_medium_return_in_recorded_range():
     assert lo <= returns.mean() <= hi, (returns, rec)
 
 
+@pytest.mark.slow
 def test_byte_identical_rebuild(tmp_path, medium):
     path, _ = medium
     again = build(tmp_path, name="again.hdf5")

@@ -232,6 +232,7 @@ def test_a_deleted_demo_file_is_collected_again(demo_file, tmp_path):
         assert np.array_equal(again[0]["states"], z["0_states"])
 
 
+@pytest.mark.slow
 def test_online_data_runs_without_the_learner():
     code = "import sys, online_data; assert not {'drqv2', 'bookkeeping'} & set(sys.modules)"
     subprocess.run([sys.executable, "-c", code], check=True, cwd=ROOT)

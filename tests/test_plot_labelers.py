@@ -101,6 +101,7 @@ def tiny_dataset(tmp_path_factory) -> Path:
     return md.build(md.BuildArgs(env="hopper-medium-replay-local", size=3000, out=str(out)))
 
 
+@pytest.mark.slow
 def test_the_figure_is_written_and_the_same_bytes_on_rerun(tiny_dataset, tmp_path, capsys):
     args = ["--dataset", str(tiny_dataset), "--out", str(tmp_path / "a" / "fig.png")]
     first = pl.main(args)
