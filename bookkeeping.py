@@ -157,9 +157,11 @@ def config_of(args) -> dict:
 AT_LEAST_1 = (">= 1", lambda v: v >= 1)
 POSITIVE = ("> 0 and finite", lambda v: 0 < v < math.inf)
 NON_NEGATIVE = (">= 0 and finite", lambda v: 0 <= v < math.inf)
+SEED = ("in [0, 2**32) (numpy's seed range)", lambda v: 0 <= v < 2**32)
 
 _COUNTS = ["steps", "eval_every", "eval_episodes", "eval_max_steps", "n_experts", "threads"]
 OFFLINE_CHECKS = dict.fromkeys([*_COUNTS, "log_every"], AT_LEAST_1)  # OfflineFlags' and RunFlags'
+OFFLINE_CHECKS["seed"] = SEED
 
 
 def check_flags(args, checks: dict) -> None:
@@ -458,11 +460,13 @@ def seed_stack(states: list):
     return first
 
 
-def check_data_hash(ckpt: dict, data_hash: str, path: Path) -> None:
+def check_data_hash(ckpt: dict, data_hash: str, path: Path, data: str = "dataset") -> None:
+    """Refuse to resume on other data than the checkpoint's: `data` names it (dataset, demos)."""
     if ckpt.get("data_hash") != data_hash:
         raise UsageError(
-            f"--resume: the dataset differs from the one {path} was trained on (content "
-            "hash); resume with the same file, or start a new run without --resume"
+            f"--resume: the {data} differ{'s' * (not data.endswith('s'))} from what {path} was "
+            f"trained on (content hash); resume with the same {data}, or start a new run "
+            "without --resume"
         )
 
 
@@ -562,6 +566,17 @@ def save_seed_run(s: SeedRun, nets: dict, labels: Labels, algo: str, **extra) ->
     summary = score_summary(algo, s.args, p, **extra)
     write_summary(s.dir / SUMMARY, summary)
     return summary
+
+
+def finished_summary(s: SeedRun) -> dict | None:
+    """The summary.json of a seed that had finished before this process started (a finished run
+    is read, not written again), else None."""
+    try:
+        summary = json.loads((s.dir / SUMMARY).read_text())
+    except (OSError, ValueError):
+        return None
+    done = s.progress["step"] >= s.args.steps and summary.get("steps") == s.progress["step"]
+    return summary if done else None
 
 
 def close_seed_run(s: SeedRun) -> None:

@@ -130,7 +130,8 @@ _AT_LEAST_1 = "steps eval_every eval_episodes threads n_demos log_every batch_si
 CHECKS = {  # flag: (what it must be, the test); NaN fails every test
     **dict.fromkeys(_AT_LEAST_1.split(), bk.AT_LEAST_1),
     **dict.fromkeys("nstep feature_dim hidden_dim update_every std_steps".split(), bk.AT_LEAST_1),
-    **dict.fromkeys("seed demo_seed random_steps update_after".split(), bk.NON_NEGATIVE),
+    **dict.fromkeys("seed demo_seed".split(), bk.SEED),
+    **dict.fromkeys("random_steps update_after".split(), bk.NON_NEGATIVE),
     **dict.fromkeys("std_start std_end update_std std_clip".split(), bk.NON_NEGATIVE),
     "gamma": ("in [0, 1)", lambda v: 0 <= v < 1),
     "tau": ("in (0, 1]", lambda v: 0 < v <= 1),
@@ -195,9 +196,16 @@ class Replay:
         arrays = {k: getattr(self, k)[: self.n] for k in ("obs", "act", "rew")}
         return arrays | {"n": np.array(self.n), "next": np.array(self.next)}
 
-    def load(self, z) -> None:
-        n = int(z["n"])
-        self.obs[:n], self.act[:n], self.rew[:n] = z["obs"], z["act"], z["rew"]
+    def load(self, z, name: str) -> None:
+        """A saved state_dict, refused (ValueError naming `name`) unless its shapes are this
+        buffer's: n episodes of obs (T + 1, ...), actions and rewards (T, ...), n <= capacity."""
+        n, arrays = int(z["n"]), {k: np.asarray(z[k]) for k in ("obs", "act", "rew")}
+        for k, a in arrays.items():
+            want = (n, *getattr(self, k).shape[1:])
+            if a.shape != want or not 0 <= n <= self.n_max or not 0 <= int(z["next"]) < self.n_max:
+                raise ValueError(f"{name}: {k} has shape {a.shape}, expected {want} (n = {n}); "
+                                 "start again with --overwrite")  # fmt: skip
+        self.obs[:n], self.act[:n], self.rew[:n] = arrays["obs"], arrays["act"], arrays["rew"]
         self.n, self.next = n, int(z["next"])
 
 
@@ -407,7 +415,7 @@ def load_checkpoint(run_dir: Path, args: Args, demos_hash: str) -> tuple[dict, d
             f"{path} was written by a drqv2.py before the replay file was versioned (replay.npz "
             "may be newer than it): it cannot resume exactly; start again with --overwrite"
         )
-    bk.check_data_hash(ckpt, demos_hash, path)
+    bk.check_data_hash(ckpt, demos_hash, path, "demos")
     with bk.data_errors():
         return ckpt, online_data.load_npz(
             run_dir / ckpt["replay"], f"replay buffer of {path}", "start again with --overwrite"
@@ -461,7 +469,8 @@ def start_run(args: Args) -> Run:
     if ckpt is not None:
         for name, module in vars(agent).items():
             module.load_state_dict(ckpt[name])
-        replay.load(replay_state)
+        with bk.data_errors():
+            replay.load(replay_state, f"the replay buffer {run_dir / ckpt['replay']}")
         labeler.scale, progress = ckpt["scale"], ckpt["progress"]
         rng.bit_generator.state = json.loads(ckpt["rng"]["sampler"])
         bk.set_rng_state(ckpt["rng"], args.device)

@@ -89,7 +89,10 @@ CHECKS = {
     "tau": ("in (0, 1]", lambda v: 0 < v <= 1),
     "actor_dropout": ("in [0, 1)", lambda v: 0 <= v < 1),
     "temperature": (">= 0 and finite", lambda v: 0 <= v < math.inf),
-    "seeds": ("one or more distinct seeds", lambda v: len(v) == len(set(v)) > 0),
+    "seeds": (
+        "one or more distinct seeds in [0, 2**32)",
+        lambda v: len(v) == len(set(v)) > 0 and all(0 <= s < 2**32 for s in v),
+    ),
 }
 UNCHECKED = {"dataset", "seeds", "compile"}  # with bookkeeping's: resuming may change these
 
@@ -425,10 +428,11 @@ def main(args: Args) -> dict | list[dict]:
     """Train IQL as configured by `args`; return the summary (with --seeds: one per seed), also
     written to each seed's summary.json."""
     run = start_run(args)
+    finished = [bk.finished_summary(s) for s in run.seeds]  # --resume of a finished run: read
     train(run)
     for s in run.seeds:
         bk.close_seed_run(s)
-    summaries = run.save()
+    summaries = finished if None not in finished else run.save()
     return summaries if args.seeds else summaries[0]
 
 

@@ -238,7 +238,8 @@ TRAIN_CHECKS = {  # bk.check_flags: refused in one line before any work (exit co
     **dict.fromkeys(
         ["total_steps", "batch_size", "hidden", "eval_every", "eval_episodes"], bk.AT_LEAST_1
     ),
-    **dict.fromkeys(["learning_starts", "seed"], bk.NON_NEGATIVE),
+    "learning_starts": bk.NON_NEGATIVE,
+    "seed": bk.SEED,
     "lr": bk.POSITIVE,
     "gamma": ("in [0, 1]", lambda v: 0 <= v <= 1),
     "tau": ("in (0, 1]", lambda v: 0 < v <= 1),
@@ -246,7 +247,7 @@ TRAIN_CHECKS = {  # bk.check_flags: refused in one line before any work (exit co
 }
 BUILD_CHECKS = {
     "size": (">= 1 transitions", lambda v: v >= 1),  # None (the default, 1M) is not checked
-    "seed": bk.NON_NEGATIVE,
+    "seed": bk.SEED,
     "num_envs": (">= 1 sub-envs", lambda v: v >= 1),
 }
 

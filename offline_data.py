@@ -415,6 +415,11 @@ def _read_hdf5(file: Path, info: DatasetInfo) -> dict[str, np.ndarray]:
         bad = int((~np.isfinite(raw[k])).sum()) if k in raw else 0
         if bad:  # a NaN flag would read as True
             raise ValueError(f"{file}: {k} has {bad} NaN/inf entries")
+    for k in ("terminals", "timeouts"):  # flags: bool, or numbers exactly 0 or 1 (-3 is no flag)
+        bad = int((~np.isin(raw[k], (0, 1))).sum()) if k in raw else 0
+        if bad:
+            shown = np.unique(raw[k][~np.isin(raw[k], (0, 1))])[:3].tolist()
+            raise ValueError(f"{file}: {k} must be 0 or 1, got {bad} other entries (e.g. {shown})")
     return raw
 
 
@@ -524,6 +529,9 @@ def load_dataset(env: str, path: str | None = None) -> dict[str, np.ndarray]:
         return _load_minari(info)
     if path is not None and not Path(path).exists():
         raise FileNotFoundError(f"--dataset {path}: no such file")
+    if path is not None and Path(path).is_dir():
+        raise ValueError(f"--dataset {path} is a folder: give the D4RL-format HDF5 file itself "
+                         "(observations, actions, rewards, terminals[, timeouts])")  # fmt: skip
     file = Path(path) if path is not None else _find_file(info)
     return qlearning_dataset(_read_hdf5(file, info), info.domain, info.max_episode_steps)
 

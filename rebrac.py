@@ -526,9 +526,10 @@ def start_run(args: Args) -> Run:
 def main(args: Args) -> dict:
     """Train as configured by `args`; return the summary (also written to summary.json)."""
     run = start_run(args)
+    finished = bk.finished_summary(run.out)  # --resume of a finished run: read, not written
     train(run)
     bk.close_seed_run(run.out)
-    return run.save()
+    return finished or run.save()
 
 
 def cli() -> None:

@@ -18,7 +18,7 @@ cd "$(dirname "$0")"
 ROOT=$(pwd)
 
 SUITE=offline ALGOS="" ENVS="" REWARDS="" SEEDS="" STEPS="" EXPERTS="" OUT=results METRIC="" OBS=""
-SUITE_SET="" OUT_SET="" JOBS=1 DRY=0 LAUNCHER=local QUICK=0 STACK=0 COMPILE=0
+SUITE_SET="" OUT_SET="" JOBS=1 DRY=0 LAUNCHER=local QUICK=0 STACK=0 COMPILE=0 OVERWRITE=""
 EVAL_EVERY="" EVAL_EPISODES="" PYTHON=${PYTHON:-} PARTITION="" TIME="" CPUS=1 MEM="" GRES=""
 
 usage() {
@@ -30,12 +30,17 @@ Flags: --suite {offline,online,experts,all,cpu-repro}
   --steps N --experts 1,5,10,20 --metric {cosine,euclidean} (offline) --obs {state,pixels}
   (online) --out DIR --jobs N --dry-run --launcher {local,slurm}
   --stack-seeds (IQL: all seeds of a cell in one process, iql.py --seeds)
+  --overwrite (replace runs of other settings in the asked folders; default: left alone, exit 1)
   --compile (IQL: torch.compile the losses, ~10% faster after ~1 min; needs a C++ compiler)
   --partition P --time T --cpus-per-task C --mem M --gres G (SLURM) --eval-every N
   --eval-episodes N --quick
 EOF
 }
 die() { echo "run_all.sh: error: $*" >&2; exit 2; }
+q() {  # a word as the job lines hold it: single-quoted when it has more than [A-Za-z0-9_./=:,@+-]
+  if [[ "$1" =~ ^[A-Za-z0-9_./=:,@+-]+$ ]]; then printf '%s' "$1"; else
+    printf "'%s'" "${1//\'/\'\\\'\'}"; fi
+}
 note() { echo "run_all.sh: $*" >&2; }
 
 while [ $# -gt 0 ]; do
@@ -58,6 +63,7 @@ while [ $# -gt 0 ]; do
     --out) OUT=$2 OUT_SET=1; shift ;;
     --jobs) JOBS=$2; shift ;;
     --dry-run) DRY=1 ;;
+    --overwrite) OVERWRITE=1 ;;
     --stack-seeds) STACK=1 ;;
     --compile) COMPILE=1 ;;
     --launcher) LAUNCHER=$2; shift ;;
@@ -114,6 +120,9 @@ case "$SUITE" in
   *) die "--suite must be offline, online, experts, all or cpu-repro, got '$SUITE'" ;;
 esac
 case "$LAUNCHER" in local|slurm) ;; *) die "--launcher must be local or slurm" ;; esac
+[ "$LAUNCHER" = local ] || [[ "$OUT$ROOT" != *[[:space:]]* ]] \
+  || die "--launcher slurm: --out and the checkout's path must hold no spaces (#SBATCH lines" \
+    "cannot quote them); got '$OUT'"
 case "$METRIC" in ""|cosine|euclidean) ;; *) die "--metric must be cosine or euclidean" ;; esac
 case "$OBS" in ""|state|pixels) ;; *) die "--obs must be state or pixels" ;; esac
 check_int --jobs "$JOBS"
@@ -215,7 +224,8 @@ job_line() {  # algo env reward seed experts -> the command line
   esac
   local target="--env $env"
   [ "$algo" = drqv2 ] && target="--task $env"
-  local cmd="$PYTHON $script $target --reward $reward --seed $seed --out $out --threads 1$flags"
+  local cmd="$(q "$PYTHON") $script $target --reward $reward --seed $seed --out $(q "$out")"
+  cmd+=" --threads 1$flags"
   [ "$k" = 1 ] || cmd+=" --n-experts $k"
   [ -z "$METRIC" ] || [ "$algo" = drqv2 ] || cmd+=" --metric $METRIC"
   [ -z "$STEPS" ] || cmd+=" --steps $STEPS"
@@ -305,8 +315,9 @@ cost_check_jobs() {  # want -> Seg-match, seed 0, --preset cpu, on the cost-chec
 
 quick_online_job() {  # --quick: one short state-based MetaWorld run, --preset cpu (hidden 256)
   local steps=${QUICK_ONLINE_STEPS:-15000}
-  local cmd="$PYTHON drqv2.py --task button-press-topdown-v3 --obs state --preset cpu --reward segMatch"
-  cmd+=" --seed 0 --out $OUT --threads 1 --steps $steps --eval-every $((steps / 2))"
+  local cmd="$(q "$PYTHON") drqv2.py --task button-press-topdown-v3 --obs state --preset cpu"
+  cmd+=" --reward segMatch --seed 0 --out $(q "$OUT") --threads 1 --steps $steps"
+  cmd+=" --eval-every $((steps / 2))"
   echo "$cmd --eval-episodes ${EVAL_EPISODES:-10}"
 }
 
@@ -338,10 +349,10 @@ sbatch_script() {  # job-list path [file to count] -> the sbatch script of one a
   [ -z "$MEM" ] || echo "#SBATCH --mem=$MEM"
   [ -z "$GRES" ] || echo "#SBATCH --gres=$GRES"
   echo "#SBATCH --output=$(dirname "$list")/slurm-%A_%a.log"
-  echo "cd $ROOT"
+  echo "cd $(q "$ROOT")"
   [ -z "${VIRTUAL_ENV:-}" ] || echo ". $(printf %q "$VIRTUAL_ENV/bin/activate")"
   echo "export OMP_NUM_THREADS=$CPUS MUJOCO_GL=\${MUJOCO_GL:-egl}"
-  echo "eval \"\$(sed -n \"\$((SLURM_ARRAY_TASK_ID + 1))p\" $list)\""
+  echo "eval \"\$(sed -n \"\$((SLURM_ARRAY_TASK_ID + 1))p\" $(q "$list"))\""
 }
 
 CHILDREN=()
@@ -362,7 +373,9 @@ run_local() {  # job-list file: at most $JOBS runs at once, one thread each
     i=$((i + 1))
     log="$logs/job_$i.log"
     echo "[$i/$(wc -l < "$list")] $line" >&2
-    setsid bash -c "OMP_NUM_THREADS=1 $line > '$log' 2>&1; echo \"\$? $log $line\" >> '$status'" &
+    # status.txt: "exit status<TAB>log<TAB>line" (a path may hold spaces)
+    setsid bash -c "OMP_NUM_THREADS=1 $line > $(q "$log") 2>&1; printf '%s\t%s\t%s\n' \"\$?\" \
+      $(q "$log") $(q "$line") >> $(q "$status")" &
     CHILDREN+=($!)
   done < "$list"
   wait
@@ -372,10 +385,10 @@ run_local() {  # job-list file: at most $JOBS runs at once, one thread each
 
 report() {  # the failed runs, with their log's last line; exit status 1 if any failed
   local failed
-  failed=$(awk '$1 != 0' "$1")
+  failed=$(awk -F '\t' '$1 != 0' "$1")
   if [ -z "$failed" ]; then echo "run_all.sh: all $(wc -l < "$1") run(s) finished" >&2; return 0; fi
   echo "run_all.sh: $(echo "$failed" | wc -l) run(s) failed:" >&2
-  while read -r code log cmd; do
+  while IFS=$'\t' read -r code log cmd; do
     echo "  exit $code: $cmd" >&2
     echo "    $(tail -n 1 "$log")  ($log)" >&2
   done <<< "$failed"
@@ -394,8 +407,9 @@ prebuild_local_datasets() {  # build missing -local datasets once, before parall
 PLAN=$(mktemp) CANDIDATES=$(mktemp)
 trap 'rm -f "$PLAN" "$CANDIDATES"' EXIT
 all_jobs > "$CANDIDATES" || exit 2
-"$PYTHON" run_plan.py < "$CANDIDATES" > "$PLAN" || exit 2
-LOGS="$OUT/logs/$(date +%Y%m%d-%H%M%S)-$(cksum < "$PLAN" | cut -d' ' -f1)"  # one per invocation
+"$PYTHON" run_plan.py ${OVERWRITE:+--overwrite} < "$CANDIDATES" > "$PLAN"
+case $? in 0) LEFT=0 ;; 3) LEFT=1 ;; *) exit 2 ;; esac  # 3: runs of other settings left alone
+LOGS="$OUT/logs/$(date +%Y%m%d-%H%M%S)-$$"  # one per invocation: no two running share a pid
 LIST="$LOGS/jobs.txt"
 
 if [ "$DRY" = 1 ]; then  # writes nothing: the list (or the sbatch script that would read it)
@@ -406,8 +420,11 @@ if [ "$DRY" = 1 ]; then  # writes nothing: the list (or the sbatch script that w
 fi
 [ "$QUICK" = 1 ] && echo "run_all.sh --quick: a SMOKE-SCALE budget ($STEPS updates, $SEEDS seed):" \
   "it shows the pipeline end to end, not the paper's numbers (README: Reproducing the paper)." >&2
-FAILED=0
-if [ ! -s "$PLAN" ]; then
+FAILED=$LEFT
+if [ ! -s "$PLAN" ] && [ "$LEFT" = 1 ]; then
+  echo "run_all.sh: nothing ran: the runs asked for are in folders of other settings (named" \
+    "above); write them to another --out, or replace those with --overwrite" >&2
+elif [ ! -s "$PLAN" ]; then
   echo "run_all.sh: nothing to run (every run is finished)" >&2
 else
   mkdir -p "$LOGS" && cp "$PLAN" "$LIST" && chmod a-w "$LIST"
@@ -426,4 +443,6 @@ if [ -d "$OUT" ] && "$PYTHON" results.py --out "$OUT" > /dev/null 2> "$CANDIDATE
 fi
 [ "$QUICK" = 1 ] && echo "run_all.sh --quick: smoke scale only. Paper-scale commands: README" \
   "'Reproducing the paper' (e.g. --suite offline --algo iql --seeds 10, 1M updates per run)." >&2
+[ "$LEFT" = 0 ] || [ ! -s "$PLAN" ] || echo "run_all.sh: some runs asked for were left alone in" \
+  "folders of other settings (named above): another --out, or --overwrite, runs them" >&2
 exit "$FAILED"

@@ -131,8 +131,17 @@ def _ids(args) -> dict:
     return {k: getattr(args, k) for k in keys if hasattr(args, k)}
 
 
-def plan(line: str, modules: dict) -> tuple[str | None, list[str]]:
-    """One job line -> (the line to run, or None; the notes to print)."""
+def with_seeds(tokens: list[str], seeds: list[int]) -> list[str]:
+    """A stacked `iql.py --seeds a b c` line's tokens with only `seeds` left."""
+    i = tokens.index("--seeds")
+    end = next((j for j in range(i + 1, len(tokens)) if tokens[j].startswith("--")), len(tokens))
+    return tokens[: i + 1] + [str(s) for s in seeds] + tokens[end:]
+
+
+def plan(line: str, modules: dict, overwrite: bool = False) -> tuple[list[str], list[str], int]:
+    """One job line -> (the lines to run, the notes to print, the runs of other settings left
+    alone). A stacked line runs its unfinished seeds only: the started ones resumed together,
+    the new ones together; with `overwrite`, folders of other settings are replaced."""
     tokens = shlex.split(line)
     script = Path(tokens[1]).stem
     if script not in LEARNERS:
@@ -142,35 +151,43 @@ def plan(line: str, modules: dict) -> tuple[str | None, list[str]]:
     module = modules[script]
     args = parse_flags(module, tokens[2:])
     seeds = getattr(args, "seeds", None) or (args.seed,)  # iql.py --seeds: one folder per seed
-    states, notes = [], []
+    groups, notes, left = {"started": [], "new": [], "other": []}, [], 0
     for seed in seeds:
         one = resolve(module, dataclasses.replace(args, seed=seed, resume=False))
         folder = run_folder(module, one)
         state = folder_state(module, one, folder)
-        states.append(state)
         if state == "finished":
             notes.append(f"skip (finished): {folder}")
-        elif state not in ("new", "started"):
+        elif state in ("new", "started"):
+            groups[state].append(seed)
+        elif overwrite:
+            notes.append(f"overwrite: {state.split(' holds')[0]}")
+            groups["other"].append(seed)
+        else:
             notes.append(state)
-    if any(s not in ("new", "started", "finished") for s in states) or set(states) == {"finished"}:
-        return None, notes
-    return line + (" --resume" if "started" in states else ""), notes
+            left += 1
+    lines = []
+    for state, flag in (("started", ["--resume"]), ("new", []), ("other", ["--overwrite"])):
+        if groups[state]:
+            kept = with_seeds(tokens, groups[state]) if "--seeds" in tokens else tokens
+            lines.append(shlex.join(kept + flag))
+    return lines, notes, left
 
 
-def main() -> int:
-    modules, out, errors, notes = {}, [], [], []
+def main(argv: list[str]) -> int:
+    """Exit status 0, 2 (a bad line: nothing is printed) or 3 (runs of other settings were left
+    alone: the rest is planned, and run_all.sh says so and exits non-zero at the end)."""
+    modules, out, errors, notes, left = {}, [], [], [], 0
     for line in sys.stdin:
         line = line.strip()
         if not line:
             continue
         try:
-            kept, said = plan(line, modules)
+            kept, said, n = plan(line, modules, overwrite="--overwrite" in argv)
         except PlanError as e:
             errors.append(str(e))
             continue
-        notes += said
-        if kept:
-            out.append(kept)
+        notes, out, left = notes + said, out + kept, left + n
     for note in notes:
         print(note, file=sys.stderr)
     for error in dict.fromkeys(errors):  # once each, not once per seed
@@ -178,8 +195,8 @@ def main() -> int:
     if errors:
         return 2
     print("\n".join(out) + ("\n" if out else ""), end="")
-    return 0
+    return 3 if left else 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(main(sys.argv[1:]))

@@ -270,6 +270,31 @@ def test_nan_flags_are_refused(tmp_path, key):
         od.load_dataset("hopper-medium-v2", path=str(path))
 
 
+@pytest.mark.parametrize("key", ["terminals", "timeouts"])
+@pytest.mark.parametrize("bad", [0.5, 7.0, -3.0])
+def test_flags_other_than_0_or_1_are_refused(tmp_path, key, bad):
+    """-3 would read as an episode end, 0.5 and 7 as something a flag is not: refused by name."""
+    path = tmp_path / "a.hdf5"
+    exp = write_tiny_d4rl(path)
+    flags = exp["raw"][key].astype(np.float32)
+    flags[4] = bad
+    with h5py.File(path, "r+") as f:
+        del f[key]
+        f[key] = flags
+    with pytest.raises(ValueError, match=f"^{re.escape(str(path))}: {key} must be 0 or 1, got 1"):
+        od.load_dataset("hopper-medium-v2", path=str(path))
+    flags[4] = 1.0  # exactly 0 and 1, as floats or bools, are flags
+    with h5py.File(path, "r+") as f:
+        del f[key]
+        f[key] = flags
+    od.load_dataset("hopper-medium-v2", path=str(path))
+
+
+def test_a_dataset_folder_is_named_as_a_folder(tmp_path):
+    with pytest.raises(ValueError, match=r"is a folder: give the D4RL-format HDF5 file itself"):
+        od.load_dataset("hopper-medium-v2", path=str(tmp_path))
+
+
 @pytest.mark.parametrize("value", [np.float32(1.5), b"not numbers", np.array([b"a", b"b"])])
 def test_scalar_or_text_observations_are_refused(tmp_path, value):
     path = tmp_path / "a.hdf5"

@@ -293,7 +293,7 @@ def test_resume_refuses_other_demos_and_an_old_checkpoint(tmp_path, monkeypatch)
         arrays = {k: z[k] + (k == "0_states") for k in z.files if k != "meta"}
     np.savez(other / demo.name, **arrays)
     again = dataclasses.replace(args, resume=True, demo_dir=str(other))
-    with pytest.raises(drqv2.UsageError, match="differs"):  # another demo dir with other demos
+    with pytest.raises(drqv2.UsageError, match="the demos differ from"):  # other demos
         drqv2.main(again)
     ckpt_path = tmp_path / "run" / RUN / "checkpoint.pt"
     ckpt = torch.load(ckpt_path, weights_only=True)
@@ -303,7 +303,13 @@ def test_resume_refuses_other_demos_and_an_old_checkpoint(tmp_path, monkeypatch)
         drqv2.main(dataclasses.replace(again, demo_dir=args.demo_dir))
     ckpt["replay"] = "replay_500.npz"
     torch.save(ckpt, ckpt_path)
-    (tmp_path / "run" / RUN / "replay_500.npz").write_bytes(b"truncated")
+    replay = tmp_path / "run" / RUN / "replay_500.npz"
+    with np.load(replay) as z:
+        arrays = {k: z[k] for k in z.files}
+    np.savez(replay, **arrays | {"obs": arrays["obs"][:, :3]})  # mis-shaped: obs (n, 3, 39)
+    with pytest.raises(drqv2.UsageError, match=r"replay_500.npz: obs has shape .* expected"):
+        drqv2.main(dataclasses.replace(again, demo_dir=args.demo_dir))
+    replay.write_bytes(b"truncated")
     with pytest.raises(drqv2.UsageError, match="replay_500.npz is not a readable replay buffer"):
         drqv2.main(dataclasses.replace(again, demo_dir=args.demo_dir))
 

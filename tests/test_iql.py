@@ -421,6 +421,18 @@ def test_run_records_hold_no_machine_path(tiny, tmp_path, monkeypatch):
     assert resumed["config"]["dataset"] == "data/tiny.hdf5"  # the same file, named either way
 
 
+def test_resume_of_a_finished_run_reads_it_and_writes_nothing(tiny, tmp_path):
+    first = iql.main(tiny_args(tiny, tmp_path, steps=20, eval_every=20))
+    folder = run_dir(tmp_path, "oracle")
+    before = {p.name: p.read_bytes() for p in folder.iterdir() if p.is_file()}
+    again = iql.main(tiny_args(tiny, tmp_path, steps=20, eval_every=20, resume=True))
+    assert again["wall_seconds"] == first["wall_seconds"] and again["steps"] == 20
+    after = {p.name: p.read_bytes() for p in folder.iterdir() if p.is_file()}
+    assert {k: v for k, v in after.items() if "tfevents" not in k} == {
+        k: v for k, v in before.items() if "tfevents" not in k
+    }  # summary.json and checkpoint.pt untouched (TensorBoard opens a new events file)
+
+
 def test_a_run_folder_holds_one_configuration(tiny, tmp_path):
     iql.main(tiny_args(tiny, tmp_path, steps=20))
     with pytest.raises(iql.UsageError, match="already holds a run.*--resume.*--out.*--overwrite"):
@@ -486,3 +498,25 @@ def test_track_mirrors_the_run_to_wandb_offline(tiny, tmp_path, monkeypatch):
     assert list((run_dir(tmp_path, "oracle") / "wandb").glob("offline-run-*/*.wandb"))
     with pytest.raises(iql.UsageError, match="--track"):
         iql.resolve(tiny_args(tiny, tmp_path, track=True, seeds=(0, 1)))
+
+
+@pytest.mark.parametrize(
+    "learner, flags",
+    [("iql", ["--seed", "-1"]), ("iql", ["--seeds", "-1"]), ("iql", ["--seed", "4294967296"]),
+     ("iql", ["--seeds", "0", "4294967296"]), ("rebrac", ["--seed", "-5"]),
+     ("drqv2", ["--seed", "4294967296"]), ("drqv2", ["--demo-seed", "-1"])],
+)  # fmt: skip
+def test_a_seed_out_of_range_is_one_line_and_creates_nothing(learner, flags, tmp_path, monkeypatch,
+                                                             capsys):  # fmt: skip
+    module = __import__(learner)
+    target = ["--task", "button-press-topdown-v3"] if learner == "drqv2" else ["--env", ENV]
+    monkeypatch.setattr(
+        sys, "argv", [f"{learner}.py", *target, "--out", str(tmp_path / "r"), *flags]
+    )
+    with pytest.raises(SystemExit) as exit_info:
+        module.cli()
+    err = capsys.readouterr().err
+    assert (
+        exit_info.value.code == 2 and "in [0, 2**32)" in err and len(err.strip().splitlines()) == 1
+    )
+    assert not (tmp_path / "r").exists()

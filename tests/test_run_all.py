@@ -233,6 +233,68 @@ def test_a_run_of_other_settings_is_neither_reused_nor_overwritten(tmp_path):
     assert "skip (finished)" in res.stderr and "--seed 0" not in res.stdout
 
 
+def test_a_half_finished_stacked_cell_runs_its_missing_seeds_only(tmp_path):
+    out = tmp_path / "r"
+    flags = ["--dry-run", "--envs", "hopper-medium-v2", "--rewards", "oracle", "--stack-seeds",
+             "--steps", "10", "--out", str(out)]  # fmt: skip
+    iql_summary(out, "hopper-medium-v2", "oracle", 0, 10, 10)  # seed 0 finished
+    res = run_all(*flags, "--seeds", "3")
+    assert res.returncode == 0 and "skip (finished)" in res.stderr
+    assert [line.split("--seeds ")[1].split(" --")[0] for line in res.stdout.splitlines()] == [
+        "1 2"
+    ]
+    (iql_summary(out, "hopper-medium-v2", "oracle", 1, 10, 5) / "checkpoint.pt").write_bytes(b"")
+    lines = run_all(*flags, "--seeds", "3").stdout.splitlines()  # 1 started, 2 new: two lines
+    assert "--seeds 1 --out" in lines[0] and lines[0].endswith("--resume")
+    assert "--seeds 2 --out" in lines[1] and "--resume" not in lines[1]
+
+
+def test_runs_of_other_settings_are_counted_and_overwrite_replaces_them(tmp_path):
+    out, stub = tmp_path / "r", fake_python(tmp_path, 'echo "$@" >> ' + str(tmp_path / "ran"))
+    done = iql_summary(out, "hopper-medium-v2", "oracle", 0, 40, 40)
+    flags = ["--envs", "hopper-medium-v2", "--rewards", "oracle", "--seeds", "1", "--steps", "60",
+             "--out", str(out)]  # fmt: skip
+    res = run_all(*flags, env={"PYTHON": stub})
+    assert res.returncode == 1 and "nothing to run" not in res.stderr
+    assert "nothing ran" in res.stderr and "another --out" in res.stderr
+    assert "--overwrite" in res.stderr and not (tmp_path / "ran").exists()
+    res = run_all(*flags, "--overwrite", env={"PYTHON": stub})
+    assert res.returncode == 0, res.stderr
+    assert (tmp_path / "ran").read_text().strip().endswith("--steps 60 --overwrite")
+    assert f"overwrite: {done}" in res.stderr
+
+
+def test_paths_with_spaces_and_non_ascii_are_quoted(tmp_path):
+    out = tmp_path / "with space" / "é"
+    res = run_all("--dry-run", "--envs", "hopper-medium-v2", "--rewards", "oracle", "--seeds", "1",
+                  "--out", str(out))  # fmt: skip
+    assert res.returncode == 0 and f"--out '{out}' --threads 1" in res.stdout
+    stub = fake_python(tmp_path, 'printf "%s\\n" "$@" > "$(dirname "$0")/args"')
+    res = run_all("--envs", "hopper-medium-v2", "--rewards", "oracle", "--seeds", "1", "--out",
+                  str(out), env={"PYTHON": stub})  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    assert str(out) in (tmp_path / "args").read_text().splitlines()  # one argument, as given
+    (status,) = out.glob("logs/*/status.txt")
+    assert status.read_text().startswith("0\t")
+    res = run_all(
+        "--dry-run", "--launcher", "slurm", "--envs", "hopper-medium-v2", "--out", str(out)
+    )
+    assert res.returncode == 2 and "no spaces" in res.stderr
+
+
+def test_two_invocations_in_the_same_second_log_apart(tmp_path):
+    """The same job list twice at once, one of them failing: each reports its own runs."""
+    stub = fake_python(tmp_path, 'sleep 1; exit "$FAIL"')
+    cmd = ["bash", str(ROOT / "run_all.sh"), "--envs", "hopper-medium-v2", "--rewards", "oracle",
+           "--seeds", "1", "--steps", "10", "--out", str(tmp_path / "r")]  # fmt: skip
+    envs = [{**os.environ, "PYTHON": stub, "FAIL": fail} for fail in ("3", "0")]
+    procs = [subprocess.Popen(cmd, env=e, stderr=subprocess.PIPE, text=True) for e in envs]
+    errs = [p.communicate(timeout=120)[1] for p in procs]
+    assert [p.returncode for p in procs] == [1, 0], errs
+    assert "all 1 run(s) finished" in errs[1] and "1 run(s) failed" in errs[0]
+    assert len(list((tmp_path / "r" / "logs").iterdir())) == 2
+
+
 # ----- running -----
 def test_a_failing_run_does_not_stop_the_others(tmp_path):
     marks = tmp_path / "ran"
