@@ -50,6 +50,7 @@ import json
 import math
 import os
 import random
+import shlex
 import shutil
 import sys
 import time
@@ -113,12 +114,19 @@ class Diverged(UsageError):
 
 @contextlib.contextmanager
 def one_line_errors(prog: str):
-    """The command line's error handling: a UsageError is one line on stderr, no traceback."""
+    """The command line's error handling: a UsageError is one line on stderr, no traceback; so is
+    Ctrl-C, which names the run folders and the command that resumes them (exit code 130)."""
     try:
         yield
     except UsageError as e:
         print(f"{prog}: error: {e}", file=sys.stderr)
         sys.exit(e.exit_code)
+    except KeyboardInterrupt:
+        folders = ", ".join(str(d) for d in _LOCKS) or "none yet"
+        argv = sys.argv if "--resume" in sys.argv else [*sys.argv, "--resume"]
+        print(f"\n{prog}: interrupted; last checkpoint in {folders}; continue with: python "
+              f"{shlex.join(argv)}", file=sys.stderr)  # fmt: skip
+        sys.exit(130)
 
 
 @contextlib.contextmanager
@@ -173,8 +181,22 @@ def check_flags(args, checks: dict) -> None:
 
 
 # ===== Device and seeds =====
+# MuJoCo's accepted MUJOCO_GL values on Linux (mujoco/gl_context.py): others raise at import.
+MUJOCO_GL = ("egl", "osmesa", "glx", "glfw", "", "enable", "enabled", "on", "true", "1")
+MUJOCO_GL += ("disable", "disabled", "off", "false", "0")
+
+
+def check_mujoco_gl() -> None:
+    """$MUJOCO_GL in one line, before any work (MuJoCo raises at its first import)."""
+    gl = os.environ.get("MUJOCO_GL")
+    if gl is not None and gl.strip().lower() not in MUJOCO_GL and sys.platform.startswith("linux"):
+        raise UsageError(f"MUJOCO_GL={gl} is not a value MuJoCo accepts: use egl or osmesa "
+                         "(headless), glfw or glx (a display), or unset it")  # fmt: skip
+
+
 def setup_device(args) -> None:
-    """--threads and --device, checked in one line before any data is loaded."""
+    """--threads, --device and $MUJOCO_GL, checked in one line before any data is loaded."""
+    check_mujoco_gl()
     torch.set_num_threads(args.threads)
     if args.device.startswith("cuda"):
         # cuBLAS needs this set before CUDA starts for deterministic algorithms.

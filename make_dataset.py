@@ -81,6 +81,7 @@ class BuildArgs:
     num_envs: int = 10  # rollouts batched over a gymnasium vector env
     policy_dir: str = str(POLICY_DIR)
     out: str | None = None  # output file; default <dataset_dir>/<env>.hdf5
+    overwrite: bool = False  # replace an existing output file (default: refuse)
 
 
 # ----------------------------------------------------------------------------- networks
@@ -256,10 +257,14 @@ def train(args: TrainArgs) -> None:
     bk.check_flags(args, TRAIN_CHECKS)
     if args.out_dir is not None and Path(args.out_dir).is_file():
         raise ValueError(f"--out-dir {args.out_dir} is a file; give a folder")
+    bk.check_mujoco_gl()
+    try:  # an unknown env is one line, before any folder is made
+        env = gym.make(args.env)
+    except gym.error.Error as e:
+        raise ValueError(f"--env {args.env}: {str(e).strip().splitlines()[0]}") from e
     torch.set_num_threads(1)
     out_dir = Path(args.out_dir or f"data/behaviour/{args.env.split('-')[0].lower()}")
     out_dir.mkdir(parents=True, exist_ok=True)
-    env = gym.make(args.env)
     if not (np.all(env.action_space.low == -1) and np.all(env.action_space.high == 1)):
         raise ValueError(f"{args.env}: actions must lie in [-1, 1]")
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
@@ -559,6 +564,8 @@ def output_path(args: BuildArgs) -> Path:
     out = Path(args.out) if args.out else dataset_dir() / f"{args.env}.hdf5"
     if out.is_dir():
         raise ValueError(f"--out {out} is a folder; give a file, e.g. {out / args.env}.hdf5")
+    if out.exists() and not args.overwrite:
+        raise ValueError(f"{out} exists: replace it with --overwrite, or write to another --out")
     above = next(p for p in out.parents if p.exists())  # the nearest existing folder above
     if not above.is_dir():
         raise ValueError(f"cannot write {out}: {above} is a file, not a folder")
@@ -568,6 +575,7 @@ def output_path(args: BuildArgs) -> Path:
 def build(args: BuildArgs) -> Path:
     short, recipe = parse_id(args.env)
     bk.check_flags(args, BUILD_CHECKS)
+    bk.check_mujoco_gl()
     out = output_path(args)
     env_name, t0 = ENVS[short], time.monotonic()
     size = args.size or 1_000_000  # PAPER: D4RL MuJoCo sets hold 1M transitions

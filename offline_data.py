@@ -336,6 +336,43 @@ LOCAL_BUILD_SECONDS["medium-expert"] = 249
 
 
 MAKE_DATASET = Path(__file__).resolve().with_name("make_dataset.py")
+MANIFEST = Path(__file__).resolve().with_name("policies") / "manifest.json"
+
+
+def local_recipe(name: str) -> dict:
+    """What make_dataset.py's recipe writes into a "-local" file's metadata: its size, seed and
+    behaviour policy's sha256 (from policies/manifest.json, read as data)."""
+    env, recipe = name.split("-", 1)[0], name.split("-", 1)[1].rsplit("-", 1)[0]
+    entry = json.loads(MANIFEST.read_text())[env]
+    if recipe == "random":
+        return {"size": 1_000_000, "seed": 0, "policy_sha256": "uniform"}
+    if recipe == "medium-replay":
+        buffer = entry["medium_replay_buffer"]
+        return {"size": buffer["size"], "seed": 0, "policy_sha256": buffer["sha256"]}
+    parts = ["medium", "expert"] if recipe == "medium-expert" else [recipe]
+    sha = ",".join(entry[p]["sha256"] for p in parts)
+    return {"size": 1_000_000 * len(parts), "seed": 0, "policy_sha256": sha}
+
+
+def check_local_recipe(file: Path, name: str) -> None:
+    """Refuse (one line) a cached "-local" file that another make_dataset.py command made (say a
+    --size 100 build over the cached file): its metadata must be the recipe's."""
+    import h5py
+
+    try:
+        with h5py.File(file, "r") as f:
+            meta = dict(f["metadata"].attrs) if "metadata" in f else {}
+    except OSError:
+        return  # unreadable: _read_hdf5 says so
+    want = local_recipe(name)
+    differs = {k: (meta.get(k), v) for k, v in want.items() if meta.get(k) != v}
+    if differs:
+        shown = ", ".join(f"{k} {a} (file) vs {b} (recipe)" for k, (a, b) in differs.items())
+        raise ValueError(
+            f"{file} is not {name} as its recipe builds it ({shown}): rebuild it with "
+            f"`python make_dataset.py --env {name} --overwrite`, or train on it as it is with "
+            "--dataset"
+        )
 
 
 def build_command(name: str, out: Path) -> list[str]:
@@ -533,6 +570,8 @@ def load_dataset(env: str, path: str | None = None) -> dict[str, np.ndarray]:
         raise ValueError(f"--dataset {path} is a folder: give the D4RL-format HDF5 file itself "
                          "(observations, actions, rewards, terminals[, timeouts])")  # fmt: skip
     file = Path(path) if path is not None else _find_file(info)
+    if path is None and info.url is None:  # the cached "-local" file: the recipe's, or refused
+        check_local_recipe(file, info.name)
     return qlearning_dataset(_read_hdf5(file, info), info.domain, info.max_episode_steps)
 
 

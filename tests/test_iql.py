@@ -246,6 +246,26 @@ def test_cli_smoke_and_resume_after_kill(tiny, tmp_path):
     assert torch.equal(c_full["rng"]["sampler"], c_cut["rng"]["sampler"])
 
 
+@pytest.mark.slow
+def test_ctrl_c_is_one_line_naming_the_checkpoint_and_the_resume_command(tiny, tmp_path):
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    args = ["--steps", "100000", "--eval-every", "20"]
+    ckpt = run_dir(tmp_path, "oracle") / "checkpoint.pt"
+    proc = subprocess.Popen(cli(tiny, tmp_path, *args), env=env, text=True,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)  # fmt: skip
+    while not ckpt.exists() and proc.poll() is None:
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    lines = [x for x in err.replace("\r", "\n").splitlines() if x.startswith("iql.py:")]
+    assert proc.returncode == 130 and "Traceback" not in err and len(lines) == 1, err
+    assert (
+        "interrupted; last checkpoint in" in lines[0]
+        and str(run_dir(tmp_path, "oracle")) in lines[0]
+    )
+    assert lines[0].endswith("--resume") and "iql.py --env" in lines[0]
+
+
 # ----- errors -----
 @pytest.mark.parametrize(
     "flags, message",
@@ -520,3 +540,16 @@ def test_a_seed_out_of_range_is_one_line_and_creates_nothing(learner, flags, tmp
         exit_info.value.code == 2 and "in [0, 2**32)" in err and len(err.strip().splitlines()) == 1
     )
     assert not (tmp_path / "r").exists()
+
+
+@pytest.mark.parametrize("learner", ["iql", "rebrac", "drqv2"])
+def test_a_bad_mujoco_gl_is_one_line(learner, tiny, tmp_path, monkeypatch, capsys):
+    module = __import__(learner)
+    target = ["--task", "button-press-topdown-v3"] if learner == "drqv2" else ["--env", ENV]
+    monkeypatch.setenv("MUJOCO_GL", "bogus")
+    monkeypatch.setattr(sys, "argv", [f"{learner}.py", *target, "--out", str(tmp_path / "r")])
+    with pytest.raises(SystemExit) as exit_info:
+        module.cli()
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2 and len(err.strip().splitlines()) == 1
+    assert "MUJOCO_GL=bogus" in err and "egl or osmesa" in err

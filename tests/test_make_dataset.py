@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import h5py
@@ -201,7 +202,7 @@ def test_export_writes_the_manifest_row(tmp_path):
     [
         (dict(num_envs=0), "--num-envs must be >= 1"),
         (dict(num_envs=-3), "--num-envs must be >= 1"),
-        (dict(seed=-1), "--seed must be >= 0"),
+        (dict(seed=-1), r"--seed must be in \[0, 2\*\*32\)"),
     ],
 )
 @pytest.mark.parametrize("env", ["hopper-random-local", "hopper-medium-replay-local"])
@@ -242,6 +243,42 @@ def test_usage_errors_are_one_line_with_exit_code_2(tmp_path, capsys):
         assert err.count("\n") == 1
     assert sorted(p.name for p in tmp_path.iterdir()) == ["file", "folder"]
     assert list(folder.iterdir()) == []  # nothing written, no temporary file left behind
+
+
+def test_an_unknown_env_to_train_on_is_one_line_and_creates_nothing(tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
+        md.cli(["train", "--env", "NotAnEnv-v5", "--out-dir", str(tmp_path / "run")])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and err.count("\n") == 1 and "NotAnEnv" in err
+    assert not (tmp_path / "run").exists()
+
+
+def test_an_existing_file_is_not_replaced_without_overwrite(tmp_path, monkeypatch):
+    notes = tmp_path / "notes.txt"
+    notes.write_text("a user's file")
+    args = md.BuildArgs(env="hopper-medium-replay-local", size=100, out=str(notes))
+    with pytest.raises(ValueError, match="notes.txt exists: replace it with --overwrite"):
+        md.build(args)
+    assert notes.read_text() == "a user's file"
+    md.build(dataclasses.replace(args, overwrite=True))
+    assert h5py.is_hdf5(notes)
+
+
+def test_a_cached_local_set_that_is_not_the_recipes_is_refused(tmp_path, monkeypatch):
+    """A --size 100 build over the cached file: a learner no longer trains on it unawares."""
+    import offline_data
+
+    monkeypatch.setenv("D4RL_DATASET_DIR", str(tmp_path))
+    md.build(md.BuildArgs(env="hopper-medium-replay-local", size=100))
+    cached = tmp_path / "hopper-medium-replay-local.hdf5"
+    with pytest.raises(ValueError, match=r"is not hopper-medium-replay-local as its recipe builds "
+                       r"it \(size 100 \(file\) vs 140000 \(recipe\)\).*--overwrite"):  # fmt: skip
+        offline_data.load_dataset("hopper-medium-replay-local")
+    assert (
+        len(offline_data.load_dataset("hopper-medium-replay-local", str(cached))["rewards"]) == 99
+    )
+    md.build(md.BuildArgs(env="hopper-medium-replay-local", overwrite=True))  # the recipe's again
+    assert len(offline_data.load_dataset("hopper-medium-replay-local")["rewards"]) > 100_000
 
 
 def test_temporary_files_are_per_process_and_never_left_behind(tmp_path):
