@@ -144,11 +144,45 @@ def config_hash(config: dict) -> str:
     return hashlib.sha256(json.dumps(kept, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
 
+SCORE_LIMIT = 1e4  # |score| beyond this is no normalized score (or success rate) but a broken file
+
+
+def is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def is_score(v) -> bool:
+    """A number that can be a score: not a bool (JSON true), finite, within SCORE_LIMIT."""
+    return isinstance(v, int | float) and not isinstance(v, bool) and abs(v) <= SCORE_LIMIT
+
+
+def bad_field(s: dict) -> str | None:
+    """Why a summary's fields cannot be tabulated (types and ranges), or None."""
+    for key in ("total_steps", "steps", "seed"):
+        if not is_int(s.get(key)) or s[key] < 0:
+            return f"{key} is {s.get(key)!r}, not an integer >= 0"
+    if not isinstance(s.get("config", {}), dict):
+        return "config is not a JSON object"
+    history = s.get("normalized_scores") or []
+    if not isinstance(history, list) or not all(
+        isinstance(h, dict) and is_int(h.get("step")) and is_score(h.get("normalized_score"))
+        for h in history
+    ):
+        return (
+            f"normalized_scores holds an entry that is not a step and a score in ±{SCORE_LIMIT:g}"
+        )
+    return None
+
+
 def read_run(path: Path, out: Path) -> tuple[Run | None, str | None]:
     """One summary.json -> (the run, why it is left out); an unreadable file gives no run."""
     folder = str(path.parent.relative_to(out))
     try:
         s = json.loads(path.read_text())
+        if not isinstance(s, dict):
+            raise TypeError("not a JSON object")
+        if (why := bad_field(s)) is not None:
+            return None, f"unreadable summary.json ({why})"
         config, steps = s.get("config", {}), int(s["total_steps"])
         run = Run(
             folder,
@@ -167,8 +201,8 @@ def read_run(path: Path, out: Path) -> tuple[Run | None, str | None]:
     if s.get("steps", 0) < steps:
         return run, f"unfinished ({s.get('steps', 0)} of {steps} steps)"
     score = s.get("success_rate_avg4", s.get("normalized_score_avg4"))
-    if not isinstance(score, int | float) or not math.isfinite(score):
-        return run, f"no finite score (avg4 = {score})"
+    if not is_score(score) or not math.isfinite(score):
+        return run, f"no finite score within ±{SCORE_LIMIT:g} (avg4 = {score!r})"
     run.score = float(score)
     return run, None
 
@@ -888,6 +922,9 @@ def main(argv: list[str] | None = None) -> list[Path]:
     out = Path(args.out)
     if not out.is_dir():
         raise UsageError(f"--out {out} is not a folder")
+    for sub in ("tables", "figures"):
+        if (out / sub).exists() and not (out / sub).is_dir():
+            raise UsageError(f"{out / sub} is a file: results.py writes a folder there; move it")
     runs, excluded = load_runs(out)
     for path, why, _ in excluded:
         print(f"results.py: left out {out / path}: {why}", file=sys.stderr)

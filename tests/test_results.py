@@ -148,8 +148,35 @@ def test_bad_summaries_are_named_and_left_out(tmp_path, capsys):
     )
     err = capsys.readouterr().err
     assert f"left out {cut.parent}: unreadable summary.json (JSONDecodeError" in err
-    assert "no finite score (avg4 = nan)" in err and "unfinished (2000 of 4000 steps)" in err
+    assert "no finite score within ±10000 (avg4 = nan)" in err
+    assert "unfinished (2000 of 4000 steps)" in err
     assert (out / "tables" / "rebrac_K5_4k.md").exists()
+
+
+def test_summaries_of_the_wrong_types_or_ranges_are_left_out_by_name(tmp_path, capsys):
+    out = tmp_path / "r"
+    fixture_summary(out, "iql", "hopper-medium-v2", "ot", 0, [30.0] * 4)
+    avg = '"normalized_score_avg4": 1.0'
+    odd = {
+        1: ('"steps": 4000,', '"steps": "x",'),
+        2: (avg, '"normalized_score_avg4": 1.7e308'),
+        3: (avg, '"normalized_score_avg4": true'),
+        4: ('"normalized_score": 1.0}', '"normalized_score": 1.7e308}'),
+    }
+    for seed, (old, new) in odd.items():
+        path = fixture_summary(out, "iql", "hopper-medium-v2", "ot", seed, [1.0] * 4)
+        path = path / "summary.json"
+        path.write_text(path.read_text().replace(old, new, 1))
+    results.main(["--out", str(out)])  # tables and figures: no TypeError, no OverflowError
+    table = (out / "tables" / "iql_4k.md").read_text()
+    assert table_row(table, "hopper-medium")[2] == "**30.0 ± n/a (1)**"  # seed 0 alone
+    err = capsys.readouterr().err
+    assert "steps is 'x', not an integer >= 0" in err and "(avg4 = True)" in err
+    assert "(avg4 = 1.7e+308)" in err and "normalized_scores holds an entry" in err
+    (out / "tables").rename(out / "t")
+    (out / "tables").write_text("a user's file")
+    with pytest.raises(results.UsageError, match="tables is a file: results.py writes a folder"):
+        results.main(["--out", str(out)])
 
 
 def test_names_outside_the_paper_get_their_own_rows_and_columns(tmp_path):
