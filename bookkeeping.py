@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import errno
 import fcntl
 import json
 import math
@@ -110,6 +111,26 @@ class Diverged(UsageError):
     """A loss became NaN or infinite: the run stops instead of reporting nonsense."""
 
     exit_code = 1
+
+
+class DiskFull(UsageError):
+    """A write found no space left: one line naming the file (the files before it are intact)."""
+
+    exit_code = 1
+
+
+LOW_SPACE = 16 * 2**20  # bytes: a failed write with less than this free is a full disk
+
+
+def no_space(error: Exception, folder: Path) -> bool:
+    """Whether a failed write failed for want of space: ENOSPC / EDQUOT, or (torch.save reports
+    a short write as a RuntimeError) another error with next to nothing free."""
+    if isinstance(error, OSError) and error.errno in (errno.ENOSPC, errno.EDQUOT):
+        return True
+    try:
+        return shutil.disk_usage(folder).free < LOW_SPACE
+    except OSError:
+        return False
 
 
 @contextlib.contextmanager
@@ -328,6 +349,11 @@ def atomic_write(path: Path, write) -> None:
     try:
         write(tmp)
         os.replace(tmp, path)
+    except (OSError, RuntimeError) as e:
+        if no_space(e, path.parent):
+            raise DiskFull(f"cannot write {path}: no space left on its device; free some and "
+                           "rerun (a learner: with --resume)") from e  # fmt: skip
+        raise
     finally:
         tmp.unlink(missing_ok=True)
 

@@ -637,7 +637,7 @@ def cli(argv: list[str] | None = None) -> None:
         main(argv)
     except (ValueError, FileNotFoundError, bk.UsageError) as e:  # the message, not a traceback
         print(f"make_dataset.py: error: {e}", file=sys.stderr)
-        sys.exit(2)
+        sys.exit(getattr(e, "exit_code", 2))  # 2, or bookkeeping's 1 for a full disk
 
 
 if __name__ == "__main__":

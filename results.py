@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import errno
 import hashlib
 import json
 import math
@@ -444,6 +445,10 @@ def atomic_write(path: Path, text: str) -> None:
     try:
         tmp.write_text(text)
         os.replace(tmp, path)
+    except OSError as e:
+        if e.errno in (errno.ENOSPC, errno.EDQUOT):
+            raise UsageError(f"cannot write {path}: no space left on its device") from e
+        raise
     finally:
         tmp.unlink(missing_ok=True)
 
@@ -908,9 +913,16 @@ def _profile(plt, folder: Path, t: Table, runs: list[Run]) -> Path:
 def _save(plt, fig, path: Path) -> Path:
     fig.tight_layout()
     tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.png")
-    fig.savefig(tmp, dpi=110, metadata={"Software": None})
-    plt.close(fig)
-    os.replace(tmp, path)
+    try:
+        fig.savefig(tmp, dpi=110, metadata={"Software": None})
+        os.replace(tmp, path)
+    except OSError as e:
+        if e.errno in (errno.ENOSPC, errno.EDQUOT):
+            raise UsageError(f"cannot write {path}: no space left on its device") from e
+        raise
+    finally:
+        plt.close(fig)
+        tmp.unlink(missing_ok=True)
     return path
 
 

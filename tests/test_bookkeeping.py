@@ -235,3 +235,57 @@ def test_stacked_seed_state_slices_and_stacks_back():
     assert torch.equal(back["w"], stacked["w"]) and back["lr"] == 0.1
     state = net.state_dict()
     assert all(torch.equal(v, state[k]) for k, v in bk.seed_stack([state]).items())
+
+
+def test_a_full_disk_is_one_line_naming_the_file(tmp_path, monkeypatch):
+    """ENOSPC, or torch.save's RuntimeError for a short write with nothing free: DiskFull (exit 1),
+    the old file intact and no temporary left; other errors are not dressed up as a full disk."""
+    import errno
+
+    path = tmp_path / "checkpoint.pt"
+    path.write_text("the last good checkpoint")
+
+    def enospc(tmp):
+        tmp.write_text("half")
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    with pytest.raises(bk.DiskFull, match=f"cannot write {path}: no space left") as e:
+        bk.atomic_write(path, enospc)
+    assert e.value.exit_code == 1 and path.read_text() == "the last good checkpoint"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["checkpoint.pt"]
+
+    def short_write(tmp):
+        raise RuntimeError("[enforce fail at inline_container.cc:672] . unexpected pos 576")
+
+    usage = bk.shutil.disk_usage(tmp_path)
+    monkeypatch.setattr(bk.shutil, "disk_usage", lambda p: usage._replace(free=4096))
+    with pytest.raises(bk.DiskFull):
+        bk.atomic_write(path, short_write)
+    monkeypatch.setattr(bk.shutil, "disk_usage", lambda p: usage._replace(free=2**40))
+    with pytest.raises(RuntimeError, match="enforce fail"):
+        bk.atomic_write(path, short_write)
+
+
+@pytest.mark.slow
+def test_a_full_disk_on_a_real_tmpfs(tmp_path):
+    """iql.py's first checkpoint on a 2 MB tmpfs (needs root to mount; skipped otherwise)."""
+    mount = tmp_path / "full"
+    mount.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=2m", "tmpfs", str(mount)],
+                      capture_output=True).returncode != 0:  # fmt: skip
+        pytest.skip("cannot mount a tmpfs here")
+    try:
+        from tests.d4rl_fixtures import write_tiny_d4rl
+
+        write_tiny_d4rl(tmp_path / "tiny.hdf5", obs_dim=11, act_dim=3)
+        iql_py = str(Path(__file__).parents[1] / "iql.py")
+        cmd = [sys.executable, iql_py, "--env", "hopper-medium-v2",
+               "--dataset", str(tmp_path / "tiny.hdf5"), "--out", str(mount / "r"), "--steps", "40",
+               "--eval-every", "20", "--eval-episodes", "1", "--eval-max-steps", "5"]  # fmt: skip
+        res = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+        err = [x for x in res.stderr.replace("\r", "\n").splitlines() if x.startswith("iql.py:")]
+        assert res.returncode == 1 and "Traceback" not in res.stderr, res.stderr[-1500:]
+        assert len(err) == 1 and "no space left" in err[0] and "checkpoint.pt" in err[0]
+        assert not list(mount.rglob("*.tmp"))
+    finally:
+        subprocess.run(["umount", str(mount)], capture_output=True)
