@@ -67,6 +67,7 @@ from tqdm import tqdm
 UNCHECKED = {"out", "resume", "overwrite", "device", "threads", "log_every"}
 UNCHECKED |= {"track", "wandb_project", "wandb_entity"}
 CHECKPOINT, SUMMARY, LOCK = "checkpoint.pt", "summary.json", ".lock"
+PREVIOUS = "checkpoint.prev.pt"  # a stacked seed's checkpoint before its latest save
 
 
 @dataclasses.dataclass
@@ -322,14 +323,16 @@ def claim_run_dir(run_dir: Path, args) -> None:
             shutil.rmtree(p) if p.is_dir() else p.unlink()
     # A run is there once it saved (checkpoint.pt or summary.json); events alone are a run killed
     # before its first save, which a fresh start's purge_step=0 hides in TensorBoard.
-    if getattr(args, "overwrite", False) or not any(p.name in (CHECKPOINT, SUMMARY) for p in files):
+    if getattr(args, "overwrite", False) or not any(
+        p.name in (CHECKPOINT, PREVIOUS, SUMMARY) for p in files
+    ):
         return
     if not args.resume:
         raise UsageError(
             f"{run_dir} already holds a run: continue it with --resume, write to another --out, "
             "or replace it with --overwrite"
         )
-    elif not (run_dir / CHECKPOINT).exists():
+    elif not (run_dir / CHECKPOINT).exists() and not (run_dir / PREVIOUS).exists():
         raise UsageError(
             f"--resume: {run_dir} holds a run but no {CHECKPOINT}; replace it with --overwrite "
             "or write to another --out"
@@ -438,9 +441,13 @@ def split_batch(batch: torch.Tensor, obs_dim: int, act_dim: int) -> tuple:
 
 
 # ===== Checkpoints =====
-def save_checkpoint(path: Path, state: dict, args) -> None:
-    """`state` (state_dicts, RNG states, progress, ...) plus the run's config, atomically."""
+def save_checkpoint(path: Path, state: dict, args, keep_previous: bool = False) -> None:
+    """`state` (state_dicts, RNG states, progress, ...) plus the run's config, atomically. With
+    keep_previous (stacked seeds, saved one after another) the one it replaces stays as PREVIOUS,
+    so that a kill between two seeds' saves leaves every seed a checkpoint at one common step."""
     state = {**state, "config": config_of(args)}
+    if keep_previous and path.exists():
+        os.replace(path, path.with_name(PREVIOUS))
     atomic_write(path, lambda tmp: torch.save(state, tmp))
 
 
@@ -470,21 +477,25 @@ def claim_and_resume(dirs: list[Path], args: list, unchecked: set, prog: str) ->
     with --resume their checkpoints, all at one step; None for a fresh start."""
     for d, a in zip(dirs, args, strict=True):
         claim_run_dir(d, a)
-    paths = [d / CHECKPOINT for d in dirs]
-    found = [p.exists() for p in paths]
-    if not args[0].resume or not any(found):
+    saved = [[d / n for n in (CHECKPOINT, PREVIOUS) if (d / n).exists()] for d in dirs]
+    if not args[0].resume or not any(saved):
         if args[0].resume:
             shown = ", ".join(map(str, dirs))
             print(f"{prog}: no checkpoint in {shown}: starting afresh", file=sys.stderr)
         return None
-    if not all(found):
-        missing = [str(d) for d, f in zip(dirs, found, strict=True) if not f]
+    if not all(saved):
+        missing = [str(d) for d, s in zip(dirs, saved, strict=True) if not s]
         raise UsageError(f"--resume: no checkpoint in {missing}; resume those seeds on their own")
-    ckpts = [load_checkpoint(p, a, unchecked) for p, a in zip(paths, args, strict=True)]
-    steps = {c["progress"]["step"] for c in ckpts}
-    if len(steps) > 1:
-        raise UsageError(f"--resume: the seeds' checkpoints are at different steps {sorted(steps)}")
-    return ckpts
+    # Each seed's checkpoints by step (the latest, and a stacked seed's previous one): resume at
+    # the latest step every seed has (a kill between two seeds' saves leaves them one save apart).
+    by_step = [{load_checkpoint(p, a, unchecked)["progress"]["step"]: p for p in paths}
+               for paths, a in zip(saved, args, strict=True)]  # fmt: skip
+    common = set.intersection(*(set(b) for b in by_step))
+    if not common:
+        steps = sorted({max(b) for b in by_step})
+        raise UsageError(f"--resume: the seeds' checkpoints are at different steps {steps}")
+    step = max(common)
+    return [load_checkpoint(b[step], a, unchecked) for b, a in zip(by_step, args, strict=True)]
 
 
 def seed_slice(state, k: int, n_seeds: int):
@@ -603,14 +614,16 @@ def record_interval(seeds: list, step: int, train_seconds: float, eval_seconds: 
         s.progress["eval_seconds"] += eval_seconds
 
 
-def save_seed_run(s: SeedRun, nets: dict, labels: Labels, algo: str, **extra) -> dict:
+def save_seed_run(s: SeedRun, nets: dict, labels: Labels, algo: str, stacked: bool = False,
+                  **extra) -> dict:  # fmt: skip
     """The seed's checkpoint (its networks and optimizers, RNGs, progress and the rewards it trains
-    on) and summary.json, both atomically; returns the summary."""
+    on) and summary.json, both atomically (`stacked`: keeping the previous checkpoint); returns
+    the summary."""
     p = s.progress
     p["wall_seconds"] = p["wall_before"] + time.perf_counter() - s.started
     state = dict(nets, rng=rng_state(s.args.device, s.gen), progress=p)
     state.update(rewards=labels.rewards, data_hash=labels.data_hash)
-    save_checkpoint(s.dir / CHECKPOINT, state, s.args)
+    save_checkpoint(s.dir / CHECKPOINT, state, s.args, keep_previous=stacked)
     summary = score_summary(algo, s.args, p, **extra)
     write_summary(s.dir / SUMMARY, summary)
     return summary

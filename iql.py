@@ -348,7 +348,7 @@ class Run(bk.OfflineRun):
         """Each seed's checkpoint (its slice of every stacked state) and summary.json."""
         nets, S = {n: getattr(self.agent, n).state_dict() for n in Agent.STATE}, len(self.seeds)
         labels = self.buffer.labels
-        return [bk.save_seed_run(s, bk.seed_slice(nets, k, S), labels, ALGO)
+        return [bk.save_seed_run(s, bk.seed_slice(nets, k, S), labels, ALGO, stacked=S > 1)
                 for k, s in enumerate(self.seeds)]  # fmt: skip
 
 

@@ -109,9 +109,10 @@ def other_settings(asked: dict, recorded: dict, defaults: dict) -> dict:
 
 def folder_state(module, args, folder: Path) -> str:
     """ "new", "started", "finished" or a one-line reason why the folder must not be used."""
-    summary, ckpt = folder / "summary.json", folder / "checkpoint.pt"
+    summary = folder / "summary.json"
+    started = (folder / "checkpoint.pt").exists() or (folder / "checkpoint.prev.pt").exists()
     if not summary.exists():
-        return "started" if ckpt.exists() else "new"
+        return "started" if started else "new"
     try:
         s = json.loads(summary.read_text())
         recorded, done = s["config"], s["steps"] >= s["total_steps"]
@@ -122,7 +123,7 @@ def folder_state(module, args, folder: Path) -> str:
     if diff:
         shown = ", ".join(f"{k} {a} (recorded) vs {b}" for k, (a, b) in list(diff.items())[:3])
         return f"{folder} holds a run of other settings ({shown}): left alone; use another --out"
-    return "finished" if done else ("started" if ckpt.exists() else "new")
+    return "finished" if done else ("started" if started else "new")
 
 
 def _ids(args) -> dict:

@@ -380,6 +380,38 @@ def test_stacked_seeds_write_single_seed_folders_and_resume_exactly(tiny, tmp_pa
 
 
 @pytest.mark.slow
+@pytest.mark.slow
+def test_a_kill_between_two_stacked_seeds_saves_resumes_exactly(tiny, tmp_path, monkeypatch):
+    """Killed after seed 0's save at step 200, before seed 1's: seed 0 keeps its step-100
+    checkpoint as checkpoint.prev.pt, and the resume goes on from step 100 for both seeds."""
+    args = iql.Args(env=ENV, dataset=str(tiny), out=str(tmp_path / "full"), seeds=(0, 1),
+                    steps=300, eval_every=100, eval_episodes=1, eval_max_steps=20,
+                    hidden_dims=(32, 32), batch_size=32, log_every=50)  # fmt: skip
+    full = iql.main(args)
+    real, saves = bk.save_checkpoint, []
+
+    def killed_at_the_second_seed_of_step_200(path, state, a, *rest, **kw):
+        if state["progress"]["step"] == 200 and len(saves) == 3:  # seeds 0, 1 at 100; 0 at 200
+            raise KeyboardInterrupt
+        saves.append(path)
+        real(path, state, a, *rest, **kw)
+
+    monkeypatch.setattr(bk, "save_checkpoint", killed_at_the_second_seed_of_step_200)
+    cut = dataclasses.replace(args, out=str(tmp_path / "cut"))
+    with pytest.raises(KeyboardInterrupt):
+        iql.main(cut)
+    monkeypatch.setattr(bk, "save_checkpoint", real)
+    steps = [torch.load(run_dir(tmp_path / "cut", "oracle", s) / "checkpoint.pt",
+                        weights_only=True)["progress"]["step"] for s in (0, 1)]  # fmt: skip
+    assert steps == [200, 100]
+    resumed = iql.main(dataclasses.replace(cut, resume=True))
+    for seed in (0, 1):
+        assert resumed[seed]["normalized_scores"] == full[seed]["normalized_scores"]
+        c_full, c_cut = (torch.load(run_dir(tmp_path / n, "oracle", seed) / "checkpoint.pt",
+                                    weights_only=True) for n in ("full", "cut"))  # fmt: skip
+        assert_same_state(c_full, c_cut)
+
+
 def test_compiled_losses_equal_eager_ones():
     """--compile runs the same maths (torch.compile of the two loss computations)."""
     args = iql.resolve(iql.Args(steps=10, hidden_dims=(16, 16)))
