@@ -193,6 +193,20 @@ def sinkhorn(cost, epsilon=0.01, n_iters=100, a=None, b=None, mask=None, tol=Non
     return scales[0][..., :, None] * K * scales[1][..., None, :]  # P = diag(u) K diag(v)
 
 
+def sinkhorn_log(cost, epsilon=0.01, n_iters=100, a=None, b=None, mask=None) -> np.ndarray:
+    """The paper's iteration as written, the reference `sinkhorn` is tested equal to: two
+    log-domain lines per iteration, an exp per entry per half step. `sinkhorn` runs the same
+    iterates as kernel scalings, 5-50x faster (benchmarks/README.md)."""
+    logits = _sinkhorn_logits(cost, epsilon, mask)  # -C/eps, shifted, forbidden pairs at -inf
+    n, m = logits.shape[-2:]
+    log_a, log_b = np.log(_marginal(a, n, "a")), np.log(_marginal(b, m, "b"))
+    f, g = np.zeros(logits.shape[:-2] + (n,)), np.zeros(logits.shape[:-2] + (m,))
+    for _ in range(_as_int(n_iters, "n_iters", 1)):
+        g = epsilon * (log_b - logsumexp(logits + f[..., :, None] / epsilon, axis=-2))
+        f = epsilon * (log_a - logsumexp(logits + g[..., None, :] / epsilon, axis=-1))
+    return np.exp(logits + (f[..., :, None] + g[..., None, :]) / epsilon)
+
+
 def column_error(P: np.ndarray, b=None) -> float:
     """L1 error of the plan's expert-side marginal, sum_j |sum_i P_ij - b_j| (max over a batch);
     the rows are exact after each iteration, so this says how far Sinkhorn is from converging."""

@@ -122,7 +122,8 @@ def folder_state(module, args, folder: Path) -> str:
     diff = other_settings(settings(args), recorded, defaults)
     if diff:
         shown = ", ".join(f"{k} {a} (recorded) vs {b}" for k, (a, b) in list(diff.items())[:3])
-        return f"{folder} holds a run of other settings ({shown}): left alone; use another --out"
+        why = f"{folder} holds a run of other settings ({shown})"
+        return f"{why}: left alone (another --out, or --overwrite)"
     return "finished" if done else ("started" if started else "new")
 
 

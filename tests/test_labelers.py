@@ -387,3 +387,20 @@ def test_sinkhorn_error_is_exposed_and_shrinks_with_iterations():
     assert e_t > 0
     with pytest.raises(ValueError, match="n_iters must be an integer"):
         om.sinkhorn(C, n_iters=10.5)
+
+
+def test_the_fast_sinkhorn_is_the_plain_log_domain_iteration():
+    """sinkhorn (kernel scalings, absorption, underflow fallback) = sinkhorn_log (the paper's two
+    lines) iterate for iterate: batched, masked, uneven marginals, and at eps 1e-3 where the
+    kernel underflows."""
+    rng = np.random.default_rng(0)
+    C = om.cost_matrix(rng.normal(size=(40, 5)), rng.normal(size=(30, 5)))
+    mask = np.abs(np.arange(40)[:, None] * 30 / 40 - np.arange(30)[None, :]) <= 4
+    a = rng.uniform(0.5, 1.5, 40)
+    cases = [dict(epsilon=0.01), dict(epsilon=1e-3), dict(epsilon=0.01, mask=mask),
+             dict(epsilon=0.05, a=a / a.sum(), n_iters=7)]  # fmt: skip
+    for kw in cases:
+        fast, plain = om.sinkhorn(C, **kw), om.sinkhorn_log(C, **kw)
+        np.testing.assert_allclose(fast, plain, rtol=1e-9, atol=1e-15)
+    batch = np.stack([C, 2 * C])
+    np.testing.assert_allclose(om.sinkhorn(batch), om.sinkhorn_log(batch), rtol=1e-9, atol=1e-15)
