@@ -115,11 +115,12 @@ HIDDEN = {"paper": 1024, "cpu": 256}
 
 
 def algo_name(args: Args) -> str:
-    """drqv2, tagged -pixels / -resnet outside the default state mode and -h<width> with --preset
-    cpu (each another experiment; another --hidden-dim alone is recorded in the config)."""
+    """drqv2, tagged -pixels, -resnet / -z (--cost-features) and -euclidean outside the default
+    state mode, and -h<width> with --preset cpu (each another experiment; another --hidden-dim
+    alone is recorded in the config)."""
     pixels = "-pixels" if args.obs == "pixels" else ""
     costs = {"state": "", "state-z": "-z", "resnet": "-resnet"}[args.cost_features]
-    name = f"drqv2{pixels}{costs}"  # (results.py adds -euclidean from the config's metric)
+    name = f"drqv2{pixels}{costs}" + ("-euclidean" if args.metric == "euclidean" else "")
     if args.preset == "cpu":
         name += f"-h{HIDDEN['cpu'] if args.hidden_dim is None else args.hidden_dim}"
     return name

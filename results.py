@@ -101,7 +101,8 @@ def learner(summary: dict) -> str:
     config, name = summary.get("config", {}), summary["algo"]
     if name == "drqv2" and summary.get("obs", config.get("obs")) == "pixels":  # older summaries
         name += "-pixels" + ("-resnet" if config.get("cost_features") == "resnet" else "")
-    name += "-euclidean" if config.get("metric") == "euclidean" else ""
+    if config.get("metric") == "euclidean" and "-euclidean" not in name:
+        name += "-euclidean"  # (drqv2's algo names its metric already)
     return name + ("-bf16" if config.get("precision") == "bf16" else "")
 
 

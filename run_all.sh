@@ -275,6 +275,9 @@ REPRO_REBRAC=hopper-medium-replay-local  # ReBRAC where IQL's OT, TemporalOT and
 # Online at --preset cpu: first short Seg-match runs whose replay buffers pick the cost space
 # (label_check.py); screening and the grid follow in the space it picks (README).
 REPRO_COST_TASKS="stick-push-v3 basketball-v3 door-lock-v3"
+# The space label_check.py picked by the README's rule (2026-12-18: mean Spearman with the dense
+# return 0.46, against 0.21 raw cosine and 0.00 z-scored cosine).
+REPRO_COST_SPACE="--cost-features state-z --metric euclidean"
 cpu_repro_jobs() {  # parts 1-3, K = 10 extra, ReBRAC, the cost-check runs, halfcheetah
   local want e r k line rewards=${REWARDS:-oracle,ot,temporalOT,segMatch,minDist}
   want=",$(expand_envs "${ENVS:-$REPRO_ENVS,halfcheetah-medium-local,$REPRO_TASK,${REPRO_COST_TASKS// /,}}"),"
@@ -283,7 +286,7 @@ cpu_repro_jobs() {  # parts 1-3, K = 10 extra, ReBRAC, the cost-check runs, half
     k=1
     [[ "$e" == */10 ]] && e=${e%/10} k=10
     if [[ "$e" == */rebrac ]]; then rebrac_repro_jobs "${e%/rebrac}" "$want"; continue; fi
-    if [ "$e" = costs ]; then cost_check_jobs "$want"; continue; fi
+    if [ "$e" = costs ]; then cost_check_jobs "$want"; screening_jobs "$want"; continue; fi
     [[ "$want" == *",$e,"* ]] || continue
     for r in ${rewards//,/ }; do
       [ "$k" = 1 ] || [ "$r" != oracle ] || continue  # K experts change no true reward
@@ -310,6 +313,15 @@ cost_check_jobs() {  # want -> Seg-match, seed 0, --preset cpu, on the cost-chec
     [[ "$1" == *",$t,"* ]] || continue
     line=$(OBS=state job_line drqv2 "$t" segMatch 0 1)
     echo "${line/ --compile/} --preset cpu"
+  done
+}
+
+screening_jobs() {  # want -> Seg-match, seed 0, --preset cpu, 300k env steps, the chosen costs
+  local t line
+  for t in $REPRO_COST_TASKS; do
+    [[ "$1" == *",$t,"* ]] || continue
+    line=$(OBS=state STEPS=300000 job_line drqv2 "$t" segMatch 0 1)
+    echo "${line/ --compile/} --preset cpu $REPRO_COST_SPACE"
   done
 }
 

@@ -116,6 +116,8 @@ def test_state_and_pixel_runs_are_tagged_apart():
     assert cpu.hidden_dim == 256 and drqv2.algo_name(cpu) == "drqv2-h256"
     assert drqv2.resolve(drqv2.Args()).hidden_dim == 1024  # the paper's (Table 13)
     assert drqv2.algo_name(drqv2.Args(hidden_dim=512, preset="cpu")) == "drqv2-h512"
+    chosen = drqv2.Args(preset="cpu", cost_features="state-z", metric="euclidean")
+    assert drqv2.algo_name(chosen) == "drqv2-z-euclidean-h256"
 
 
 def test_truncated_normal_stays_inside_and_clips_noise():

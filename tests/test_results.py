@@ -223,6 +223,12 @@ def test_tables_rebuild_byte_for_byte_and_usage_errors(tmp_path):
     assert "Traceback" not in res.stderr
 
 
+def test_a_drqv2_algo_that_names_its_metric_is_not_tagged_twice():
+    s = {"algo": "drqv2-z-euclidean-h256", "config": {"metric": "euclidean", "obs": "state"}}
+    assert results.learner(s) == "drqv2-z-euclidean-h256"
+    assert results.learner({"algo": "iql", "config": {"metric": "euclidean"}}) == "iql-euclidean"
+
+
 def test_paper_rows_and_numbers():
     assert results.paper_row("hopper-medium-replay-local") == "hopper-medium-replay"
     assert results.paper_row("antmaze-umaze-v2") == "antmaze-umaze-play"
