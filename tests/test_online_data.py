@@ -236,3 +236,18 @@ def test_a_deleted_demo_file_is_collected_again(demo_file, tmp_path):
 def test_online_data_runs_without_the_learner():
     code = "import sys, online_data; assert not {'drqv2', 'bookkeeping'} & set(sys.modules)"
     subprocess.run([sys.executable, "-c", code], check=True, cwd=ROOT)
+
+
+def test_standardized_states_use_the_demos_spread_with_a_floor():
+    """state-z: (x - the demos' mean) / max(the demos' std, Z_STD_FLOOR), goal zeroed first; a
+    dimension constant in the demos is divided by the floor, not by 0."""
+    rng = np.random.default_rng(0)
+    demos = [rng.normal(size=(20, 39)), rng.normal(size=(30, 39))]
+    for d in demos:
+        d[:, 5] = 0.3  # constant in every demo
+    z = online_data.StandardizedStates(demos)
+    both = online_data.state_features(np.concatenate(demos))
+    np.testing.assert_allclose(z.mean, both.mean(0))
+    assert z.std[5] == online_data.Z_STD_FLOOR and np.isfinite(z(demos[0])).all()
+    np.testing.assert_allclose(z(np.concatenate(demos))[:, 0].std(), 1.0)
+    assert np.all(z(demos[0])[:, online_data.GOAL_DIMS] == 0)  # the goal carries no cost
