@@ -99,7 +99,7 @@ class Args(bk.RunFlags):
     std_start: float = 0.4  # exploration std, linear in agent steps ...
     std_end: float = 0.0
     std_steps: int = 500_000  # ... over this many agent steps
-    # PAPER/TemporalOT: std of the sampled actions in both updates (critic target, actor loss)
+    # TemporalOT's DrQ-v2 (the paper's App. B): std of the sampled actions in both updates
     update_std: float = 0.1
     std_clip: float = 0.3  # clip of that noise
     random_steps: int = 2000  # agent steps of uniform random actions

@@ -49,7 +49,7 @@ REWARDS = ("oracle", "ot", "temporalOT", "segMatch", "minDist")
 # PAPER: Table 3, per domain (the rest is shared: the Args defaults). Table 3 says "Dropout: None"
 # for every domain although OTR's Adroit config (kept by the paper, it says) has actor dropout 0.1:
 # we follow Table 3 (`--actor-dropout 0.1` is OTR's Adroit setting).
-# DEVIATION (from OTR, made by the paper itself): state normalization on for MuJoCo and Adroit.
+# PAPER: §5.1, state normalization on for MuJoCo and Adroit, the one change to OTR's IQL.
 PRESETS = {
     "mujoco": dict(temperature=3.0, expectile=0.7, normalize_states=True, eval_every=10_000),
     "adroit": dict(temperature=0.5, expectile=0.7, normalize_states=True, eval_every=10_000),

@@ -73,8 +73,8 @@ ENVS = {
     "antmaze-large-play": ("antmaze", "AntMaze_Large-v4", 29, 8, 1000),
     "antmaze-large-diverse": ("antmaze", "AntMaze_Large_Diverse_GR-v4", 29, 8, 1000),
 }
-# PAPER/D4RL: REF_MIN/MAX_SCORE of d4rl/infos.py (v1/v2 MuJoCo copy the -random-v0 entries, Adroit
-# v1 copies -human-v0); every AntMaze set is 0..1 (success).
+# PAPER: D4RL normalized scores, with REF_MIN/MAX_SCORE of d4rl/infos.py (v1/v2 MuJoCo copy the
+# -random-v0 entries, Adroit v1 copies -human-v0); every AntMaze set is 0..1 (success).
 D4RL_REF = {
     "hopper": (-20.272305, 3234.3),
     "halfcheetah": (-280.178953, 12135.0),
@@ -88,7 +88,7 @@ D4RL_REF = {
 
 # D4RL id -> (env, path under D4RL_URL); the file keeps D4RL's own name (the last part of the URL).
 _MAZE = "Ant_maze_{}_noisy_multistart_{}_multigoal_{}_sparse"
-_ANTMAZE = {  # PAPER/D4RL: umaze False/False, *-play True/False, *-diverse True/True
+_ANTMAZE = {  # D4RL's env configs: umaze False/False, *-play True/False, *-diverse True/True
     "antmaze-umaze": ("u-maze", False, False),
     "antmaze-umaze-diverse": ("u-maze", True, True),
     "antmaze-medium-play": ("big-maze", True, False),
@@ -134,7 +134,7 @@ MINARI_IDS = {
 
 # ----- AntMaze geometry: D4RL's maps in D4RL's and in gymnasium-robotics' frame -----
 # Measured on D4RL's maze_env.py and gymnasium-robotics 1.4.2's AntMaze (tests/test_envs.py).
-# PAPER/D4RL (d4rl/locomotion/maze_env.py): the evaluation maps, row 0 first (1 wall, 0 free,
+# D4RL's evaluation maps (d4rl/locomotion/maze_env.py), row 0 first (1 wall, 0 free,
 # r start, g goal); play and diverse share the map of their size.
 D4RL_MAZES = {
     "umaze": ("11111", "1r001", "11101", "1g001", "11111"),
@@ -651,7 +651,7 @@ _PALM_TO_OBJECT = {
     "relocate": lambda o: o[30:33],  # palm_pos - obj_pos
 }
 PEN_Z = 26  # index of the pen's height in the pen observation (obj_pos = o[24:27])
-PEN_DROP_HEIGHT = 0.075  # PAPER/D4RL pen_v0: the episode ends when the pen falls below this
+PEN_DROP_HEIGHT = 0.075  # D4RL's pen_v0: the episode ends when the pen falls below this
 
 
 class D4RLAdroit(gym.Wrapper):
@@ -725,7 +725,7 @@ def _flatten_goal_obs(env):
 
 # ----- AntMaze for D4RL's files: a D4RL-frame env built on gymnasium-robotics -----
 GR_ANT_XML = ("envs", "mujoco", "assets", "ant.xml")  # gymnasium-robotics' ant, in its package
-# PAPER/D4RL (d4rl/locomotion/assets/ant.xml), where D4RL's ant differs from gymnasium-robotics'
+# D4RL's ant (d4rl/locomotion/assets/ant.xml), where D4RL's ant differs from gymnasium-robotics'
 # (gear 150, ctrl +-1, 0.01 s, MuJoCo's default contacts). D4RL has gear 1 with ctrl +-30 and
 # scales the policy's [-1, 1] actions x30; we choose gear 30 with ctrl +-1 instead: the same
 # torque 30 a and the same clipping, with no action wrapper and the datasets' [-1, 1] actions.

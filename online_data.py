@@ -61,8 +61,8 @@ TASKS = {
 }
 ACTION_REPEAT, FRAME_STACK, IMAGE = 2, 3, 84
 GOAL_DIMS = slice(36, 39)  # the goal position in MetaWorld's 39-dim goal-observable state
-# PAPER/TemporalOT: its custom basketball-v3 draws the basket (goal) x in [-0.025, 0.025];
-# MetaWorld 3.1's draws it in [-0.1, 0.1].
+# PAPER: App. B follows TemporalOT, whose custom basketball-v3 draws the basket (goal) x in
+# [-0.025, 0.025]; MetaWorld 3.1's draws it in [-0.1, 0.1].
 BASKETBALL_GOAL_X = 0.025
 
 
@@ -80,7 +80,8 @@ class MetaWorld:
         self.horizon, camera = TASKS[task]
         render = "rgb_array" if pixels or large_frames or video else None
         self.env = GOAL_OBSERVABLE[f"{task}-goal-observable"](render_mode=render)
-        self.env._freeze_rand_vec = False  # PAPER/TemporalOT: new object and goal every reset
+        # PAPER: App. B (TemporalOT's setup), a new object and goal position every reset
+        self.env._freeze_rand_vec = False
         self.env.seeded_rand_vec = True  # drawn from the env's own RNG (seed()), not np.random
         self.env.max_path_length = max(self.env.max_path_length, self.horizon)
         if task == "basketball-v3":  # the reset vector's basket x, and the goal space's x
@@ -413,5 +414,5 @@ class Labeler:
         raw = otirl_min.online_episode_rewards(self.features(next_states), self.demos, self.reward,
                                                self.metric)  # fmt: skip
         if self.scale is None:
-            self.scale = otirl_min.first_episode_scale(raw)  # PAPER App. B.1: fixed from now on
+            self.scale = otirl_min.first_episode_scale(raw)  # PAPER: App. B.1, fixed from now on
         return (self.scale * raw).astype(np.float32)

@@ -172,7 +172,7 @@ def sinkhorn(cost, epsilon=0.01, n_iters=100, a=None, b=None, mask=None, tol=Non
     pots = [np.zeros(logits.shape[:-2] + (n,)), np.zeros(logits.shape[:-2] + (m,))]
     scales, K = _restart(logits, pots, epsilon)
     for it in range(n_iters):
-        for side in (1, 0):  # PAPER/POT/OTT/TemporalOT: the expert side g first, then the agent f
+        for side in (1, 0):  # PAPER: the expert side g first, then the agent f (POT, TemporalOT)
             u, v = scales
             sums = (u[..., None, :] @ K)[..., 0, :] if side == 1 else (K @ v[..., None])[..., 0]
             if (sums > _TINY).all():
@@ -421,8 +421,9 @@ def gaussian_smooth(r, std: float = 0.5, radius: int | None = None) -> np.ndarra
 
 
 # ===== 6. Relabeling pipeline =====
-# PAPER §5.1 / App. A.1, OTR's train_offline.py: drop the true rewards, take the dataset's top-K
-# trajectories as experts, label each with its best expert's squashed rewards, scale, add a bias.
+# PAPER: §5.1 / App. A.1 (as OTR's train_offline.py), drop the true rewards, take the dataset's
+# top-K trajectories as experts, label each with its best expert's squashed rewards, scale, add a
+# bias.
 REWARDS = ("oracle", *LABELERS)
 DOMAINS = ("mujoco", "adroit", "antmaze")
 
@@ -621,10 +622,11 @@ def relabel(dataset: dict, reward: str, domain: str = "mujoco", n_experts: int =
 
 
 # ===== 7. Online rewards (App. B.1): one episode at a time, against each demo =====
-# PAPER App. B.1 / TemporalOT: no squashing online; the raw rewards r <= 0 are scaled by a fixed
-# factor set after the first episode, 10 / sum_t |r_t|, and Seg-match is Gaussian-smoothed.
+# PAPER: App. B.1 (as TemporalOT's code), no squashing online; the raw rewards r <= 0 are scaled
+# by a fixed factor set after the first episode, 10 / sum_t |r_t|, and Seg-match is
+# Gaussian-smoothed.
 ONLINE_REWARDS = ("ot", "temporalOT", "segMatch", "segWindow", "minDist")
-ONLINE_SCALE_TARGET = 10.0  # PAPER/TemporalOT: auto_rew_scale_factor
+ONLINE_SCALE_TARGET = 10.0  # PAPER: App. B.1 (TemporalOT's auto_rew_scale_factor)
 SEG_WINDOW = (5, 4)  # segWindow: W(t) = [floor(b t) - 5, floor(b t) + 4], 10 expert states
 
 

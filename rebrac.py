@@ -80,7 +80,7 @@ CORL = {
     "antmaze-large-play": (0.002, 0.001), "antmaze-large-diverse": (0.002, 0.002),
 }
 # fmt: on
-# PAPER Table 9 (MuJoCo; OT, TemporalOT, Seg-match, Min-Dist) and Table 10 (pen, AntMaze; OT,
+# PAPER: Table 9 (MuJoCo; OT, TemporalOT, Seg-match, Min-Dist) and Table 10 (pen, AntMaze; OT,
 # Seg-match): (actor_bc, critic_bc) per (dataset, reward). Table 10 calls antmaze-umaze
 # "antmaze-umaze-play".
 T9 = {
@@ -241,7 +241,7 @@ def resolve(args: Args) -> Args:
         preset.update(batch_size=256, actor_lr=3e-4, n_layers=2, critic_ln=False)
         preset.update(critic_lr=5e-5 if info.domain == "antmaze" else 3e-4, gamma=0.99)
     elif args.preset == "tuned" and args.reward != "oracle":
-        # PAPER App. A.3: MuJoCo batch 256; AntMaze γ 0.99 and lr 3e-4 for actor and critic
+        # PAPER: App. A.3, MuJoCo batch 256; AntMaze γ 0.99 and lr 3e-4 for actor and critic
         # (γ 0.999 "is incompatible" with the dense IRL rewards).
         if info.domain == "mujoco":
             preset["batch_size"] = 256

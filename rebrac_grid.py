@@ -31,7 +31,7 @@ def run_dir(args: Args) -> Path:
     return bk.run_dir(args, algo_name(args))
 
 
-# PAPER App. A.3 grids (actor_bc x critic_bc) per domain.
+# PAPER: App. A.3's grids (actor_bc x critic_bc) per domain.
 GRIDS = {
     "mujoco": ([0.001, 0.01, 0.05, 0.1, 0.5], [0, 0.001, 0.01, 0.1, 0.5]),
     "adroit": ([0.001, 0.05, 0.01, 0.1], [0, 0.001, 0.01, 0.1, 0.5]),
