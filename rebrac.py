@@ -16,8 +16,8 @@ that code (CORL algorithms/offline/rebrac.py):
 --preset default: CORL's per-dataset configs; --preset tuned: the paper's Tables 9-10 with the
 changes of App. A.3; --td3bc: TD3+BC as the paper describes it (p. 24), the untuned reduction of
 ReBRAC to β_c = 0, β_a = 1 with 2-layer nets, no LayerNorm, batch 256; --td3bc --preset tuned:
-the ReBRAC repo's tuned per-dataset β_a instead (see TD3BC below); --grid: the tuning grid of
-App. A.3 for one dataset (rebrac_grid.py, a driver around this file).
+the ReBRAC repo's tuned per-dataset β_a instead (see TD3BC below). The tuning grid of App. A.3
+is rebrac_grid.py, a driver that imports this file.
 
 Reading order: the presets (data), Args, the data, the networks, the pure losses, `update` (one
 ReBRAC step), the training loop; checks, checkpoints, summary.json, TensorBoard: bookkeeping.py.
@@ -143,8 +143,6 @@ class Args(bk.OfflineFlags):
     # Inherited (bookkeeping.py): --out, --resume, --device, ..., --env, --reward, --seed, --steps
     preset: Literal["default", "tuned"] = "default"  # CORL's configs, or the paper's Tables 9-10
     td3bc: bool = False  # TD3+BC (Table 8): β_c 0, β_a 1 (--preset tuned: the repo's tuned β_a)
-    grid: bool = False  # run App. A.3's actor_bc x critic_bc grid (rebrac_grid.py), its avg4 table
-    grid_seeds: int = 1  # seeds 0..N-1 per grid pair (with --grid)
     # Algorithm; None = the preset's value
     actor_bc: float | None = None  # β_a: weight of Σ_dims (π(s) − a)² in the actor loss
     critic_bc: float | None = None  # β_c: weight of Σ_dims (ã' − a'_data)² in the critic target
@@ -165,7 +163,7 @@ class Args(bk.OfflineFlags):
 
 
 UsageError = bk.UsageError
-AT_LEAST_1 = ["batch_size", "hidden_dim", "n_layers", "policy_freq", "grid_seeds"]
+AT_LEAST_1 = ["batch_size", "hidden_dim", "n_layers", "policy_freq"]
 CHECKS = {
     **bk.OFFLINE_CHECKS,
     **dict.fromkeys(AT_LEAST_1, bk.AT_LEAST_1),
@@ -174,7 +172,9 @@ CHECKS = {
     "gamma": ("in [0, 1)", lambda v: 0 <= v < 1),
     "tau": ("in (0, 1]", lambda v: 0 < v <= 1),
 }
-UNCHECKED = {"dataset", "grid", "grid_seeds"}  # with bookkeeping's: resuming may change these
+# With bookkeeping's: resuming may change these (grid, grid_seeds: in the records of runs from
+# before the grid had flags of its own, rebrac_grid.py).
+UNCHECKED = {"dataset", "grid", "grid_seeds"}
 
 
 def algo_name(args: Args) -> str:
@@ -534,15 +534,9 @@ def main(args: Args) -> dict:
 
 def cli() -> None:
     with bk.one_line_errors("rebrac.py"):
-        args = tyro.cli(Args)
-        if args.grid:
-            import rebrac_grid  # the App. A.3 driver (it imports this file)
-
-            result = rebrac_grid.grid(args)
-        else:
-            result = main(args)
+        result = main(tyro.cli(Args))
     keys = ("algo", "env", "reward", "seed", "steps", "normalized_score_avg4")
-    print(json.dumps(result if args.grid else {k: result[k] for k in keys}))
+    print(json.dumps({k: result[k] for k in keys}))
 
 
 if __name__ == "__main__":

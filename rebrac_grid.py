@@ -8,7 +8,6 @@ per pair and seed. Runs finished with the same settings are skipped, unfinished 
 run recorded with other settings refuses the whole grid in one line before anything trains.
 
 Example: python rebrac_grid.py --env hopper-medium-v2 --reward ot --grid-seeds 3 --steps 300000
-(the same as `python rebrac.py ... --grid`)
 """
 
 from __future__ import annotations
@@ -27,6 +26,18 @@ import offline_data
 from rebrac import UNCHECKED, Args, UsageError, algo_name, main, resolve
 
 
+@dataclasses.dataclass
+class GridArgs(Args):
+    """rebrac.py's flags (each grid run's, less the pair it sets) and the grid's own."""
+
+    grid_seeds: int = 1  # seeds 0..N-1 per (actor_bc, critic_bc) pair
+
+
+def run_args(args: GridArgs) -> Args:
+    """One grid run's rebrac.py flags: the grid's own flags are not a run's."""
+    return Args(**{f.name: getattr(args, f.name) for f in dataclasses.fields(Args)})
+
+
 def run_dir(args: Args) -> Path:
     return bk.run_dir(args, algo_name(args))
 
@@ -39,29 +50,28 @@ GRIDS = {
 }
 
 
-def grid(args: Args) -> dict:
+def grid(args: GridArgs) -> dict:
     """Every (actor_bc, critic_bc) pair of the domain's grid x --grid-seeds seeds, with the tuned
     preset (App. A.3's batch, γ and learning rates); runs finished with these settings are
     skipped, unfinished ones resumed, and a run of other settings under --out refuses the whole
     grid before anything trains. Writes grid.csv and grid.md (avg4 mean ± std per pair); returns
     the chosen pair."""
-    args = dataclasses.replace(args, grid=False, preset="tuned")
+    bk.check_flags(args, {"grid_seeds": bk.AT_LEAST_1})
+    seeds, args = args.grid_seeds, run_args(dataclasses.replace(args, preset="tuned"))
     base = resolve(dataclasses.replace(args, actor_bc=0.0, critic_bc=0.0))  # check the flags first
     actors, critics = GRIDS[offline_data.dataset_info(args.env).domain]
     root = Path(args.out) / f"grid__{args.env}__{algo_name(args)}__{args.reward}"
     pairs = [(a, c) for a in actors for c in critics]
-    runs = {
-        (a, c, s): grid_pair(root, args, a, c, s) for a, c in pairs for s in range(args.grid_seeds)
-    }
-    for run_args in runs.values():
-        check_grid_run(run_args)
+    runs = {(a, c, s): grid_pair(root, args, a, c, s) for a, c in pairs for s in range(seeds)}
+    for one in runs.values():
+        check_grid_run(one)
     rows = []
     for a, c in pairs:
-        scores = [grid_run(runs[(a, c, s)]) for s in range(args.grid_seeds)]
+        scores = [grid_run(runs[(a, c, s)]) for s in range(seeds)]
         mean, std = float(np.mean(scores)), float(np.std(scores))
         rows.append(dict(actor_bc=a, critic_bc=c, avg4_mean=mean, avg4_std=std))
     best = max(rows, key=lambda r: r["avg4_mean"])
-    write_grid_tables(root, rows, best, base)
+    write_grid_tables(root, rows, best, base, seeds)
     return best
 
 
@@ -104,26 +114,26 @@ def grid_run(args: Args) -> float:
     return main(args)["normalized_score_avg4"]
 
 
-def write_grid_tables(root: Path, rows: list, best: dict, args: Args) -> None:
+def write_grid_tables(root: Path, rows: list, best: dict, args: Args, seeds: int) -> None:
     root.mkdir(parents=True, exist_ok=True)
     text = io.StringIO()
     writer = csv.DictWriter(text, fieldnames=list(rows[0]))
     writer.writeheader()
     writer.writerows(rows)
     bk.atomic_write(root / "grid.csv", lambda tmp: tmp.write_text(text.getvalue()))
-    title = f"# {args.env} {args.reward}: avg4 over {args.grid_seeds} seed(s), {args.steps} steps"
+    title = f"# {args.env} {args.reward}: avg4 over {seeds} seed(s), {args.steps} steps"
     title += f", batch {args.batch_size}, γ {args.gamma:g}, lr {args.actor_lr:g}/{args.critic_lr:g}"
     lines = [title, "", "| actor_bc | critic_bc | avg4 |", "|---|---|---|"]
     for r in rows:
         cell = f"{r['avg4_mean']:.1f} ± {r['avg4_std']:.1f}" + (" (chosen)" if r is best else "")
         lines.append(f"| {r['actor_bc']:g} | {r['critic_bc']:g} | {cell} |")
     bk.atomic_write(root / "grid.md", lambda tmp: tmp.write_text("\n".join(lines) + "\n"))
-    print(f"rebrac.py: grid table in {root / 'grid.md'}; chosen {best}")
+    print(f"rebrac_grid.py: grid table in {root / 'grid.md'}; chosen {best}")
 
 
 def cli() -> None:
     with bk.one_line_errors("rebrac_grid.py"):
-        best = grid(tyro.cli(Args))
+        best = grid(tyro.cli(GridArgs))
     print(json.dumps(best))
 
 

@@ -12,7 +12,7 @@ What makes a cell: runs of the same learner, dataset, reward, K, step budget and
 hyperparameters (the `config` of summary.json, less the fields listed in NOT_RESULT), one run per
 seed. Everything else is left out and named, in one line each, in `tables/excluded.md` and on
 stderr: unreadable or unfinished summaries, NaN scores, a seed found twice, runs of other settings
-than the cell's, and `rebrac.py --grid` runs (their own table is the grid's grid.md).
+than the cell's, and `rebrac_grid.py` runs (their own table is the grid's grid.md).
 
 Totals add the same rows on both sides: per domain, the rows on which every reward in the table has
 a score, beside the paper's sum over those rows ("k of n rows"). A score is bold when it is within
@@ -199,7 +199,7 @@ def read_run(path: Path, out: Path) -> tuple[Run | None, str | None]:
     except (OSError, ValueError, KeyError, TypeError, AttributeError) as e:
         return None, f"unreadable summary.json ({type(e).__name__}: {str(e)[:80]})"
     if any(part.startswith("grid__") for part in Path(folder).parts):
-        return run, "a rebrac.py --grid run (see its grid.md; grid runs stay out of the tables)"
+        return run, "a rebrac_grid.py run (see its grid.md; grid runs stay out of the tables)"
     if s.get("steps", 0) < steps:
         return run, f"unfinished ({s.get('steps', 0)} of {steps} steps)"
     score = s.get("success_rate_avg4", s.get("normalized_score_avg4"))

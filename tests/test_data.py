@@ -436,6 +436,27 @@ def test_data_modules_form_layers():
     assert below == {"otirl_min": set(), "offline_data": set(), "make_dataset": {"offline_data"}}
 
 
+def test_the_tree_has_no_import_circle():
+    """Every module of the project imports only downward (deferred imports included): the graph of
+    its imports has no cycle (rebrac.py no longer imports rebrac_grid.py, its driver)."""
+    ours = {p.stem for p in ROOT.glob("*.py")}
+    graph = {m: module_imports(m) & ours - {m} for m in ours}
+    done, path = set(), []
+
+    def visit(m):
+        assert m not in path, f"import circle: {' -> '.join([*path[path.index(m) :], m])}"
+        if m in done:
+            return
+        path.append(m)
+        for n in sorted(graph[m]):
+            visit(n)
+        path.pop()
+        done.add(m)
+
+    for m in sorted(ours):
+        visit(m)
+
+
 def test_dataset_hash_sees_any_change():
     rng = np.random.default_rng(0)
     d = {"observations": rng.normal(size=(5, 3)), "rewards": np.ones(5, np.float32)}

@@ -35,6 +35,10 @@ def small_args(tiny: Path, out: Path, **kw) -> rebrac.Args:
     return rebrac.Args(**{**base, **kw})
 
 
+def grid_args(tiny: Path, out: Path, **kw) -> rebrac_grid.GridArgs:
+    return rebrac_grid.GridArgs(**dataclasses.asdict(small_args(tiny, out, **kw)))
+
+
 # ----- losses -----
 def test_bc_penalty_sums_over_action_dims():
     a, b = torch.tensor([[1.0, 2.0, -1.0]]), torch.tensor([[0.0, 0.0, 1.0]])
@@ -371,7 +375,7 @@ def test_cli_smoke_and_resume_after_kill(tiny, tmp_path):
 
 def test_grid_runs_every_pair_writes_the_table_and_skips_finished_runs(tiny, tmp_path, monkeypatch):
     monkeypatch.setitem(rebrac_grid.GRIDS, "mujoco", ([0.01, 0.1], [0.0]))
-    args = small_args(tiny, tmp_path, reward="segMatch", steps=40, eval_every=20, grid=True)
+    args = grid_args(tiny, tmp_path, reward="segMatch", steps=40, eval_every=20)
     best = rebrac_grid.grid(args)
     root = tmp_path / f"grid__{ENV}__rebrac-tuned__segMatch"
     table = (root / "grid.md").read_text()
@@ -386,7 +390,7 @@ def test_grid_refuses_runs_of_other_settings(tiny, tmp_path, monkeypatch, capsys
     """Issue 19: a rerun with another --batch-size / --gamma / --steps neither reuses nor
     overwrites the finished grid runs (or the chosen pair): one line, exit 2, another --out."""
     monkeypatch.setitem(rebrac_grid.GRIDS, "mujoco", ([0.01, 0.1], [0.0]))
-    args = small_args(tiny, tmp_path, reward="segMatch", steps=20, eval_every=10, grid=True)
+    args = grid_args(tiny, tmp_path, reward="segMatch", steps=20, eval_every=10)
     rebrac_grid.grid(args)
     root = tmp_path / f"grid__{ENV}__rebrac-tuned__segMatch"
     files = sorted(root.rglob("summary.json")) + [root / "grid.md", root / "grid.csv"]
@@ -395,13 +399,13 @@ def test_grid_refuses_runs_of_other_settings(tiny, tmp_path, monkeypatch, capsys
     same = {"--batch-size": "32", "--gamma": "0.99", "--steps": "20"}
     for flag, value in (("--batch-size", "16"), ("--gamma", "0.9"), ("--steps", "30")):
         asked = {**same, flag: value}
-        flags = ["--env", ENV, "--dataset", str(tiny), "--out", str(tmp_path), "--grid"]
+        flags = ["--env", ENV, "--dataset", str(tiny), "--out", str(tmp_path)]
         flags += ["--reward", "segMatch", "--eval-every", "10", "--hidden-dim", "32"]
         flags += ["--eval-episodes", "1", "--eval-max-steps", "20", "--log-every", "50"]
         flags += [x for kv in asked.items() for x in kv]
-        monkeypatch.setattr(sys, "argv", ["rebrac.py", *flags])
+        monkeypatch.setattr(sys, "argv", ["rebrac_grid.py", *flags])
         with pytest.raises(SystemExit) as exit_info:
-            rebrac.cli()
+            rebrac_grid.cli()
         err = capsys.readouterr().err
         assert exit_info.value.code == 2 and err.count("\n") == 1 and "Traceback" not in err
         assert "holds a grid run of other settings" in err and "another --out" in err, err

@@ -100,7 +100,7 @@ def test_a_cell_holds_one_configuration_one_run_per_seed(tmp_path, capsys):
     assert "Excluded: 5 run(s)" in table
     assert "1 other settings than the cell's 2 run(s)" in table and "1 seed 1 twice" in table
     excluded = (out / "tables" / "excluded.md").read_text()
-    assert "gamma 0.5 vs 0.99" in excluded and excluded.count("rebrac.py --grid run") == 3
+    assert "gamma 0.5 vs 0.99" in excluded and excluded.count("rebrac_grid.py run") == 3
     assert table_row((out / "tables" / "rebrac-tuned_5k.md").read_text(), "hopper-medium-replay")[
         2
     ].startswith("**1.0 ± n/a (1)")
