@@ -141,8 +141,14 @@ class Run:
     score: float | None  # avg4; None when not finished or not finite
 
 
+# Fields added after runs were recorded without them, at the value those runs had: a record that
+# lacks one and a record that holds that value are the same configuration (drqv2's metric).
+ADDED_LATER = {"metric": "cosine"}
+
+
 def config_hash(config: dict) -> str:
-    kept = {k: v for k, v in sorted(config.items()) if k not in NOT_RESULT}
+    kept = {k: v for k, v in sorted(config.items())
+            if k not in NOT_RESULT and ADDED_LATER.get(k, object()) != v}  # fmt: skip
     return hashlib.sha256(json.dumps(kept, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
 

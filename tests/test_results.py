@@ -229,6 +229,18 @@ def test_a_drqv2_algo_that_names_its_metric_is_not_tagged_twice():
     assert results.learner({"algo": "iql", "config": {"metric": "euclidean"}}) == "iql-euclidean"
 
 
+def test_a_field_added_later_at_its_old_value_is_the_same_configuration(tmp_path):
+    """drqv2's --metric came after the door-open runs: a new cosine run joins their cell."""
+    out = tmp_path / "r"
+    fixture_summary(out, "drqv2", "door-open-v3", "ot", 0, [10.0] * 4)  # recorded without metric
+    (out / "door-open-v3__drqv2__ot__0" / "summary.json").write_text(
+        (out / "door-open-v3__drqv2__ot__0" / "summary.json").read_text().replace(
+            '"metric": "cosine", ', ""))  # fmt: skip
+    fixture_summary(out, "drqv2", "door-open-v3", "ot", 1, [20.0] * 4)  # metric cosine
+    results.main(["--out", str(out), "--no-figures"])
+    assert "15.0 ± 5.0 (2)" in (out / "tables" / "drqv2_4k.md").read_text()
+
+
 def test_paper_rows_and_numbers():
     assert results.paper_row("hopper-medium-replay-local") == "hopper-medium-replay"
     assert results.paper_row("antmaze-umaze-v2") == "antmaze-umaze-play"
