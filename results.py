@@ -447,10 +447,15 @@ def _csv(v) -> str:
 
 def atomic_write(path: Path, text: str) -> None:
     """bookkeeping.atomic_write for text, kept here so that results.py imports no torch."""
+    write_atomically(path, lambda tmp: tmp.write_text(text))
+
+
+def write_atomically(path: Path, write) -> None:
+    """write(tmp), then rename onto path; a full disk is one line; no temporary is left behind."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
     try:
-        tmp.write_text(text)
+        write(tmp)
         os.replace(tmp, path)
     except OSError as e:
         if e.errno in (errno.ENOSPC, errno.EDQUOT):
@@ -919,17 +924,11 @@ def _profile(plt, folder: Path, t: Table, runs: list[Run]) -> Path:
 
 def _save(plt, fig, path: Path) -> Path:
     fig.tight_layout()
-    tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.png")
     try:
-        fig.savefig(tmp, dpi=110, metadata={"Software": None})
-        os.replace(tmp, path)
-    except OSError as e:
-        if e.errno in (errno.ENOSPC, errno.EDQUOT):
-            raise UsageError(f"cannot write {path}: no space left on its device") from e
-        raise
+        write_atomically(path, lambda tmp: fig.savefig(tmp, format="png", dpi=110,
+                                                       metadata={"Software": None}))  # fmt: skip
     finally:
         plt.close(fig)
-        tmp.unlink(missing_ok=True)
     return path
 
 
