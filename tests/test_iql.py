@@ -251,8 +251,12 @@ def test_ctrl_c_is_one_line_naming_the_checkpoint_and_the_resume_command(tiny, t
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     args = ["--steps", "100000", "--eval-every", "20"]
     ckpt = run_dir(tmp_path, "oracle") / "checkpoint.pt"
+    # SIGINT's default disposition, as a terminal gives it: a pytest started in the background
+    # (`cmd &` in a script) ignores SIGINT, and Python then installs no KeyboardInterrupt.
+    default_sigint = lambda: signal.signal(signal.SIGINT, signal.SIG_DFL)  # noqa: E731
     proc = subprocess.Popen(cli(tiny, tmp_path, *args), env=env, text=True,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)  # fmt: skip
+                            preexec_fn=default_sigint, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE)  # fmt: skip
     while not ckpt.exists() and proc.poll() is None:
         time.sleep(0.01)
     proc.send_signal(signal.SIGINT)
