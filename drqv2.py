@@ -4,9 +4,10 @@ The paper's online half (Dong, Omori & Ross 2025, §5.2, App. B, Tables 12-13) f
 (Fu et al. 2024): DrQ-v2 (Yarats et al. 2021) trained from scratch, each finished episode labeled
 against each of 2 scripted-expert demos and the best-matching demo's rewards kept, scaled by
 10 / sum|r| of the first episode (App. B.1). Reading order: Args, the replay buffer, the networks,
-the pure losses, `update`, the training loop. online_data.py is the MetaWorld side (env and tasks
-as TemporalOT set them up, seeding, episodes, evaluation, demos, the Labeler), bookkeeping.py the
-run's bookkeeping (flag checks, run-folder lock, checkpoints, summary.json, TensorBoard).
+the pure losses, `update`, the training loop (each episode labeled by online_data's Labeler), then
+the flags' preset and checks. online_data.py is the MetaWorld side (env and tasks as TemporalOT set
+them up, seeding, episodes, evaluation, demos, the Labeler), bookkeeping.py the run's bookkeeping
+(flag checks, run-folder lock, checkpoints, summary.json, TensorBoard).
 
 - Agent (DrQ-v2 as TemporalOT ran it; the hyperparameters are Args', PAPER Table 13): --obs
   pixels: 4 x 32 conv encoder with random-shift augmentation (pad 4); --obs state: the 39-dim
@@ -58,6 +59,7 @@ from torch.utils.tensorboard import SummaryWriter
 
 import bookkeeping as bk
 import online_data
+import otirl_min
 from online_data import FRAME_STACK, IMAGE, Labeler, MetaWorld, agent_horizon
 
 # Table 12's "Seg-Match" column is `segMatch`: Seg-match smoothed by gaussian_smooth (std 0.5), as
@@ -66,7 +68,7 @@ from online_data import FRAME_STACK, IMAGE, Labeler, MetaWorld, agent_horizon
 # "segment window size 10", an extra reward outside Table 12: window_reward with (a, b, c) =
 # (5, T_e/T, 4), i.e. exactly 10 expert states, [floor(bt) - 5, floor(bt) + 4], around the
 # time-aligned one (App. C.2's window; an even size cannot be centred, so one more behind).
-REWARDS = ("oracle", "ot", "temporalOT", "segMatch", "segWindow", "minDist")
+REWARDS = ("oracle", *otirl_min.ONLINE_REWARDS)
 
 
 @dataclass
@@ -75,11 +77,11 @@ class Args(bk.RunFlags):
     # (--log-every counts environment steps here).
     task: str = "button-press-topdown-v3"  # MetaWorld v3 task (the paper's -v2 names are aliases)
     obs: Literal["state", "pixels"] = "state"  # policy input: 39-dim state, or 3 stacked frames
-    reward: Literal["oracle", "ot", "temporalOT", "segMatch", "segWindow", "minDist"] = "segMatch"
+    reward: Literal[REWARDS] = "segMatch"  # the online labeler, or oracle: the success flag
     cost_features: Literal["state", "state-z", "resnet"] = "state"  # what the labelers compare
     metric: Literal["cosine", "euclidean"] = "cosine"  # the labelers' distance (PAPER: cosine)
     seed: int = 0  # seeds torch, numpy, python and the env resets (not the demos)
-    demo_seed: int = 0  # seeds the demos' episodes: PAPER, fixed per task for every --seed
+    demo_seed: int = 0  # seeds the demos' episodes (PAPER: App. B.2, fixed per task for all seeds)
     steps: int = 1_000_000  # environment steps (the paper's unit; 2 per agent step)
     eval_every: int = 50_000  # environment steps between evaluations (PAPER Table 13: 5e4)
     eval_episodes: int = 10  # deterministic evaluation episodes (PAPER: 10)
@@ -105,60 +107,6 @@ class Args(bk.RunFlags):
     random_steps: int = 2000  # agent steps of uniform random actions
     update_after: int = 6000  # agent steps before the first update
     update_every: int = 2  # agent steps per update
-
-
-# DEVIATION: --preset cpu narrows the MLPs from Table 13's 1024 to 256 units, everything else
-# the paper's: the 1024-wide critic update is GEMM-bound at 282 ms on an AMD EPYC core (about
-# 14 env steps/s, 20 h per 1M-step run), the 256-wide one ~7x faster (benchmarks/drqv2_speed.py),
-# so a CPU reaches the paper's 1M env steps. Its runs are tagged -h256: a separate experiment.
-HIDDEN = {"paper": 1024, "cpu": 256}
-
-
-def algo_name(args: Args) -> str:
-    """drqv2, tagged -pixels, -resnet / -z (--cost-features) and -euclidean outside the default
-    state mode, and -h<width> with --preset cpu (each another experiment; another --hidden-dim
-    alone is recorded in the config)."""
-    pixels = "-pixels" if args.obs == "pixels" else ""
-    costs = {"state": "", "state-z": "-z", "resnet": "-resnet"}[args.cost_features]
-    name = f"drqv2{pixels}{costs}" + ("-euclidean" if args.metric == "euclidean" else "")
-    if args.preset == "cpu":
-        name += f"-h{HIDDEN['cpu'] if args.hidden_dim is None else args.hidden_dim}"
-    return name
-
-
-UsageError = bk.UsageError
-_AT_LEAST_1 = "steps eval_every eval_episodes threads n_demos log_every batch_size buffer_size"
-CHECKS = {  # flag: (what it must be, the test); NaN fails every test
-    **dict.fromkeys(_AT_LEAST_1.split(), bk.AT_LEAST_1),
-    **dict.fromkeys("nstep feature_dim hidden_dim update_every std_steps".split(), bk.AT_LEAST_1),
-    **dict.fromkeys("seed demo_seed".split(), bk.SEED),
-    **dict.fromkeys("random_steps update_after".split(), bk.NON_NEGATIVE),
-    **dict.fromkeys("std_start std_end update_std std_clip".split(), bk.NON_NEGATIVE),
-    "gamma": ("in [0, 1)", lambda v: 0 <= v < 1),
-    "tau": ("in (0, 1]", lambda v: 0 < v <= 1),
-    "lr": bk.POSITIVE,
-}
-UNCHECKED = {"capture_video", "demo_dir"}  # with bookkeeping's: resuming may change these
-
-
-def resolve(args: Args) -> Args:
-    """Check every flag; the paper's -v2 task names become MetaWorld 3's -v3 ones."""
-    with bk.data_errors():  # online_data's: unknown task, corrupt file, no ResNet-50 weights
-        args = dataclasses.replace(args, task=online_data.v3_task(args.task))
-    if args.hidden_dim is None:
-        args = dataclasses.replace(args, hidden_dim=HIDDEN[args.preset])
-    bk.check_flags(args, CHECKS)
-    if args.nstep > (horizon := agent_horizon(args.task)):
-        raise UsageError(f"--nstep must be <= {horizon} (the episode), got {args.nstep}")
-    if args.reward == "oracle" and (args.cost_features, args.metric) != ("state", "cosine"):
-        raise UsageError("--cost-features and --metric are the labelers', not --reward oracle's")
-    for flag in ("out", "demo_dir"):  # the first existing folder on the way must be a folder
-        path = Path(getattr(args, flag))
-        there = next(p for p in (path, *path.parents) if p.exists())
-        if not there.is_dir():
-            raise UsageError(f"--{flag.replace('_', '-')} {path}: {there} is a file, not a folder")
-    bk.check_tracking(args)
-    return args
 
 
 # ===== Replay buffer: fixed-length episodes in a ring =====
@@ -312,7 +260,8 @@ def make_agent(obs_shape: tuple, act_dim: int, args: Args) -> Agent:
 
 
 def exploration_std(args: Args, agent_step: int) -> float:
-    """PAPER/TemporalOT: linear from std_start to std_end over std_steps agent steps."""
+    """PAPER: App. B (TemporalOT's schedule), linear from std_start to std_end over std_steps
+    agent steps."""
     frac = min(agent_step / args.std_steps, 1.0)
     return args.std_start + frac * (args.std_end - args.std_start)
 
@@ -340,8 +289,8 @@ def critic_loss(agent: Agent, h, act, ret, disc, next_h, args: Args) -> torch.Te
 def actor_loss(agent: Agent, h, args: Args) -> torch.Tensor:
     """DDPG: -mean min(Q1, Q2)(s, a), a = pi(s) + clip(N(0, 0.1^2), ±0.3).
 
-    PAPER/TemporalOT: a fixed std 0.1 here (its actor update); DrQ-v2 samples this action with its
-    exploration schedule instead (std 1.0 -> 0.1 there)."""
+    PAPER: App. B, TemporalOT's fixed std 0.1 here (its actor update); DrQ-v2 samples this
+    action with its exploration schedule instead (std 1.0 -> 0.1 there)."""
     action = truncated_normal(agent.actor(h), args.update_std, args.std_clip)
     return -torch.minimum(*agent.critic(h, action)).mean()
 
@@ -401,59 +350,56 @@ def save_checkpoint(run: Run) -> Path:
     state = {name: module.state_dict() for name, module in vars(run.agent).items()}
     rng = bk.rng_state(run.args.device) | {"sampler": json.dumps(run.rng.bit_generator.state)}
     state |= {"rng": rng, "progress": run.progress, "scale": run.labeler.scale, "replay": replay}
-    bk.save_checkpoint(run.dir / bk.CHECKPOINT, state | {"data_hash": run.demos_hash}, run.args)
+    bk.save_checkpoint(run.dir, state | {"data_hash": run.demos_hash}, run.args)
     for old in set(run.dir.glob("replay_*.npz")) - {run.dir / replay}:
         old.unlink()
     return run.dir / replay
 
 
-def load_checkpoint(run_dir: Path, args: Args, demos_hash: str) -> tuple[dict, dict]:
-    """The checkpoint (same settings, same demos) and the replay buffer it names."""
+def resumed_replay(ckpt: dict, run_dir: Path, demos_hash: str) -> dict:
+    """The replay buffer a checkpoint names, once its demos are checked to be these ones."""
     path = run_dir / bk.CHECKPOINT
-    ckpt = bk.load_checkpoint(path, args, UNCHECKED)
     if "replay" not in ckpt:
-        raise UsageError(
+        raise bk.UsageError(
             f"{path} was written by a drqv2.py before the replay file was versioned (replay.npz "
             "may be newer than it): it cannot resume exactly; start again with --overwrite"
         )
     bk.check_data_hash(ckpt, demos_hash, path, "demos")
     with bk.data_errors():
-        return ckpt, online_data.load_npz(
+        return online_data.load_npz(
             run_dir / ckpt["replay"], f"replay buffer of {path}", "start again with --overwrite"
         )
 
 
 def summary(run: Run) -> dict:
+    """summary.json: success x100 per evaluation (PAPER: avg4 of the last four), the task's own
+    progress at each evaluation, speeds and times."""
     args, p, hist = run.args, run.progress, run.progress["history"]
-    last4 = [100.0 * h["success_rate"] for h in hist[-4:]]
-    avg4 = float(np.mean(last4)) if last4 else None  # PAPER: x100, mean of the last four
-    per_second = lambda n, s: p[n] / p[s] if p[s] else None  # noqa: E731
     scores = [{"step": h["step"], "normalized_score": 100.0 * h["success_rate"]} for h in hist]
-    return {
-        "algo": algo_name(args), "env": args.task, "task": args.task, "reward": args.reward,
-        "seed": args.seed, "obs": args.obs, "cost_features": args.cost_features,
-        "steps": p["env_steps"], "total_steps": args.steps, "evaluations": hist,
-        "success_rate_avg4": avg4, "normalized_scores": scores, "normalized_score_avg4": avg4,
-        "env_steps_per_second": per_second("env_steps", "wall_train"),
-        "updates_per_second": per_second("updates", "update_seconds"),
-        "seconds": {k: p[k] for k in TIMES}, "reward_scale": run.labeler.scale,
-        "replay_mb": p.get("replay_mb"), "config": bk.config_of(args),
-        "torch": torch.__version__, "machine": bk.machine(),
-    }  # fmt: skip
+    per_second = lambda n, s: p[n] / p[s] if p[s] else None  # noqa: E731
+    avg4 = float(np.mean([s["normalized_score"] for s in scores[-4:]])) if scores else None
+    return bk.summary(
+        args, algo=algo_name(args), env=args.task, reward=args.reward, seed=args.seed,
+        steps=p["env_steps"], total_steps=args.steps, scores=scores,
+        task=args.task, obs=args.obs, cost_features=args.cost_features, evaluations=hist,
+        success_rate_avg4=avg4, env_steps_per_second=per_second("env_steps", "wall_train"),
+        updates_per_second=per_second("updates", "update_seconds"),
+        seconds={k: p[k] for k in TIMES}, reward_scale=run.labeler.scale,
+        replay_mb=p.get("replay_mb"),
+    )  # fmt: skip
 
 
 # ===== Training =====
 def start_run(args: Args) -> Run:
     args = resolve(args)
     bk.setup_device(args)
-    run_dir = Path(args.out) / f"{args.task}__{algo_name(args)}__{args.reward}__{args.seed}"
-    bk.claim_run_dir(run_dir, args)
+    run_dir = bk.run_folder(args.out, args.task, algo_name(args), args.reward, args.seed)
+    ckpt = bk.claim_and_resume(run_dir, args, UNCHECKED, "drqv2.py")
     resnet, pixels = args.cost_features == "resnet", args.obs == "pixels"
     with bk.data_errors():
         demos = online_data.labeler_demos(args)
     demos_hash = online_data.demos_hash(demos)
-    resume = args.resume and (run_dir / bk.CHECKPOINT).exists()
-    ckpt, replay_state = load_checkpoint(run_dir, args, demos_hash) if resume else (None, None)
+    replay_state = None if ckpt is None else resumed_replay(ckpt, run_dir, demos_hash)
     env = MetaWorld(args.task, pixels, resnet)
     eval_env = MetaWorld(args.task, pixels, resnet, video=args.capture_video)
     obs, _ = env.reset(0)
@@ -508,11 +454,9 @@ def train_episode(run: Run) -> None:
     # The task's own progress per training episode, beside the labeled return it trained on
     # (kept in the checkpoint's progress: the replay holds states, not MetaWorld's reward).
     p.setdefault("episode_dense_returns", []).append(float(episode["dense"].sum()))
-    run.writer.add_scalar("charts/episode_return", float(rewards.sum()), p["env_steps"])
-    run.writer.add_scalar(
-        "charts/episode_dense_return", float(episode["dense"].sum()), p["env_steps"]
-    )
-    run.writer.add_scalar("charts/episode_success", float(episode["success"]), p["env_steps"])
+    bk.log_scalars(run.writer, p["env_steps"], {}, episode_return=float(rewards.sum()),
+                   episode_dense_return=float(episode["dense"].sum()),
+                   episode_success=float(episode["success"]))  # fmt: skip
 
 
 def evaluate_and_save(run: Run) -> float:
@@ -531,7 +475,7 @@ def evaluate_and_save(run: Run) -> float:
             run.writer.add_scalar(f"eval/{name}", result[name], step)
     replay_file = save_checkpoint(run)
     p["replay_mb"] = round(replay_file.stat().st_size / 2**20, 2)
-    bk.write_summary(run.dir / bk.SUMMARY, summary(run))
+    bk.write_summary(run.dir, summary(run))
     return result["success_rate"]
 
 
@@ -545,11 +489,8 @@ def train(run: Run) -> dict:
         step, losses = p["env_steps"], p.get("last_losses", {})
         if step // args.log_every > before // args.log_every:  # the last update's losses, ...
             bk.check_finite(losses, step)  # (a non-finite one stops the run)
-            for name, value in losses.items():
-                writer.add_scalar(f"losses/{name}", value, step)
-            writer.add_scalar("charts/SPS", step / p["wall_train"], step)  # env steps/s
-            std = exploration_std(args, p["agent_steps"])
-            writer.add_scalar("charts/exploration_std", std, step)
+            std = exploration_std(args, p["agent_steps"])  # SPS: env steps/s
+            bk.log_scalars(writer, step, losses, SPS=step / p["wall_train"], exploration_std=std)
         bar.update(step - bar.n)
         if step >= p["next_eval"] or step >= args.steps:
             bar.set_postfix(success=f"{evaluate_and_save(run):.2f}")
@@ -572,6 +513,63 @@ def cli() -> None:
         result = main(tyro.cli(Args))
     keys = ("algo", "task", "reward", "seed", "steps", "success_rate_avg4")
     print(json.dumps({k: result[k] for k in keys}))
+
+
+# ===== Flags: the preset and the checks =====
+# DEVIATION: --preset cpu narrows the MLPs from Table 13's 1024 to 256 units, everything else
+# the paper's: the 1024-wide critic update is GEMM-bound at 282 ms on an AMD EPYC core (about
+# 14 env steps/s, 20 h per 1M-step run), the 256-wide one ~7x faster (benchmarks/drqv2_speed.py),
+# so a CPU reaches the paper's 1M env steps. Its runs are tagged -h256: a separate experiment.
+HIDDEN = {"paper": 1024, "cpu": 256}
+
+
+def algo_name(args: Args) -> str:
+    """drqv2, tagged -pixels, -resnet / -z (--cost-features) and -euclidean outside the default
+    state mode, and -h<width> with --preset cpu (each another experiment; another --hidden-dim
+    alone is recorded in the config)."""
+    pixels = "-pixels" if args.obs == "pixels" else ""
+    costs = {"state": "", "state-z": "-z", "resnet": "-resnet"}[args.cost_features]
+    name = f"drqv2{pixels}{costs}" + ("-euclidean" if args.metric == "euclidean" else "")
+    if args.preset == "cpu":
+        name += f"-h{HIDDEN['cpu'] if args.hidden_dim is None else args.hidden_dim}"
+    return name
+
+
+_AT_LEAST_1 = "steps eval_every eval_episodes n_demos batch_size buffer_size"
+CHECKS = {  # flag: (what it must be, the test); NaN fails every test
+    **bk.RUN_CHECKS,
+    **dict.fromkeys(_AT_LEAST_1.split(), bk.AT_LEAST_1),
+    **dict.fromkeys("nstep feature_dim hidden_dim update_every std_steps".split(), bk.AT_LEAST_1),
+    **dict.fromkeys("seed demo_seed".split(), bk.SEED),
+    **dict.fromkeys("random_steps update_after".split(), bk.NON_NEGATIVE),
+    **dict.fromkeys("std_start std_end update_std std_clip".split(), bk.NON_NEGATIVE),
+    "gamma": ("in [0, 1)", lambda v: 0 <= v < 1),
+    "tau": ("in (0, 1]", lambda v: 0 < v <= 1),
+    "lr": bk.POSITIVE,
+}
+UNCHECKED = {"capture_video", "demo_dir"}  # with bookkeeping's: resuming may change these
+
+
+def resolve(args: Args) -> Args:
+    """Check every flag; the paper's -v2 task names become MetaWorld 3's -v3 ones."""
+    with bk.data_errors():  # online_data's: unknown task, corrupt file, no ResNet-50 weights
+        args = dataclasses.replace(args, task=online_data.v3_task(args.task))
+    if args.hidden_dim is None:
+        args = dataclasses.replace(args, hidden_dim=HIDDEN[args.preset])
+    bk.check_flags(args, CHECKS)
+    if args.nstep > (horizon := agent_horizon(args.task)):
+        raise bk.UsageError(f"--nstep must be <= {horizon} (the episode), got {args.nstep}")
+    if args.reward == "oracle" and (args.cost_features, args.metric) != ("state", "cosine"):
+        raise bk.UsageError("--cost-features and --metric are the labelers', not --reward oracle's")
+    for flag in ("out", "demo_dir"):  # the first existing folder on the way must be a folder
+        path = Path(getattr(args, flag))
+        there = next(p for p in (path, *path.parents) if p.exists())
+        if not there.is_dir():
+            raise bk.UsageError(
+                f"--{flag.replace('_', '-')} {path}: {there} is a file, not a folder"
+            )
+    bk.check_tracking(args)
+    return args
 
 
 if __name__ == "__main__":

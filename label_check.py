@@ -27,7 +27,7 @@ from scipy.stats import spearmanr
 import online_data
 import otirl_min
 
-LABELERS = ("ot", "temporalOT", "segMatch", "minDist")
+LABELERS = otirl_min.REWARDS[1:]  # the IRL labelers
 COST_SPACES = {  # name: (features of the states, given the demos' states; metric)
     "state, cosine": (lambda demos: online_data.state_features, "cosine"),
     "state-z, cosine": (online_data.StandardizedStates, "cosine"),

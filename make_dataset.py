@@ -369,7 +369,7 @@ def sha256(path: Path) -> str:
 
 
 def pick_medium(checkpoints: list[dict], expert_return: float) -> dict:
-    """PAPER (D4RL Sec. 5): medium = the policy trained to ~1/3 of the expert's performance.
+    """D4RL (Fu et al. 2020, Sec. 5): medium = the policy trained to ~1/3 of the expert's return.
 
     D4RL stopped a run once it reached that level, so only checkpoints from before the run first
     reaches 2/3 of the expert return qualify (a later dip of a near-expert policy is no medium
@@ -495,7 +495,7 @@ def rollout(env_name: str, actor: Actor | None, size: int, seed: int, num_envs: 
     """`size` transitions from `num_envs` sub-envs that each run ceil(size / num_envs) steps.
 
     actor=None: uniform random actions. Otherwise the stochastic policy is sampled, as D4RL did.
-    PAPER/D4RL: one env ran until the dataset was full and its last, partial episode was kept;
+    D4RL: one env ran until the dataset was full and its last, partial episode was kept;
     here each sub-env's stream is such a run (its partial last episode kept and flagged as a
     timeout), and the streams are stored one after another, cut to `size`. Stopping on a step
     count, not on finished episodes, keeps long episodes as likely as short ones.

@@ -27,9 +27,13 @@ import sys
 import tempfile
 import xml.etree.ElementTree as ET
 from pathlib import Path
+from typing import Literal
 
 import gymnasium as gym
 import numpy as np
+import torch
+
+from otirl_min import REWARDS
 
 D4RL_URL = "http://rail.eecs.berkeley.edu/datasets/offline_rl/"
 
@@ -176,8 +180,8 @@ def maze_cell(rows, letter: str) -> tuple[int, int]:
 
 
 def d4rl_cell_xy(i: int, j: int) -> np.ndarray:
-    """PAPER/D4RL: centre of cell (row i, column j) in D4RL's frame: x grows with the column, y
-    with the row, and the origin is the centre of the start cell (1, 1)."""
+    """The centre of cell (row i, column j) in D4RL's maze frame: x grows with the column, y with
+    the row, and the origin is the centre of the start cell (1, 1)."""
     return MAZE_CELL * np.array([j - 1.0, i - 1.0])
 
 
@@ -278,7 +282,7 @@ def known_ids() -> list[str]:
 
 
 def normalized_score(info: DatasetInfo, mean_return: float) -> float:
-    """PAPER/D4RL: 100 (R - REF_MIN) / (REF_MAX - REF_MIN).
+    """PAPER: §5.1, D4RL's normalized score 100 (R - REF_MIN) / (REF_MAX - REF_MIN).
 
     DEVIATION: the paper scores D4RL's mujoco-py envs (Hopper-v3 etc.); we evaluate in gymnasium's
     MuJoCo-3 `-v5` envs and gymnasium-robotics' Adroit/AntMaze and score them with D4RL's reference
@@ -330,7 +334,7 @@ def _find_file(info: DatasetInfo) -> Path:
     )
 
 
-# Seconds to build each local recipe, measured for hopper on one core (README table).
+# Seconds to build each local recipe, measured for hopper on one core (docs/data.md).
 LOCAL_BUILD_SECONDS = {"random": 92, "medium": 147, "medium-replay": 1, "expert": 119}
 LOCAL_BUILD_SECONDS["medium-expert"] = 249
 
@@ -485,11 +489,12 @@ def qlearning_dataset(raw: dict, domain: str, horizon: int = 1000) -> dict[str, 
     """D4RL `qlearning_dataset(terminate_on_end=False)` as OTR used it, vectorised, plus
     "next_actions" (ReBRAC) and "traj_bounds" (IQL/OTR's trajectory split).
 
-    PAPER/OTR (otr/dataset_utils.py): for each row i < N-1 (the last sample is always dropped),
-    skip it if it is a final step (`timeouts[i]`; AntMaze: infos/goal[i] != infos/goal[i+1], the
-    timeout fix), else keep (s_i, a_i, r_i, s_{i+1}, a_{i+1}, terminals[i]), where s_{i+1} =
-    observations[i+1] as d4rl builds it (the file's next_observations is ignored). A trajectory
-    ends after kept row k when |s_{k+1} - next_s_k| > 1e-6 or terminals[k] (and at the end).
+    As OTR's code (otr/dataset_utils.py), the paper's IQL data path: for each row i < N-1 (the
+    last sample is always dropped), skip it if it is a final step (`timeouts[i]`; AntMaze:
+    infos/goal[i] != infos/goal[i+1], the timeout fix), else keep (s_i, a_i, r_i, s_{i+1},
+    a_{i+1}, terminals[i]), where s_{i+1} = observations[i+1] as d4rl builds it (the file's
+    next_observations is ignored). A trajectory ends after kept row k when
+    |s_{k+1} - next_s_k| > 1e-6 or terminals[k] (and at the end).
     """
     obs, act = raw["observations"], raw["actions"]
     rew, term = raw["rewards"], raw["terminals"].astype(bool)
@@ -606,6 +611,90 @@ def evaluate(env, policy, episodes: int, seed_key: tuple, max_steps: int | None 
     return returns
 
 
+# ===== The offline learners' data step: their flags, the labeled buffer, the score =====
+@dataclasses.dataclass
+class OfflineFlags:
+    """The flags iql.py and rebrac.py share: the data and its rewards, the seed, the budget
+    (each learner's Args also inherits bookkeeping.RunFlags)."""
+
+    env: str = "hopper-medium-v2"  # dataset id (D4RL, Minari or '<env>-<kind>-local')
+    dataset: str | None = None  # HDF5 path (default: the id's file in the D4RL dataset dir)
+    reward: Literal[REWARDS] = "oracle"  # the IRL labeler, or oracle: the dataset's own rewards
+    n_experts: int = 1  # expert trajectories for the labelers (best-matching one per episode)
+    metric: Literal["cosine", "euclidean"] = "cosine"  # state distance used by the labelers
+    seed: int = 0  # seeds torch, numpy, python and the batch sampler
+    steps: int = 1_000_000  # gradient updates
+    eval_every: int | None = None  # updates between evaluations (None: 1e4 / AntMaze 5e4)
+    eval_episodes: int | None = None  # episodes per evaluation (None: 10 / AntMaze 100)
+    eval_max_steps: int | None = None  # cap on an evaluation episode's length (a quick check)
+    deterministic: bool = True  # torch deterministic algorithms on CUDA (CPU kernels already are)
+
+
+COUNT_FLAGS = ("steps", "eval_every", "eval_episodes", "eval_max_steps", "n_experts")  # >= 1
+
+
+def saved_rewards(ckpts: list, data: dict) -> np.ndarray:
+    """The rewards resumed runs trained on (their checkpoints'), once `data` is checked to be the
+    dataset they were trained on (content hash)."""
+    rewards = ckpts[0]["rewards"].numpy()
+    if len(rewards) != len(data["rewards"]):
+        raise ValueError(f"{len(rewards)} saved rewards for {len(data['rewards'])} transitions")
+    if any(ckpt.get("data_hash") != dataset_hash(data) for ckpt in ckpts):
+        raise ValueError(
+            "--resume: the dataset differs from what the checkpoint was trained on (content "
+            "hash); resume with the same dataset, or start a new run without --resume"
+        )
+    return rewards
+
+
+@dataclasses.dataclass
+class Buffer:
+    """An offline dataset as rows [obs, act, reward, mask, next_obs, *extra] of one float32 tensor
+    on the device (batches are gathered there), with the state normalization it applied and what
+    a checkpoint keeps of it: the rewards, their labeling statistics and the data's hash."""
+
+    rows: torch.Tensor
+    obs_mean: torch.Tensor  # zeros / ones without --normalize-states; evaluation uses them too
+    obs_std: torch.Tensor
+    rewards: torch.Tensor  # (N,) on the CPU
+    label_info: dict | None  # otirl_min.relabel's statistics (None on resume: the checkpoint's)
+    data_hash: str  # dataset_hash of the transitions, checked on resume
+
+
+def pack_buffer(data: dict, rewards, label_info, normalize_states: bool, device: str,
+                extra: tuple = ()) -> Buffer:  # fmt: skip
+    """The rows of `data` with `rewards`; mask = 1 − terminal (PAPER: bootstrap through timeouts,
+    not terminals); with normalize_states obs ← (obs − mean) / (std + 1e-3) (CORL)."""
+    obs, next_obs = data["observations"], data["next_observations"]
+    mean, std = np.zeros(obs.shape[1], np.float32), np.ones(obs.shape[1], np.float32)
+    if normalize_states:
+        mean, std = obs.mean(0), obs.std(0) + 1e-3
+    mask = 1.0 - data["terminals"]
+    rewards = torch.as_tensor(rewards)
+    cols = [(obs - mean) / std, data["actions"], rewards.numpy()[:, None], mask[:, None]]
+    rows = np.concatenate([*cols, (next_obs - mean) / std, *extra], 1).astype(np.float32)
+    on_device = lambda x: torch.as_tensor(x, device=device)  # noqa: E731
+    return Buffer(on_device(rows), on_device(mean), on_device(std), rewards, label_info,
+                  dataset_hash(data))  # fmt: skip
+
+
+def split_batch(batch: torch.Tensor, obs_dim: int, act_dim: int) -> tuple:
+    """Buffer rows (..., row) -> obs, act, reward, mask, next_obs, then the extra columns."""
+    d, a = obs_dim, act_dim
+    obs, act = batch[..., :d], batch[..., d : d + a]
+    reward, mask = batch[..., d + a], batch[..., d + a + 1]
+    next_obs, extra = batch[..., d + a + 2 : 2 * d + a + 2], batch[..., 2 * d + a + 2 :]
+    return (obs, act, reward, mask, next_obs) + ((extra,) if extra.shape[-1] else ())
+
+
+def evaluate_score(info: DatasetInfo, env, policy, episodes: int, seed_key: tuple,
+                   max_steps: int | None = None) -> tuple[float, float]:  # fmt: skip
+    """PAPER: the D4RL normalized score of the mean return over `episodes` (evaluate), and that
+    mean return."""
+    ret = float(np.mean(evaluate(env, policy, episodes, seed_key, max_steps)))
+    return normalized_score(info, ret), ret
+
+
 # ----- Evaluation envs -----
 def _import_robotics(env_name: str):
     """gymnasium-robotics, its envs registered with gymnasium, or a clear ImportError."""
@@ -695,7 +784,7 @@ def _minari_antmaze_env(info: DatasetInfo):
     frame and ant), episodic. Without the dataset in the local store, or without a stored spec,
     the stock id of ENVS.
 
-    PAPER/D4RL: an AntMaze return is 1 on success, 0 else (REF 0..1), so the episode stops at the
+    D4RL: an AntMaze return is 1 on success, 0 else (REF 0..1), so the episode stops at the
     goal (continuing_task=False; gymnasium-robotics' success radius 0.45).
     """
     _import_robotics(info.env_name)

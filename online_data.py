@@ -46,8 +46,9 @@ import torch.nn as nn
 import otirl_min
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering (before mujoco is imported)
-# task -> (raw-step horizon, camera); PAPER/TemporalOT: 175 steps for basketball and lever-pull,
-# corner3 for door-open, push, window-open, corner4 for lever-pull, corner for the others.
+# task -> (raw-step horizon, camera); PAPER: App. B, TemporalOT's setup: 175 steps for basketball
+# and lever-pull, corner3 for door-open, push, window-open, corner4 for lever-pull, corner for the
+# others.
 TASKS = {
     "window-open-v3": (125, "corner3"),
     "door-open-v3": (125, "corner3"),
@@ -222,8 +223,8 @@ def scripted_policy(task: str):
 
 def collect_demo(env: MetaWorld, seed: int) -> dict | None:
     """One scripted-expert episode of `horizon` raw steps, kept only if successful at the final
-    step (PAPER/TemporalOT). Every other state (and frame) before each action, from the reset
-    one: ceil(horizon / 2) of them, matching action repeat 2."""
+    step (PAPER: App. B, as TemporalOT's code). Every other state (and frame) before each
+    action, from the reset one: ceil(horizon / 2) of them, matching action repeat 2."""
     policy = scripted_policy(env.task)
     env.env.seed(seed)
     state, _ = env.env.reset()
@@ -366,9 +367,9 @@ class StandardizedStates:
 
 
 class ResNetFeatures:
-    """PAPER/TemporalOT: frozen ImageNet ResNet-50 (conv1 .. layer4, eval mode) on 224x224 frames,
-    ImageNet-normalised, flattened to 2048 x 7 x 7 = 100352 dims. Only when torchvision and the
-    IMAGENET1K_V1 weights are already on disk: nothing is downloaded."""
+    """PAPER: App. B.2, TemporalOT's frozen ImageNet ResNet-50 (conv1 .. layer4, eval mode) on
+    224x224 frames, ImageNet-normalised, flattened to 2048 x 7 x 7 = 100352 dims. Only when
+    torchvision and the IMAGENET1K_V1 weights are already on disk: nothing is downloaded."""
 
     def __init__(self):
         try:

@@ -10,10 +10,13 @@ given as (T, d) and (T_e, d) arrays of states, to raw rewards r (T,), r <= 0 (pa
   Seg-match   r_t = -min_{s^e in Gamma_t} Dist(s_t, s^e), Gamma_t the t-th of T contiguous
               expert segments                                                               (§4.2)
 
-plus the window form W(t) (App. C.2), multi-expert selection (§5.3), squashing alpha*exp(beta*r)
-(App. A.1) and the smoothing of online Seg-match (App. B.1); `relabel` (section 6) turns a
-dataset's true rewards into the post-processed IRL rewards (§5.1, App. A.1). This file imports
-nothing of the project (datasets, envs, scores: offline_data.py; learners: iql.py).
+This file is the paper's method and nothing else: these labelers, the post-processing that turns
+raw rewards into the rewards an agent learns from (squashing, the best of several experts,
+smoothing), and the two ways the paper uses them: relabeling an offline dataset's true rewards
+(§5.1, App. A.1) and rewarding an online episode against demos (App. B.1). It imports nothing of
+the project (datasets, envs, scores: offline_data.py; learners: iql.py). Sections: 1 costs, 2
+Sinkhorn, 3-4 labelers, 5 post-processing, 6 offline relabeling and its report, 7 online rewards,
+8 input checks.
 
     >>> import numpy as np, otirl_min
     >>> r = otirl_min.seg_match_reward(np.random.rand(500, 17), np.random.rand(1000, 17))
@@ -37,70 +40,16 @@ Squash = Callable[[np.ndarray], np.ndarray]  # raw rewards -> squashed rewards
 _CHUNK_ENTRIES = 4_000_000  # rows x expert states per block of Min-Dist: ~32 MB of float64
 
 
-# ===== 1. Input checks and cost functions =====
-def _as_states(x, name: str) -> np.ndarray:
-    """A (T, d) float64 array of finite states, or a ValueError that says what is wrong."""
-    x = np.asarray(x, dtype=np.float64)
-    if x.ndim != 2:
-        raise ValueError(f"{name} must be a (T, d) array of states, got shape {x.shape}")
-    if x.shape[0] == 0 or x.shape[1] == 0:
-        raise ValueError(f"{name} is empty (shape {x.shape}): a trajectory needs >= 1 state")
-    if not np.isfinite(x).all():
-        rows = np.flatnonzero(~np.isfinite(x).all(axis=1))
-        raise ValueError(f"{name} has NaN/inf values in rows {rows[:10].tolist()}")
-    return x
-
-
-def _unit_rows(x: np.ndarray, name: str) -> np.ndarray:
-    """Rows scaled to norm 1; cosine distance is undefined for a zero state, so refuse it."""
-    norms = np.linalg.norm(x, axis=1, keepdims=True)
-    zero = np.flatnonzero(norms[:, 0] == 0.0)
-    if zero.size:
-        raise ValueError(
-            f"{name} rows {zero[:10].tolist()} have zero norm: cosine distance is undefined "
-            "for them (use metric='euclidean' or drop those states)"
-        )
-    return x / norms
-
-
-def _checked_unit(states, expert, metric: str) -> tuple[np.ndarray, np.ndarray]:
-    """Checked states and expert states; unit rows for cosine (Dist = 1 - x.y of unit vectors)."""
-    if metric not in METRICS:
-        raise ValueError(f"unknown metric {metric!r}; choose one of {METRICS}")
-    states, expert = _as_states(states, "states"), _as_states(expert, "expert")
-    d, d_e = states.shape[1], expert.shape[1]
-    if d != d_e:
-        raise ValueError(f"states have dimension {d} but expert states {d_e}")
-    if metric == "cosine":
-        return _unit_rows(states, "states"), _unit_rows(expert, "expert")
-    return states, expert
-
-
+# ===== 1. Cost functions =====
 def cost_matrix(x, y, metric: str = "cosine") -> np.ndarray:
     """(n, m) costs c(x_i, y_j). cosine: 1 - x.y/(|x||y|) in [0, 2]; euclidean: |x - y|_2."""
     x, y = _checked_unit(x, y, metric)
     if metric == "cosine":
-        # PAPER: OTR uses OTT's Cosine cost, 1 - x.y/(|x||y| + 1e-8), clipped to [0, 2].
-        # DEVIATION: no 1e-8 ridge; zero-norm states raise instead of getting cost ~1.
+        # DEVIATION: OTR's code uses OTT's Cosine cost, 1 - x.y/(|x||y| + 1e-8), clipped to [0, 2];
+        # we drop the 1e-8 ridge, so zero-norm states raise instead of getting cost ~1.
         return np.clip(1.0 - x @ y.T, 0.0, 2.0)
     sq = (x * x).sum(1)[:, None] + (y * y).sum(1)[None, :] - 2.0 * (x @ y.T)
     return np.sqrt(np.maximum(sq, 0.0))
-
-
-def _as_int(x, name: str, minimum: int) -> int:
-    """An integer >= minimum (NumPy integers too; floats and bools are refused, not truncated)."""
-    if isinstance(x, bool) or not isinstance(x, numbers.Integral):
-        raise ValueError(f"{name} must be an integer, got {x!r}")
-    if x < minimum:
-        raise ValueError(f"{name} must be >= {minimum}, got {x}")
-    return int(x)
-
-
-def _finite_1d(r, name: str) -> np.ndarray:
-    r = np.asarray(r, dtype=np.float64)
-    if not np.isfinite(r).all():
-        raise ValueError(f"{name} has NaN/inf entries at {np.flatnonzero(~np.isfinite(r))[:10]}")
-    return r
 
 
 # ===== 2. Entropic optimal transport: Sinkhorn in the log domain =====
@@ -113,57 +62,35 @@ _LOG_BOUND = 30.0  # scalings outside [e^-30, e^30] are folded back into the pot
 SINKHORN_WARN_ERROR = 0.2
 
 
-def _marginal(w, n: int, name: str) -> np.ndarray:
-    w = np.full(n, 1.0 / n) if w is None else np.asarray(w, dtype=np.float64)
-    if w.shape != (n,) or not np.isfinite(w).all() or (w <= 0).any():
-        raise ValueError(f"marginal {name} must be {n} positive finite weights, got {w.shape}")
-    return w
-
-
-def _sinkhorn_logits(cost, epsilon, mask) -> np.ndarray:
-    """-C/eps with forbidden pairs at -inf, shifted so its largest entry is 0 (same plan)."""
-    C = np.asarray(cost, dtype=np.float64)
-    if C.ndim < 2 or 0 in C.shape or not np.isfinite(C).all():
-        raise ValueError(f"cost must be a finite non-empty (n, m) array, got shape {C.shape}")
-    if not epsilon > 0:
-        raise ValueError(f"epsilon must be > 0, got {epsilon}")
-    logits = -C / epsilon
-    if mask is not None:
-        mask = np.asarray(mask)
-        if mask.dtype != bool or mask.shape != C.shape:
-            raise ValueError(f"mask must be a bool array of shape {C.shape}, got {mask.shape}")
-        if not (mask.any(axis=-1).all() and mask.any(axis=-2).all()):
-            raise ValueError("mask leaves a row or column without any allowed pair")
-        logits = np.where(mask, logits, -np.inf)
-    return logits - logits.max(axis=(-2, -1), keepdims=True)
-
-
-def _restart(logits, pots: list, eps: float) -> tuple[list, np.ndarray]:
-    """Scalings u = v = 1 and the kernel K_ij = exp((f_i + g_j - C_ij) / eps) of potentials f, g."""
-    f, g = pots
-    K = np.exp(logits + (f[..., :, None] + g[..., None, :]) / eps)
-    return [np.ones_like(f), np.ones_like(g)], K
-
-
-def _absorb(pots: list, scales: list, eps: float) -> list:
-    """Fold the scalings into the potentials: f + eps log u, g + eps log v (same plan)."""
-    return [p + eps * np.log(s) for p, s in zip(pots, scales, strict=True)]
+def sinkhorn_log(cost, epsilon=0.01, n_iters=100, a=None, b=None, mask=None) -> np.ndarray:
+    """Entropic OT plan P = argmin <P, C> - eps H(P) s.t. P1 = a, P^T 1 = b, by the plain
+    log-domain iteration (an exp per entry per half step); `sinkhorn` is tested equal to it:
+        g_j = eps (log b_j - lse_i (f_i - C_ij)/eps),  f_i = eps (log a_i - lse_j (g_j - C_ij)/eps).
+    """
+    logits = _sinkhorn_logits(cost, epsilon, mask)  # -C/eps, shifted, forbidden pairs at -inf
+    n, m = logits.shape[-2:]
+    log_a, log_b = np.log(_marginal(a, n, "a")), np.log(_marginal(b, m, "b"))
+    f, g = np.zeros(logits.shape[:-2] + (n,)), np.zeros(logits.shape[:-2] + (m,))
+    for _ in range(_as_int(n_iters, "n_iters", 1)):
+        g = epsilon * (log_b - logsumexp(logits + f[..., :, None] / epsilon, axis=-2))
+        f = epsilon * (log_a - logsumexp(logits + g[..., None, :] / epsilon, axis=-1))
+    return np.exp(logits + (f[..., :, None] + g[..., None, :]) / epsilon)
 
 
 def sinkhorn(cost, epsilon=0.01, n_iters=100, a=None, b=None, mask=None, tol=None) -> np.ndarray:
-    """Entropic OT plan P = argmin <P, C> - eps H(P) s.t. P1 = a, P^T 1 = b (uniform by default).
+    """The plan of `sinkhorn_log`, the same iterates run as kernel scalings: 5-53x faster at 100
+    iterations (300-1000 x 1000 costs, eps 0.01 and 1e-3; measured in benchmarks/README.md).
 
     `cost`: (n, m), or (B, n, m) for B problems at once; `mask` (bool, same shape): False pairs get
-    no mass. Each iteration updates the expert side g, then the agent side f, so P's rows sum
-    exactly to a. `tol`: stop once the column-marginal L1 error is below it (checked every 10).
+    no mass; a, b: the marginals (uniform by default). Each iteration updates the expert side g,
+    then the agent side f, so P's rows sum exactly to a. `tol`: stop once the column-marginal L1
+    error is below it (checked every 10).
 
-    The paper's iteration is two log-domain lines, an exp per entry per half step,
-        g_j = eps (log b_j - lse_i (f_i - C_ij)/eps),  f_i = eps (log a_i - lse_j (g_j - C_ij)/eps).
-    We run the same iterates as scalings of a kernel (log-stabilised Sinkhorn, Schmitzer 2019),
-    P = diag(u) K diag(v), K_ij = exp((f_i + g_j - C_ij)/eps): a half step is one matrix-vector
-    product, v = b / K^T u, u = a / K v. A scaling outside [e^-30, e^30] is absorbed into f, g (u =
-    v = 1, K recomputed); a half step whose kernel sums underflow is taken as the log-domain line.
-    This is stable at eps = 1e-3 with costs up to 2, where exp(-2000) underflows.
+    Log-stabilised Sinkhorn (Schmitzer 2019): P = diag(u) K diag(v), K_ij = exp((f_i + g_j -
+    C_ij)/eps), so a half step is one matrix-vector product, v = b / K^T u, u = a / K v. A scaling
+    outside [e^-30, e^30] is absorbed into f, g (u = v = 1, K recomputed); a half step whose kernel
+    sums underflow is taken as the log-domain line. This is stable at eps = 1e-3 with costs up to
+    2, where exp(-2000) underflows.
     """
     logits = _sinkhorn_logits(cost, epsilon, mask)
     n_iters = _as_int(n_iters, "n_iters", 1)
@@ -172,7 +99,7 @@ def sinkhorn(cost, epsilon=0.01, n_iters=100, a=None, b=None, mask=None, tol=Non
     pots = [np.zeros(logits.shape[:-2] + (n,)), np.zeros(logits.shape[:-2] + (m,))]
     scales, K = _restart(logits, pots, epsilon)
     for it in range(n_iters):
-        for side in (1, 0):  # PAPER: the expert side g first, then the agent f (POT, TemporalOT)
+        for side in (1, 0):  # the expert side g first, then the agent f, as POT and TemporalOT
             u, v = scales
             sums = (u[..., None, :] @ K)[..., 0, :] if side == 1 else (K @ v[..., None])[..., 0]
             if (sums > _TINY).all():
@@ -193,18 +120,23 @@ def sinkhorn(cost, epsilon=0.01, n_iters=100, a=None, b=None, mask=None, tol=Non
     return scales[0][..., :, None] * K * scales[1][..., None, :]  # P = diag(u) K diag(v)
 
 
-def sinkhorn_log(cost, epsilon=0.01, n_iters=100, a=None, b=None, mask=None) -> np.ndarray:
-    """The paper's iteration as written, the reference `sinkhorn` is tested equal to: two
-    log-domain lines per iteration, an exp per entry per half step. `sinkhorn` runs the same
-    iterates as kernel scalings, 5-50x faster (benchmarks/README.md)."""
-    logits = _sinkhorn_logits(cost, epsilon, mask)  # -C/eps, shifted, forbidden pairs at -inf
-    n, m = logits.shape[-2:]
-    log_a, log_b = np.log(_marginal(a, n, "a")), np.log(_marginal(b, m, "b"))
-    f, g = np.zeros(logits.shape[:-2] + (n,)), np.zeros(logits.shape[:-2] + (m,))
-    for _ in range(_as_int(n_iters, "n_iters", 1)):
-        g = epsilon * (log_b - logsumexp(logits + f[..., :, None] / epsilon, axis=-2))
-        f = epsilon * (log_a - logsumexp(logits + g[..., None, :] / epsilon, axis=-1))
-    return np.exp(logits + (f[..., :, None] + g[..., None, :]) / epsilon)
+def _sinkhorn_logits(cost, epsilon, mask) -> np.ndarray:
+    """-C/eps with forbidden pairs at -inf, shifted so its largest entry is 0 (same plan)."""
+    C, mask = _checked_cost(cost, epsilon, mask)
+    logits = -C / epsilon if mask is None else np.where(mask, -C / epsilon, -np.inf)
+    return logits - logits.max(axis=(-2, -1), keepdims=True)
+
+
+def _restart(logits, pots: list, eps: float) -> tuple[list, np.ndarray]:
+    """Scalings u = v = 1 and the kernel K_ij = exp((f_i + g_j - C_ij) / eps) of potentials f, g."""
+    f, g = pots
+    K = np.exp(logits + (f[..., :, None] + g[..., None, :]) / eps)
+    return [np.ones_like(f), np.ones_like(g)], K
+
+
+def _absorb(pots: list, scales: list, eps: float) -> list:
+    """Fold the scalings into the potentials: f + eps log u, g + eps log v (same plan)."""
+    return [p + eps * np.log(s) for p, s in zip(pots, scales, strict=True)]
 
 
 def column_error(P: np.ndarray, b=None) -> float:
@@ -227,7 +159,8 @@ def ot_reward(
     """OTR (paper §3.1): r_i = -sum_j C_ij mu*_ij with uniform marginals 1/T and 1/T_e. tol: stop
     Sinkhorn at this column-marginal error; return_error: return (r, the plan's `column_error`)."""
     C = cost_matrix(states, expert, metric)
-    # PAPER: eq. of §3.1. OTR solves with OTT (eps = 0.01 absolute, 100 iterations, log domain).
+    # PAPER: §3.1's equation, solved as OTR's code does (OTT: eps = 0.01 absolute, 100 iterations,
+    # log domain).
     return _transport_reward(C, None, epsilon, n_iters, tol, return_error)
 
 
@@ -246,7 +179,7 @@ def band_mask(T: int, Te: int, mask_width: int) -> np.ndarray:
     """(T, T_e) bool band of half-width k_m around the diagonal of the T x T_e rectangle."""
     mask_width = _as_int(mask_width, "mask_width (k_m)", 0)
     i, j = np.arange(T)[:, None], np.arange(Te)[None, :]
-    # PAPER: M_ij = 1 iff |i - j| <= k_m, for T = T_e (TemporalOT's square mask).
+    # PAPER: §3.2, M_ij = 1 iff |i - j| <= k_m, for T = T_e (TemporalOT's square mask).
     # DEVIATION: the paper applies TemporalOT offline (T != T_e) without saying how. We follow the
     # rectangle's diagonal, |j - i T_e/T| <= k_m, plus the pairs whose time intervals [i/T, (i+1)/T)
     # and [j/T_e, (j+1)/T_e) overlap (north-west-corner coupling): a coupling always exists, even
@@ -262,7 +195,7 @@ def temporal_ot_reward(states, expert, metric="cosine", context=3, mask_width=10
     tol and return_error as in `ot_reward`."""
     C = context_cost(cost_matrix(states, expert, metric), context)
     mask = band_mask(*C.shape, mask_width)
-    # PAPER: TemporalOT's defaults: k_c = 3, k_m = 10, eps = 0.01, 100 iterations.
+    # PAPER: k_c = 3, k_m = 10 (Table 13, TemporalOT's defaults), eps = 0.01, 100 iterations.
     return _transport_reward(C, mask, epsilon, n_iters, tol, return_error)
 
 
@@ -378,8 +311,8 @@ def window_reward(states, expert, a: int, b: float, c: int, metric="cosine") -> 
 LABELERS: dict[str, Callable[..., np.ndarray]] = {
     "ot": ot_reward,
     "temporalOT": temporal_ot_reward,
-    "minDist": min_dist_reward,
     "segMatch": seg_match_reward,
+    "minDist": min_dist_reward,
 }
 
 
@@ -401,6 +334,11 @@ def best_expert_rewards(
     if len(experts) == 0:
         raise ValueError("best_expert_rewards needs at least one expert trajectory")
     cand = np.stack([squash_fn(labeler(states, expert)) for expert in experts])  # (K, N)
+    return _best_of(cand, traj_bounds)
+
+
+def _best_of(cand: np.ndarray, traj_bounds=None) -> np.ndarray:
+    """Per trajectory, the row of cand (K experts' squashed rewards, (K, N)) of highest return."""
     if not np.isfinite(cand).all():
         raise ValueError("the labeler or squash_fn gave NaN/inf rewards")
     bounds = np.array([0, cand.shape[1]]) if traj_bounds is None else np.asarray(traj_bounds)
@@ -420,35 +358,50 @@ def gaussian_smooth(r, std: float = 0.5, radius: int | None = None) -> np.ndarra
     return gaussian_filter1d(r, sigma=std, radius=radius) if radius > 0 else r.copy()
 
 
-# ===== 6. Relabeling pipeline =====
+# ===== 6. Offline relabeling (§5.1, App. A.1): `relabel`, then its report =====
 # PAPER: §5.1 / App. A.1 (as OTR's train_offline.py), drop the true rewards, take the dataset's
 # top-K trajectories as experts, label each with its best expert's squashed rewards, scale, add a
 # bias.
-REWARDS = ("oracle", *LABELERS)
+REWARDS = ("oracle", *LABELERS)  # the paper's columns: oracle, OT, TemporalOT, Seg-match, Min-Dist
 DOMAINS = ("mujoco", "adroit", "antmaze")
 
 
-def _traj_returns(r: np.ndarray, bounds: np.ndarray) -> np.ndarray:
-    return np.add.reduceat(np.asarray(r, dtype=np.float64), bounds[:-1])
+def relabel(dataset: dict, reward: str, domain: str = "mujoco", n_experts: int = 1,
+            metric: str = "cosine", name: str = "dataset", verbose: bool = True,
+            start_xy=None) -> tuple[np.ndarray, dict]:  # fmt: skip
+    """Per-transition rewards (N,) float32 for `dataset` after squash, scale and bias, and the
+    stats of `label_report` (printed when verbose).
 
-
-def _check_bounds(bounds, n: int) -> np.ndarray:
-    bounds = np.asarray(bounds)
-    if bounds.ndim != 1 or not np.issubdtype(bounds.dtype, np.integer):
-        raise ValueError(
-            f"traj_bounds must be a 1-D integer array, got {bounds.dtype} {bounds.shape}"
-        )
-    if len(bounds) < 2 or bounds[0] != 0 or bounds[-1] != n or (np.diff(bounds) <= 0).any():
-        raise ValueError(f"traj_bounds must increase strictly from 0 to {n}")
-    return bounds
+    dataset: "observations" (N, S), "rewards" (N,), "traj_bounds" (trajectory starts, then N), as
+    from offline_data.load_dataset. reward: "oracle" (true rewards, OTR's use_dataset_reward
+    scaling) or a LABELERS name. domain: "mujoco", "adroit" or "antmaze" (sets squashing, expert
+    rule, bias). name: for the report; start_xy: AntMaze's evaluation start in the dataset's frame
+    (None: (0, 0), D4RL's).
+    """
+    obs, true_r, bounds = _checked_dataset(dataset, reward, domain)
+    antmaze, t0 = domain == "antmaze", time.perf_counter()
+    experts, r, errors = np.zeros(0, dtype=np.int64), true_r, []
+    if reward != "oracle":
+        experts = select_experts(dataset, domain, n_experts, start_xy)
+        expert_states = [obs[bounds[k] : bounds[k + 1]] for k in experts]
+        r, errors = _label_all(obs, bounds, expert_states, reward, metric, antmaze, verbose)
+    seconds = time.perf_counter() - t0
+    scale, bias = _scale_bias(_traj_returns(r, bounds), reward, antmaze)
+    final = r * scale + bias
+    stats = label_report(r, final, true_r, bounds, experts, scale=scale, bias=bias, errors=errors,
+                         seconds=seconds, reward=reward, metric=metric, antmaze=antmaze,
+                         name=name, verbose=verbose)  # fmt: skip
+    if stats["sinkhorn_error"] > SINKHORN_WARN_ERROR:
+        warnings.warn(_unconverged_message(stats["sinkhorn_error"]), RuntimeWarning, stacklevel=2)
+    return final.astype(np.float32), stats
 
 
 def select_experts(dataset: dict, domain: str, n_experts: int = 1, start_xy=None) -> np.ndarray:
     """Indices of the top-K trajectories by true return, best first.
 
-    PAPER/OTR: AntMaze ranks by return / (1e-4 + |xy of the first observation|), i.e. success near
-    D4RL's start cell, the origin (OTR's np.argpartition: the same set, unordered). We use
-    |first xy - start_xy|, start_xy the evaluation start in the dataset's frame (None: (0, 0),
+    DEVIATION: AntMaze ranks by return / (1e-4 + |xy of the first observation|) in OTR's code,
+    i.e. success near D4RL's start cell, the origin (np.argpartition: the same set, unordered). We
+    use |first xy - start_xy|, start_xy the evaluation start in the dataset's frame (None: (0, 0),
     OTR's rule), to pick the same experts in D4RL's and gymnasium-robotics' (Minari's) frame.
     """
     bounds = dataset["traj_bounds"]
@@ -465,10 +418,46 @@ def select_experts(dataset: dict, domain: str, n_experts: int = 1, start_xy=None
     return np.argsort(-score, kind="stable")[:n_experts]
 
 
+def _label_all(obs, bounds, experts, reward, metric, antmaze, verbose) -> tuple[np.ndarray, list]:
+    """Squashed rewards (N,) of every trajectory against its best-matching expert, and the
+    column-marginal errors of the Sinkhorn plans solved (none for Min-Dist and Seg-match)."""
+    S = obs.shape[1]
+    if reward == "minDist":
+        return _min_dist_all(obs, bounds, experts, metric, _squash_fn(reward, 1, S, antmaze)), []
+    r, errors, n, t0 = np.empty(len(obs)), [], len(bounds) - 1, time.perf_counter()
+    for k, (lo, hi) in enumerate(zip(bounds[:-1], bounds[1:], strict=True)):
+        squash_fn = _squash_fn(reward, hi - lo, S, antmaze)
+        r[lo:hi], plan_errors = _label_trajectory(obs[lo:hi], experts, reward, metric, squash_fn)
+        errors += plan_errors
+        elapsed = time.perf_counter() - t0
+        if verbose and elapsed > 5.0 and (k + 1) % max(1, n // 10) == 0:  # progress of long runs
+            print(f"[relabel]   {k + 1}/{n} trajectories, {elapsed:.1f} s", flush=True)
+    return r, errors
+
+
+def _label_trajectory(states, experts, reward, metric, squash_fn) -> tuple[np.ndarray, list]:
+    """One trajectory's squashed rewards against its best expert, and the column-marginal errors
+    of its Sinkhorn plans (one per expert for OT and TemporalOT, none for Seg-match)."""
+    if reward == "segMatch":
+        labeler = lambda s, e: seg_match_reward(s, e, metric)  # noqa: E731
+        return best_expert_rewards(states, experts, labeler, squash_fn), []
+    labels = [LABELERS[reward](states, e, metric, return_error=True) for e in experts]  # (r, err)
+    return _best_of(np.stack([squash_fn(raw) for raw, _ in labels])), [err for _, err in labels]
+
+
+def _min_dist_all(obs, bounds, experts, metric, squash_fn) -> np.ndarray:
+    """Min-Dist labels each state on its own, so all N states go against each expert in one
+    blocked pass, each trajectory then keeping its best expert (same rewards as per trajectory).
+    Measured (one thread, Intel Xeon, other core busy; T_e = 1000, d = 17): 2.1x faster than per
+    trajectory for 4000 x 50-step trajectories, 1.1x at 200 steps, no gain at 1000 steps."""
+    labeler = lambda s, e: min_dist_reward(s, e, metric)  # noqa: E731
+    return best_expert_rewards(obs, experts, labeler, squash_fn, traj_bounds=bounds)
+
+
 def _squash_fn(reward: str, T: int, S: int, antmaze: bool) -> Squash:
     """The squashing of App. A.1 / Table 3 for one trajectory of length T (S: obs size).
 
-    PAPER (Table 3): OT and TemporalOT use 5 exp(5 T r / S) with T = 1000, OTR's episode_length;
+    PAPER: Table 3, OT and TemporalOT use 5 exp(5 T r / S) with T = 1000, OTR's episode_length;
     Seg-match and Min-Dist exp(r).
     DEVIATION: T is the trajectory's own length n. This reproduces OTR: it pads both trajectories
     to 1000 atoms of mass 1/1000, so its plan rows sum to 1/1000, its plan is (n/1000) times ours
@@ -484,32 +473,57 @@ def _squash_fn(reward: str, T: int, S: int, antmaze: bool) -> Squash:
     return lambda raw: squash(raw, alpha=1.0, beta=1.0)
 
 
-def _label_all(obs, bounds, experts, reward, metric, antmaze, verbose) -> tuple[np.ndarray, float]:
-    """Squashed rewards of every trajectory against its best-matching expert (K >= 1), and the
-    largest Sinkhorn column-marginal error seen (0 for the optimisation-free labelers)."""
-    S, lengths, t0 = obs.shape[1], np.diff(bounds), time.perf_counter()
-    if reward == "minDist":  # labels each state on its own: all N states in one chunked pass
-        fn = _squash_fn(reward, 1, S, antmaze)
-        labeler = lambda s, e: min_dist_reward(s, e, metric)  # noqa: E731
-        return best_expert_rewards(obs, experts, labeler, fn, traj_bounds=bounds), 0.0
-    errors = [0.0]
+def _scale_bias(returns: np.ndarray, reward: str, antmaze: bool) -> tuple[float, float]:
+    """PAPER: App. A.1, scale 1000 / (max_return - min_return) over the (relabeled) trajectories,
+    bias -2 for AntMaze, 0 otherwise; scale 1 if all returns are equal. The oracle as OTR's code
+    (use_dataset_reward): AntMaze scale 1, bias -1."""
+    spread = returns.max() - returns.min()
+    scale = 1.0 if (reward == "oracle" and antmaze) or spread <= 0 else 1000.0 / spread
+    bias = (-1.0 if reward == "oracle" else -2.0) if antmaze else 0.0
+    return scale, bias
 
-    def labeler(s, e):  # one trajectory against one expert, keeping Sinkhorn's error
-        if reward == "segMatch":
-            return seg_match_reward(s, e, metric)
-        r, error = LABELERS[reward](s, e, metric, return_error=True)
-        errors.append(error)
-        return r
 
-    r = np.empty(len(obs))
-    for k, (lo, hi) in enumerate(zip(bounds[:-1], bounds[1:], strict=True)):
-        fn = _squash_fn(reward, hi - lo, S, antmaze)
-        r[lo:hi] = best_expert_rewards(obs[lo:hi], experts, labeler, fn)
-        slow = time.perf_counter() - t0 > 5.0  # progress only for long runs
-        if verbose and slow and (k + 1) % max(1, len(lengths) // 10) == 0:
-            elapsed = time.perf_counter() - t0
-            print(f"[relabel]   {k + 1}/{len(lengths)} trajectories, {elapsed:.1f} s", flush=True)
-    return r, max(errors)
+def _traj_returns(r: np.ndarray, bounds: np.ndarray) -> np.ndarray:
+    return np.add.reduceat(np.asarray(r, dtype=np.float64), bounds[:-1])
+
+
+def label_report(r, final, true_r, bounds, experts, *, scale, bias, errors, seconds, reward,
+                 metric="cosine", antmaze=False, name="dataset", verbose=True) -> dict:  # fmt: skip
+    """The stats of a relabeling, printed when verbose: the experts, how well the relabeled
+    returns rank the true ones, the rewards' spread beside the true ones', the largest Sinkhorn
+    column-marginal error (0 for the optimisation-free labelers).
+
+    r: the squashed rewards (the true ones for the oracle), final: r * scale + bias, experts: the
+    experts' trajectory indices, errors: the column errors of every Sinkhorn plan solved. Returns
+    grow with length (alive bonuses): the per-step means' rank correlation shows ranking beyond
+    length; a small per-step spread weakly correlated to the true reward is an alive bonus
+    (docs/iql.md: the Min-Dist/OT collapse on hopper-medium-replay-local).
+    """
+    lengths, oracle_antmaze = np.diff(bounds), reward == "oracle" and antmaze  # its scale is 1
+    returns, true_returns = _traj_returns(r, bounds), _traj_returns(true_r, bounds)
+    stats = dict(
+        expert_indices=experts.tolist(),
+        expert_lengths=lengths[experts].tolist(),
+        expert_returns=true_returns[experts].tolist(),
+        labeling_seconds=seconds,
+        spearman=_correlation(returns, true_returns, rank=True),
+        spearman_per_step=_correlation(returns / lengths, true_returns / lengths, rank=True),
+        pearson_per_step=_correlation(final, true_r, rank=False),
+        reward_mean=float(final.mean()),
+        reward_std=float(final.std()),
+        true_reward_mean=float(true_r.mean()),
+        true_reward_std=float(true_r.std()),
+        sinkhorn_error=max([0.0, *errors]),
+        scale=scale,
+        bias=bias,
+        constant_returns=bool(returns.max() == returns.min() and not oracle_antmaze),
+        relabeled_returns=returns,
+        true_returns=true_returns,
+    )
+    if verbose:
+        lines = _report_lines(stats, reward, metric, name, lengths)
+        print("\n".join(f"[relabel] {line}" for line in lines))
+    return stats
 
 
 def _correlation(x: np.ndarray, y: np.ndarray, rank: bool) -> float:
@@ -523,39 +537,7 @@ def _correlation(x: np.ndarray, y: np.ndarray, rank: bool) -> float:
     return float(spearmanr(x, y).statistic)
 
 
-def _rescale(r, true_r, bounds, reward: str, antmaze: bool, error) -> tuple[np.ndarray, dict]:
-    """r * scale + bias, and stats of how well the relabeled returns rank the true ones.
-
-    PAPER App. A.1: scale 1000 / (max_return - min_return) over the (relabeled) trajectories,
-    bias -2 for AntMaze, 0 otherwise. OTR's oracle (use_dataset_reward): AntMaze scale 1, bias -1.
-    Returns grow with length (alive bonuses): the per-step means' rank correlation shows ranking
-    beyond length; a small per-step spread weakly correlated to the true reward is an alive bonus
-    (README: the Min-Dist/OT collapse on hopper-medium-replay-local).
-    """
-    lengths, oracle_antmaze = np.diff(bounds), reward == "oracle" and antmaze
-    returns, true_returns = _traj_returns(r, bounds), _traj_returns(true_r, bounds)
-    spread = returns.max() - returns.min()
-    scale = 1.0 if oracle_antmaze or spread <= 0 else 1000.0 / spread
-    bias = (-1.0 if reward == "oracle" else -2.0) if antmaze else 0.0
-    final = r * scale + bias
-    return final, dict(
-        spearman=_correlation(returns, true_returns, rank=True),
-        spearman_per_step=_correlation(returns / lengths, true_returns / lengths, rank=True),
-        pearson_per_step=_correlation(final, true_r, rank=False),
-        reward_mean=float(final.mean()),
-        reward_std=float(final.std()),
-        true_reward_mean=float(true_r.mean()),
-        true_reward_std=float(true_r.std()),
-        sinkhorn_error=error,
-        scale=scale,
-        bias=bias,
-        constant_returns=bool(returns.max() == returns.min() and not oracle_antmaze),
-        relabeled_returns=returns,
-        true_returns=true_returns,
-    )
-
-
-def _print_report(s: dict, reward: str, metric: str, name: str, lengths) -> None:
+def _report_lines(s: dict, reward: str, metric: str, name: str, lengths) -> list[str]:
     lines = [
         f"{reward} ({metric}, K={max(1, len(s['expert_indices']))}) on {name}: {len(lengths)} "
         f"trajectories, {lengths.sum()} transitions labeled in {s['labeling_seconds']:.2f} s"
@@ -576,49 +558,13 @@ def _print_report(s: dict, reward: str, metric: str, name: str, lengths) -> None
     ]
     if reward in ("ot", "temporalOT"):
         lines.append(f"  largest Sinkhorn column-marginal error {s['sinkhorn_error']:.3g}")
-    print("\n".join(f"[relabel] {line}" for line in lines))
+    return lines
 
 
-def relabel(dataset: dict, reward: str, domain: str = "mujoco", n_experts: int = 1,
-            metric: str = "cosine", obs_size: int | None = None, name: str = "dataset",
-            verbose: bool = True, start_xy=None) -> tuple[np.ndarray, dict]:  # fmt: skip
-    """Per-transition rewards (N,) float32 for `dataset` after squash, scale and bias, and stats.
-
-    dataset: "observations" (N, S), "rewards" (N,), "traj_bounds" (trajectory starts, then N), as
-    from offline_data.load_dataset. reward: "oracle" (true rewards, OTR's use_dataset_reward
-    scaling) or a LABELERS name. domain: "mujoco", "adroit" or "antmaze" (sets squashing, expert
-    rule, bias). obs_size: S of OT's squashing (default: the observation size); name: for the
-    report; start_xy: AntMaze's evaluation start in the dataset's frame (None: (0, 0), D4RL's).
-    """
-    if reward not in REWARDS:
-        raise ValueError(f"unknown reward {reward!r}; choose one of {REWARDS}")
-    if domain not in DOMAINS:
-        raise ValueError(f"unknown domain {domain!r}; choose one of {DOMAINS}")
-    obs = np.asarray(dataset["observations"])
-    bounds = _check_bounds(dataset["traj_bounds"], len(obs))
-    true_r, antmaze = np.asarray(dataset["rewards"], dtype=np.float64), domain == "antmaze"
-    stats = {"expert_indices": [], "expert_lengths": [], "expert_returns": []}
-    t0, r, error = time.perf_counter(), true_r, 0.0
-    if reward != "oracle":
-        idx = select_experts(dataset, domain, n_experts, start_xy)
-        stats["expert_indices"] = idx.tolist()
-        stats["expert_lengths"] = np.diff(bounds)[idx].tolist()
-        stats["expert_returns"] = _traj_returns(true_r, bounds)[idx].tolist()
-        experts = [obs[bounds[k] : bounds[k + 1]] for k in idx]
-        if obs_size is not None and obs_size != obs.shape[1]:
-            raise ValueError(f"obs_size {obs_size} != observation size {obs.shape[1]}")
-        r, error = _label_all(obs, bounds, experts, reward, metric, antmaze, verbose)
-    stats["labeling_seconds"] = time.perf_counter() - t0
-    final, scores = _rescale(r, true_r, bounds, reward, antmaze, error)
-    stats.update(scores)
-    if verbose:
-        _print_report(stats, reward, metric, name, np.diff(bounds))
-    if error > SINKHORN_WARN_ERROR:
-        msg = f"Sinkhorn did not converge: a plan's column marginals are off by {error:.3g} (L1) "
-        msg += f"> {SINKHORN_WARN_ERROR}; the OT rewards differ from the converged ones. Raise "
-        msg += "n_iters or epsilon (the paper: eps = 0.01, 100 iterations)."
-        warnings.warn(msg, RuntimeWarning, stacklevel=2)
-    return final.astype(np.float32), stats
+def _unconverged_message(error: float) -> str:
+    msg = f"Sinkhorn did not converge: a plan's column marginals are off by {error:.3g} (L1) "
+    msg += f"> {SINKHORN_WARN_ERROR}; the OT rewards differ from the converged ones. Raise "
+    return msg + "n_iters or epsilon (the paper: eps = 0.01, 100 iterations)."
 
 
 # ===== 7. Online rewards (App. B.1): one episode at a time, against each demo =====
@@ -647,7 +593,7 @@ def online_labeler(reward: str, metric: str = "cosine") -> Labeler:
 
 
 def first_episode_scale(raw: np.ndarray, target: float = ONLINE_SCALE_TARGET) -> float:
-    """PAPER App. B.1: the fixed scale target / sum_t |r_t| of the first episode's raw rewards."""
+    """PAPER: App. B.1, the fixed scale target / sum_t |r_t| of the first episode's raw rewards."""
     total = float(np.abs(_finite_1d(raw, "first-episode rewards")).sum())
     if total == 0.0:
         raise ValueError("the first episode's rewards are all 0: no scale 10 / sum |r| exists")
@@ -658,3 +604,100 @@ def online_episode_rewards(states, demos: Sequence[np.ndarray], reward: str, met
     """Raw rewards of one finished episode against its best-matching demo (the highest summed
     reward, as TemporalOT keeps), before the first-episode scale."""
     return best_expert_rewards(states, demos, online_labeler(reward, metric), lambda r: r)
+
+
+# ===== 8. Input checks =====
+def _as_states(x, name: str) -> np.ndarray:
+    """A (T, d) float64 array of finite states, or a ValueError that says what is wrong."""
+    x = np.asarray(x, dtype=np.float64)
+    if x.ndim != 2:
+        raise ValueError(f"{name} must be a (T, d) array of states, got shape {x.shape}")
+    if x.shape[0] == 0 or x.shape[1] == 0:
+        raise ValueError(f"{name} is empty (shape {x.shape}): a trajectory needs >= 1 state")
+    if not np.isfinite(x).all():
+        rows = np.flatnonzero(~np.isfinite(x).all(axis=1))
+        raise ValueError(f"{name} has NaN/inf values in rows {rows[:10].tolist()}")
+    return x
+
+
+def _unit_rows(x: np.ndarray, name: str) -> np.ndarray:
+    """Rows scaled to norm 1; cosine distance is undefined for a zero state, so refuse it."""
+    norms = np.linalg.norm(x, axis=1, keepdims=True)
+    zero = np.flatnonzero(norms[:, 0] == 0.0)
+    if zero.size:
+        raise ValueError(
+            f"{name} rows {zero[:10].tolist()} have zero norm: cosine distance is undefined "
+            "for them (use metric='euclidean' or drop those states)"
+        )
+    return x / norms
+
+
+def _checked_unit(states, expert, metric: str) -> tuple[np.ndarray, np.ndarray]:
+    """Checked states and expert states; unit rows for cosine (Dist = 1 - x.y of unit vectors)."""
+    if metric not in METRICS:
+        raise ValueError(f"unknown metric {metric!r}; choose one of {METRICS}")
+    states, expert = _as_states(states, "states"), _as_states(expert, "expert")
+    d, d_e = states.shape[1], expert.shape[1]
+    if d != d_e:
+        raise ValueError(f"states have dimension {d} but expert states {d_e}")
+    if metric == "cosine":
+        return _unit_rows(states, "states"), _unit_rows(expert, "expert")
+    return states, expert
+
+
+def _as_int(x, name: str, minimum: int) -> int:
+    """An integer >= minimum (NumPy integers too; floats and bools are refused, not truncated)."""
+    if isinstance(x, bool) or not isinstance(x, numbers.Integral):
+        raise ValueError(f"{name} must be an integer, got {x!r}")
+    if x < minimum:
+        raise ValueError(f"{name} must be >= {minimum}, got {x}")
+    return int(x)
+
+
+def _finite_1d(r, name: str) -> np.ndarray:
+    r = np.asarray(r, dtype=np.float64)
+    if not np.isfinite(r).all():
+        raise ValueError(f"{name} has NaN/inf entries at {np.flatnonzero(~np.isfinite(r))[:10]}")
+    return r
+
+
+def _marginal(w, n: int, name: str) -> np.ndarray:
+    w = np.full(n, 1.0 / n) if w is None else np.asarray(w, dtype=np.float64)
+    if w.shape != (n,) or not np.isfinite(w).all() or (w <= 0).any():
+        raise ValueError(f"marginal {name} must be {n} positive finite weights, got {w.shape}")
+    return w
+
+
+def _checked_cost(cost, epsilon, mask) -> tuple[np.ndarray, np.ndarray | None]:
+    """Sinkhorn's inputs: finite non-empty (n, m) costs, eps > 0, a bool mask that leaves every
+    row and column an allowed pair (or None)."""
+    C = np.asarray(cost, dtype=np.float64)
+    if C.ndim < 2 or 0 in C.shape or not np.isfinite(C).all():
+        raise ValueError(f"cost must be a finite non-empty (n, m) array, got shape {C.shape}")
+    if not epsilon > 0:
+        raise ValueError(f"epsilon must be > 0, got {epsilon}")
+    if mask is not None:
+        mask = np.asarray(mask)
+        if mask.dtype != bool or mask.shape != C.shape:
+            raise ValueError(f"mask must be a bool array of shape {C.shape}, got {mask.shape}")
+        if not (mask.any(axis=-1).all() and mask.any(axis=-2).all()):
+            raise ValueError("mask leaves a row or column without any allowed pair")
+    return C, mask
+
+
+def _checked_dataset(dataset: dict, reward: str, domain: str) -> tuple[np.ndarray, ...]:
+    """relabel's inputs: observations (N, S), true rewards (N,) float64 and trajectory bounds (an
+    integer array increasing strictly from 0 to N), for a known reward and domain."""
+    if reward not in REWARDS:
+        raise ValueError(f"unknown reward {reward!r}; choose one of {REWARDS}")
+    if domain not in DOMAINS:
+        raise ValueError(f"unknown domain {domain!r}; choose one of {DOMAINS}")
+    obs, bounds = np.asarray(dataset["observations"]), np.asarray(dataset["traj_bounds"])
+    if bounds.ndim != 1 or not np.issubdtype(bounds.dtype, np.integer):
+        raise ValueError(
+            f"traj_bounds must be a 1-D integer array, got {bounds.dtype} {bounds.shape}"
+        )
+    n = len(obs)
+    if len(bounds) < 2 or bounds[0] != 0 or bounds[-1] != n or (np.diff(bounds) <= 0).any():
+        raise ValueError(f"traj_bounds must increase strictly from 0 to {n}")
+    return obs, np.asarray(dataset["rewards"], dtype=np.float64), bounds

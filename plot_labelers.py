@@ -1,4 +1,4 @@
-"""What each labeler matches: one trajectory against its expert, the teaching figure of the README.
+"""What each labeler matches: one trajectory against its expert (the figure of docs/labelers.md).
 
     python plot_labelers.py                       # hopper-medium-replay-local, the default episode
     python plot_labelers.py --episode 1104        # the expert against itself: every match diagonal
@@ -29,7 +29,7 @@ from scipy.stats import pearsonr, spearmanr
 import offline_data
 import otirl_min as om
 
-LABELERS = ("ot", "temporalOT", "segMatch", "minDist")
+LABELERS = om.REWARDS[1:]  # the IRL labelers
 TITLES = {
     "ot": "OT (OTR)",
     "temporalOT": "TemporalOT",

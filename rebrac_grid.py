@@ -23,7 +23,7 @@ import tyro
 
 import bookkeeping as bk
 import offline_data
-from rebrac import UNCHECKED, Args, UsageError, algo_name, main, resolve
+from rebrac import UNCHECKED, Args, algo_name, main, resolve
 
 
 @dataclasses.dataclass
@@ -39,7 +39,7 @@ def run_args(args: GridArgs) -> Args:
 
 
 def run_dir(args: Args) -> Path:
-    return bk.run_dir(args, algo_name(args))
+    return bk.run_folder(args.out, args.env, algo_name(args), args.reward, args.seed)
 
 
 # PAPER: App. A.3's grids (actor_bc x critic_bc) per domain.
@@ -93,12 +93,10 @@ def check_grid_run(args: Args) -> None:
     except FileNotFoundError:
         return
     except (ValueError, KeyError, TypeError) as e:
-        raise UsageError(f"{path} is unreadable ({e}); delete it") from e
-    now = bk.config_of(args)
-    keys = sorted((set(config) | set(now)) - UNCHECKED - bk.UNCHECKED)
-    diff = {k: (config.get(k), now.get(k)) for k in keys if config.get(k) != now.get(k)}
+        raise bk.UsageError(f"{path} is unreadable ({e}); delete it") from e
+    diff = bk.changed_settings(config, bk.config_of(args), UNCHECKED)
     if diff:
-        raise UsageError(
+        raise bk.UsageError(
             f"{run_dir(args)} holds a grid run of other settings (recorded, asked: {diff}); it "
             "is neither reused nor overwritten: pass another --out"
         )

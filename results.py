@@ -42,9 +42,11 @@ from pathlib import Path
 
 import numpy as np
 
+from otirl_min import REWARDS
+
 ROOT = Path(__file__).resolve().parent
 PAPER = ROOT / "paper" / "scores.csv"
-METHODS = ("oracle", "ot", "temporalOT", "segMatch", "minDist")  # the paper's columns, in order
+METHODS = REWARDS  # the paper's columns, in order
 NOT_IRL = ("oracle", "bc")  # never highlighted
 BOLD_POINTS = 5.0  # PAPER: bold marks the best; we bold within 5 points of it (works for any sign)
 # Config fields that change no result: where a run writes, how fast it runs, how it was started.
@@ -495,7 +497,7 @@ CI_SEED = 0
 # about the seed-to-seed std of an IQL score on D4RL's MuJoCo sets in the paper's tables.
 MARGIN = BOLD_POINTS
 MIN_SEEDS = 3  # fewer seeds per cell: every verdict is "cannot tell" (1 seed: a point interval)
-LABELERS = ("ot", "temporalOT", "segMatch", "minDist")
+LABELERS = REWARDS[1:]  # the IRL labelers
 NAMES = {"oracle": "oracle", "ot": "OT", "temporalOT": "TemporalOT", "segMatch": "Seg-match"}
 NAMES["minDist"] = "Min-Dist"
 

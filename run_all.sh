@@ -286,7 +286,9 @@ cpu_repro_jobs() {  # parts 1-3, K = 10 extra, ReBRAC, the cost-check runs, half
     k=1
     [[ "$e" == */10 ]] && e=${e%/10} k=10
     if [[ "$e" == */rebrac ]]; then rebrac_repro_jobs "${e%/rebrac}" "$want"; continue; fi
-    if [ "$e" = costs ]; then cost_check_jobs "$want"; screening_jobs "$want"; continue; fi
+    if [ "$e" = costs ]; then
+      cost_check_jobs "$want"; screening_jobs "$want"; grid_jobs "$want"; continue
+    fi
     [[ "$want" == *",$e,"* ]] || continue
     for r in ${rewards//,/ }; do
       [ "$k" = 1 ] || [ "$r" != oracle ] || continue  # K experts change no true reward
@@ -323,6 +325,33 @@ screening_jobs() {  # want -> Seg-match, seed 0, --preset cpu, 300k env steps, t
     line=$(OBS=state STEPS=300000 job_line drqv2 "$t" segMatch 0 1)
     echo "${line/ --compile/} --preset cpu $REPRO_COST_SPACE"
   done
+}
+
+# The grid, on the task the README's screening rule picked (2026-12-18: stick-push-v3, the one
+# screening run whose dense return rose by more than 10%), to 500k env steps: a 1M run would take
+# ~126 min of one Intel Xeon core with the other busy (the screening ran 300k in 38 min), over the
+# rule's 90. OT and Seg-match first (the paper's contrast), then TemporalOT and Min-Dist, seed by
+# seed; then one oracle run (the success flag: no cost space, so a drqv2-h256 table of its own).
+# In <out>/online-grid/: the screening's Seg-match seed 0 (300k) keeps its folder.
+REPRO_GRID_TASK=stick-push-v3
+REPRO_GRID_STEPS=500000
+grid_jobs() {  # want -> the four labelers x seeds, then the oracle, --preset cpu
+  local pair r s line
+  [[ "$1" == *",$REPRO_GRID_TASK,"* ]] || return 0
+  for pair in "ot segMatch" "temporalOT minDist"; do
+    for ((s = 0; s < SEEDS; s++)); do
+      for r in $pair; do
+        [[ ",${REWARDS:-$r}," == *",$r,"* ]] || continue
+        line=$(OUT=$OUT/online-grid OBS=state STEPS=$REPRO_GRID_STEPS \
+          job_line drqv2 "$REPRO_GRID_TASK" "$r" "$s" 1)
+        echo "${line/ --compile/} --preset cpu $REPRO_COST_SPACE"
+      done
+    done
+  done
+  [[ ",${REWARDS:-oracle}," == *",oracle,"* ]] || return 0
+  line=$(OUT=$OUT/online-grid OBS=state STEPS=$REPRO_GRID_STEPS \
+    job_line drqv2 "$REPRO_GRID_TASK" oracle 0 1)
+  echo "${line/ --compile/} --preset cpu"
 }
 
 quick_online_job() {  # --quick: one short state-based MetaWorld run, --preset cpu (hidden 256)
@@ -431,7 +460,8 @@ if [ "$DRY" = 1 ]; then  # writes nothing: the list (or the sbatch script that w
   exit 0
 fi
 [ "$QUICK" = 1 ] && echo "run_all.sh --quick: a SMOKE-SCALE budget ($STEPS updates, $SEEDS seed):" \
-  "it shows the pipeline end to end, not the paper's numbers (README: Reproducing the paper)." >&2
+  "it shows the pipeline end to end, not the paper's numbers (Reproducing the paper:" \
+  "docs/reproduction.md)." >&2
 FAILED=$LEFT
 if [ ! -s "$PLAN" ] && [ "$LEFT" = 1 ]; then
   echo "run_all.sh: nothing ran: the runs asked for are in folders of other settings (named" \
@@ -453,8 +483,8 @@ if [ -d "$OUT" ] && "$PYTHON" results.py --out "$OUT" > /dev/null 2> "$CANDIDATE
   echo "run_all.sh: tables in $OUT/tables, figures in $OUT/figures" >&2
   grep -h -v '^$' "$OUT"/tables/*.md >&2
 fi
-[ "$QUICK" = 1 ] && echo "run_all.sh --quick: smoke scale only. Paper-scale commands: README" \
-  "'Reproducing the paper' (e.g. --suite offline --algo iql --seeds 10, 1M updates per run)." >&2
+[ "$QUICK" = 1 ] && echo "run_all.sh --quick: smoke scale only. Paper-scale commands:" \
+  "docs/reproduction.md (e.g. --suite offline --algo iql --seeds 10, 1M updates per run)." >&2
 [ "$LEFT" = 0 ] || [ ! -s "$PLAN" ] || echo "run_all.sh: some runs asked for were left alone in" \
   "folders of other settings (named above): another --out, or --overwrite, runs them" >&2
 exit "$FAILED"

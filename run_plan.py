@@ -9,10 +9,10 @@ filled, every value checked), then looks at each run folder the line writes:
 - started (checkpoint.pt) with that configuration: resumed (`--resume` added);
 - holding a run of other settings: named in one line and left out, neither reused nor overwritten;
 - empty: run.
-"The configuration" is the resolved Args less the fields that change no result (results.py's
-NOT_RESULT, a superset of the learners' own --resume checks). A bad value anywhere (an unknown
-dataset, task, reward or flag, a value out of range) is one line on stderr and exit code 2, and no
-line is printed: nothing starts.
+"The configuration" is the resolved Args less the fields that change no result, compared by the
+rule --resume uses (bookkeeping.changed_settings, with the learner's UNCHECKED). A bad value
+anywhere (an unknown dataset, task, reward or flag, a value out of range) is one line on stderr
+and exit code 2, and no line is printed: nothing starts.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ import shlex
 import sys
 from pathlib import Path
 
-from results import NOT_RESULT
+import bookkeeping as bk
 
 LEARNERS = ("iql", "rebrac", "drqv2")
 
@@ -79,32 +79,13 @@ def resolve(module, args):
     try:
         with contextlib.redirect_stdout(sys.stderr):
             return module.resolve(args)
-    except module.UsageError as e:
+    except bk.UsageError as e:
         raise PlanError(str(e)) from e
 
 
 def run_folder(module, args) -> Path:
-    name = module.algo_name(args) if hasattr(module, "algo_name") else module.ALGO
     target = getattr(args, "env", None) or args.task
-    return Path(args.out) / f"{target}__{name}__{args.reward}__{args.seed}"
-
-
-def settings(args) -> dict:
-    """The resolved Args as JSON would record them (tuples as lists)."""
-    return json.loads(json.dumps(dataclasses.asdict(args), default=str))
-
-
-def other_settings(asked: dict, recorded: dict, defaults: dict) -> dict:
-    """Fields whose recorded value differs from the asked one. A field the run did not record
-    (a flag added since) counts as its default, as the learner behaved before it existed."""
-    diff = {}
-    for key, value in asked.items():
-        if key in NOT_RESULT:
-            continue
-        old = recorded.get(key, defaults.get(key))
-        if old != value:
-            diff[key] = (old, value)
-    return diff
+    return bk.run_folder(args.out, target, module.algo_name(args), args.reward, args.seed)
 
 
 def folder_state(module, args, folder: Path) -> str:
@@ -118,8 +99,9 @@ def folder_state(module, args, folder: Path) -> str:
         recorded, done = s["config"], s["steps"] >= s["total_steps"]
     except (OSError, ValueError, KeyError, TypeError) as e:
         return f"{summary} is unreadable ({type(e).__name__}); move it away to rerun this run"
-    defaults = settings(resolve(module, dataclasses.replace(module.Args(), **_ids(args))))
-    diff = other_settings(settings(args), recorded, defaults)
+    defaults = resolve(module, dataclasses.replace(module.Args(), **_ids(args)))
+    asked, unchecked = bk.config_of(args), module.UNCHECKED | {"seed", "seeds"}
+    diff = bk.changed_settings(recorded, asked, unchecked, bk.config_of(defaults))
     if diff:
         shown = ", ".join(f"{k} {a} (recorded) vs {b}" for k, (a, b) in list(diff.items())[:3])
         why = f"{folder} holds a run of other settings ({shown})"

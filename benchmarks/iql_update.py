@@ -37,7 +37,7 @@ of 50 updates, ms per seed-update, three runs; hopper dims, S = 5):
 At these shapes the update is bound by the GEMMs plus memory-bound elementwise and Adam passes,
 not by framework overhead: at S = 5 the (2S, 256, 256) activations (2.6 MB) exceed the 2 MB L2,
 and only --compile, which fuses each bias add with its ReLU, takes a pass off every layer. bf16
-is opt-in: see README "Many seeds in one process" for its learning curves.
+is opt-in: see docs/iql.md ("Many seeds in one process") for its learning curves.
 """
 
 from __future__ import annotations
@@ -59,6 +59,7 @@ from torch.distributions import Normal
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import bookkeeping as bk  # noqa: E402
 import iql  # noqa: E402
+import offline_data  # noqa: E402
 
 
 @dataclass
@@ -213,7 +214,7 @@ class ManualIQL:
     @torch.no_grad()
     def train(self, batch: torch.Tensor) -> None:
         d, a, n = self.d, self.a, len(batch)
-        obs, act, rew, mask, nxt = bk.split_batch(batch, d, a)
+        obs, act, rew, mask, nxt = offline_data.split_batch(batch, d, a)
         sa = batch[:, : d + a].expand(2, n, d + a)
         q = self.forward(sa, *self.qt)[-1].squeeze(-1).amin(0)
         hv = self.forward(obs, *self.v)
@@ -416,7 +417,7 @@ class FuncIQL:
         return self
 
     def update(self, batch: torch.Tensor) -> dict:
-        obs, act, reward, mask, next_obs = bk.split_batch(batch, self.d, self.a)
+        obs, act, reward, mask, next_obs = offline_data.split_batch(batch, self.d, self.a)
         value_fn, policy_and_q_fn = self.losses
         q, v_loss = value_fn(obs, act)
         iql.optimizer_step(self.v_opt, v_loss.sum())

@@ -31,6 +31,7 @@ import tyro
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import bookkeeping as bk  # noqa: E402
+import offline_data  # noqa: E402
 import rebrac  # noqa: E402
 
 
@@ -165,7 +166,7 @@ def main(cfg: Config) -> dict:
     port = PortReBRAC(agent, args)
     packed = torch.randn(cfg.n_transitions, 2 * d + 2 * a + 2).clamp(-1, 1)
     packed[:, d + a + 1] = (torch.rand(cfg.n_transitions) > 0.01).float()  # mask
-    o, act, r, m, o2, a2 = bk.split_batch(packed, d, a)
+    o, act, r, m, o2, a2 = offline_data.split_batch(packed, d, a)
     fields = [o.clone(), act.clone(), r.clone(), o2.clone(), a2.clone(), 1.0 - m]
     gen = torch.Generator().manual_seed(0)
     indices = [

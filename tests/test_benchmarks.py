@@ -64,3 +64,59 @@ def test_rebrac_update_benchmark_runs_and_its_port_matches_rebrac():
     result = bench.main(cfg)  # check_port inside raises if the port and rebrac.update disagree
     assert result["median_ms"] and all(0 < t < math.inf for t in result["median_ms"].values())
     assert result["gflop"] > 0
+
+
+def test_each_speed_trick_computes_what_its_plain_form_does():
+    """benchmarks/tricks.py's plain forms (a plain backward, out-of-place ReLUs, V(s) and V(s') in
+    two passes) give the learners' numbers: the tricks change speed only."""
+    bench = load("tricks")
+    import drqv2
+    import iql
+    import rebrac
+
+    def same_weights(a, b, exact=True):
+        for x, y in zip(a.state_dict().values(), b.state_dict().values(), strict=True):
+            assert torch.equal(x, y) if exact else torch.allclose(x, y, rtol=1e-5, atol=1e-7)
+
+    args = rebrac.resolve(rebrac.Args(env="hopper-medium-v2", hidden_dim=16, batch_size=32))
+    rows = torch.randn(6, 32, 2 * 11 + 2 * 3 + 2)
+    for plain in (bench.plain_backward, bench.out_of_place_relu):
+        agents = []
+        for _ in range(2):
+            torch.manual_seed(0)
+            agents.append(rebrac.make_agent(11, 3, args))
+        for step, batch in enumerate(rows, 1):
+            torch.manual_seed(step)
+            rebrac.update(agents[0], batch, args, step)
+            torch.manual_seed(step)
+            nets = (agents[1].actor, agents[1].critic, agents[1].critic_target)
+            with plain() if plain is bench.plain_backward else plain(*nets):
+                rebrac.update(agents[1], batch, args, step)
+        same_weights(agents[0].actor, agents[1].actor)
+        same_weights(agents[0].critic, agents[1].critic)
+
+    args = drqv2.resolve(drqv2.Args(hidden_dim=16, batch_size=8))
+    batches = [bench.drqv2_batch(8, torch.Generator().manual_seed(k)) for k in range(4)]
+    for plain in (bench.plain_backward, bench.out_of_place_relu):
+        agents = []
+        for _ in range(2):
+            torch.manual_seed(0)
+            agents.append(drqv2.make_agent((39,), 4, args))
+        for k, batch in enumerate(batches):
+            torch.manual_seed(k)
+            drqv2.update(agents[0], batch, args)
+            torch.manual_seed(k)
+            nets = (agents[1].actor, agents[1].critic, agents[1].critic_target)
+            with plain() if plain is bench.plain_backward else plain(*nets):
+                drqv2.update(agents[1], batch, args)
+        same_weights(agents[0].actor, agents[1].actor)
+        same_weights(agents[0].critic, agents[1].critic)
+
+    args = iql.resolve(iql.Args(env="hopper-medium-v2", hidden_dims=(16, 16), batch_size=32))
+    agents = [iql.make_agent(11, 3, args) for _ in range(2)]
+    for batch in torch.randn(4, 1, 32, 2 * 11 + 3 + 2):
+        iql.update(agents[0], batch, args)
+        with bench.two_v_passes():
+            iql.update(agents[1], batch, args)
+    same_weights(agents[0].actor, agents[1].actor, exact=False)
+    same_weights(agents[0].qf, agents[1].qf, exact=False)

@@ -104,7 +104,8 @@ def test_recorded_paths_are_relative_below_the_working_directory(tmp_path, monke
     assert bk.recorded_path(str(tmp_path)) == "."
     assert bk.recorded_path("results/x") == "results/x" and bk.recorded_path(None) is None
     assert bk.recorded_path("/elsewhere/data.hdf5") == "/elsewhere/data.hdf5"  # as given
-    config = bk.config_of(bk.OfflineFlags(out=str(tmp_path / "r"), dataset=str(tmp_path / "d")))
+    flags = dataclasses.make_dataclass("Flags", [("out", str), ("dataset", str)])
+    config = bk.config_of(flags(out=str(tmp_path / "r"), dataset=str(tmp_path / "d")))
     assert config["out"] == "r" and config["dataset"] == "d"
 
 
@@ -128,7 +129,7 @@ def test_a_run_folder_holds_one_configuration(tmp_path):
     (tmp_path / "a-file").write_text("")
     with pytest.raises(bk.UsageError, match="cannot use"):
         bk.claim_run_dir(tmp_path / "a-file" / "run", Args())
-    bk.release_run_dirs()
+    release_run_dirs()
 
 
 @pytest.mark.slow
@@ -144,14 +145,20 @@ def test_one_process_per_run_folder(tmp_path):
     other = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
     assert other.returncode == 2 and "in use by another process" in other.stderr
     assert len(other.stderr.strip().splitlines()) == 1
-    bk.release_run_dirs()
+    release_run_dirs()
     other = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
     assert other.returncode == 0, other.stderr
 
 
+def release_run_dirs() -> None:
+    """Drop this process's run-folder locks (as its exit would)."""
+    while bk._LOCKS:
+        bk._LOCKS.popitem()[1].close()
+
+
 def test_checkpoint_config_check(tmp_path):
     path, args = tmp_path / "checkpoint.pt", Args()
-    bk.save_checkpoint(path, {"w": torch.ones(2)}, args)
+    bk.save_checkpoint(tmp_path, {"w": torch.ones(2)}, args)
     assert (
         bk.load_checkpoint(path, dataclasses.replace(args, threads=2, track=True))["w"].sum() == 2
     )
@@ -177,7 +184,9 @@ def test_non_finite_losses_stop_the_run():
 
 def test_summary_is_strict_json(tmp_path):
     path = tmp_path / "summary.json"
-    bk.write_summary(path, {"avg": math.nan, "s": [1.5, math.inf], "t": torch.tensor([math.nan])})
+    bk.write_summary(
+        tmp_path, {"avg": math.nan, "s": [1.5, math.inf], "t": torch.tensor([math.nan])}
+    )
     assert json.loads(path.read_text()) == {"avg": None, "s": [1.5, None], "t": [None]}
     assert "NaN" not in path.read_text()
 
@@ -197,44 +206,18 @@ def test_track_mirrors_tensorboard_to_wandb_offline(tmp_path, monkeypatch):
     assert list(tmp_path.glob("events.out.tfevents.*"))
 
 
-def test_pack_buffer_rows_and_split_batch():
-    """Hand-computed rows: normalized states, mask = 1 - terminal, the labels' rewards, extras."""
-    obs = np.array([[1.0, 2.0], [3.0, 2.0], [5.0, 8.0]], np.float32)
-    data = {"observations": obs, "next_observations": obs[::-1].copy(),
-            "actions": np.array([[0.5], [-0.5], [0.25]], np.float32),
-            "terminals": np.array([0.0, 1.0, 0.0], np.float32),
-            "next_actions": np.array([[0.1], [0.2], [0.3]], np.float32)}  # fmt: skip
-    labels = bk.Labels(torch.tensor([1.0, 2.0, 3.0]), {"labeling_seconds": None}, "hash")
-    args = dataclasses.make_dataclass("A", [("normalize_states", bool), ("device", str)])
-    buffer = bk.pack_buffer(args(True, "cpu"), data, labels, extra=(data["next_actions"],))
-    mean, std = np.array([3.0, 4.0]), np.array([np.sqrt(8 / 3), np.sqrt(8.0)]) + 1e-3
-    obs_t, act, reward, mask, next_obs, next_act = bk.split_batch(buffer.rows, 2, 1)
-    torch.testing.assert_close(obs_t, torch.tensor((obs - mean) / std, dtype=torch.float32))
-    torch.testing.assert_close(
-        next_obs, torch.tensor((obs[::-1] - mean) / std, dtype=torch.float32)
+def test_one_rule_for_the_same_settings():
+    """changed_settings: flags that change no result are free; a flag added since counts as its
+    default (or as equal); a flag that no longer exists is not compared; tuples equal lists."""
+    recorded = {"lr": 0.1, "hidden": [4, 4], "threads": 1, "gone": 3}
+    assert bk.changed_settings(recorded, {"lr": 0.1, "hidden": (4, 4), "threads": 2}, set()) == {}
+    assert bk.changed_settings(recorded, {"lr": 0.2}, set()) == {"lr": (0.1, 0.2)}
+    assert bk.changed_settings(recorded, {"lr": 0.2}, {"lr"}) == {}
+    assert bk.changed_settings(recorded, {"new": 1}, set()) == {}  # not recorded: as equal
+    assert bk.changed_settings(recorded, {"new": 1}, set(), {"new": 0}) == {"new": (0, 1)}
+    assert bk.run_folder("out", "hopper-medium-v2", "iql", "ot", 3) == Path(
+        "out/hopper-medium-v2__iql__ot__3"
     )
-    assert act.flatten().tolist() == [0.5, -0.5, 0.25] and reward.tolist() == [1.0, 2.0, 3.0]
-    assert mask.tolist() == [1.0, 0.0, 1.0] and next_act.flatten().tolist() == pytest.approx(
-        [0.1, 0.2, 0.3]
-    )
-    plain = bk.pack_buffer(args(False, "cpu"), data, labels)
-    assert plain.rows.shape == (3, 2 + 1 + 1 + 1 + 2) and len(bk.split_batch(plain.rows, 2, 1)) == 5
-    assert plain.obs_mean.tolist() == [0.0, 0.0] and plain.obs_std.tolist() == [1.0, 1.0]
-    stacked = bk.split_batch(plain.rows.expand(4, 3, 7), 2, 1)  # (S, B, row) of stacked seeds
-    assert stacked[0].shape == (4, 3, 2) and stacked[2].shape == (4, 3)
-
-
-def test_stacked_seed_state_slices_and_stacks_back():
-    """seed_slice / seed_stack: seed k's rows of every member-axis tensor; scalars stay."""
-    net = torch.nn.Linear(2, 3)
-    stacked = {"w": torch.arange(12.0).reshape(4, 3), "step": torch.tensor(7.0), "lr": 0.1}
-    parts = [bk.seed_slice(stacked, k, 2) for k in range(2)]
-    assert parts[1]["w"].tolist() == [[6.0, 7.0, 8.0], [9.0, 10.0, 11.0]]
-    assert parts[0]["step"].item() == 7.0 and parts[0]["lr"] == 0.1
-    back = bk.seed_stack(parts)
-    assert torch.equal(back["w"], stacked["w"]) and back["lr"] == 0.1
-    state = net.state_dict()
-    assert all(torch.equal(v, state[k]) for k, v in bk.seed_stack([state]).items())
 
 
 def test_a_full_disk_is_one_line_naming_the_file(tmp_path, monkeypatch):

@@ -9,6 +9,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+import torch
 from d4rl_fixtures import reference_qlearning, write_tiny_d4rl
 
 import offline_data as od
@@ -429,11 +430,14 @@ def module_imports(module: str) -> set[str]:
 
 
 def test_data_modules_form_layers():
-    """labelers (otirl_min) -> data (offline_data) -> builder (make_dataset): no import circle,
-    not even one deferred into a function."""
-    ours = {"otirl_min", "offline_data", "make_dataset"}
+    """labelers (otirl_min) -> data (offline_data) -> builder (make_dataset), and the run
+    bookkeeping knows none of the project: no import circle, not even a deferred one."""
+    ours = {"otirl_min", "offline_data", "make_dataset", "bookkeeping"}
     below = {m: module_imports(m) & ours for m in ours}
-    assert below == {"otirl_min": set(), "offline_data": set(), "make_dataset": {"offline_data"}}
+    assert below == {"otirl_min": set(), "offline_data": {"otirl_min"}, "bookkeeping": set(),
+                     "make_dataset": {"offline_data", "bookkeeping"}}  # fmt: skip
+    project = {p.stem for p in ROOT.glob("*.py")}
+    assert module_imports("bookkeeping") & project == set()
 
 
 def test_the_tree_has_no_import_circle():
@@ -467,3 +471,29 @@ def test_dataset_hash_sees_any_change():
     assert od.dataset_hash({"rewards": np.ones(5, np.float64)}) != od.dataset_hash(
         {"rewards": np.ones(5, np.float32)}
     )
+
+
+def test_pack_buffer_rows_and_split_batch():
+    """Hand-computed rows: normalized states, mask = 1 - terminal, the labels' rewards, extras."""
+    obs = np.array([[1.0, 2.0], [3.0, 2.0], [5.0, 8.0]], np.float32)
+    data = {"observations": obs, "next_observations": obs[::-1].copy(),
+            "actions": np.array([[0.5], [-0.5], [0.25]], np.float32),
+            "terminals": np.array([0.0, 1.0, 0.0], np.float32),
+            "next_actions": np.array([[0.1], [0.2], [0.3]], np.float32)}  # fmt: skip
+    rewards = torch.tensor([1.0, 2.0, 3.0])
+    buffer = od.pack_buffer(data, rewards, None, True, "cpu", extra=(data["next_actions"],))
+    mean, std = np.array([3.0, 4.0]), np.array([np.sqrt(8 / 3), np.sqrt(8.0)]) + 1e-3
+    obs_t, act, reward, mask, next_obs, next_act = od.split_batch(buffer.rows, 2, 1)
+    torch.testing.assert_close(obs_t, torch.tensor((obs - mean) / std, dtype=torch.float32))
+    torch.testing.assert_close(
+        next_obs, torch.tensor((obs[::-1] - mean) / std, dtype=torch.float32)
+    )
+    assert act.flatten().tolist() == [0.5, -0.5, 0.25] and reward.tolist() == [1.0, 2.0, 3.0]
+    assert mask.tolist() == [1.0, 0.0, 1.0] and next_act.flatten().tolist() == pytest.approx(
+        [0.1, 0.2, 0.3]
+    )
+    plain = od.pack_buffer(data, rewards, None, False, "cpu")
+    assert plain.rows.shape == (3, 2 + 1 + 1 + 1 + 2) and len(od.split_batch(plain.rows, 2, 1)) == 5
+    assert plain.obs_mean.tolist() == [0.0, 0.0] and plain.obs_std.tolist() == [1.0, 1.0]
+    stacked = od.split_batch(plain.rows.expand(4, 3, 7), 2, 1)  # (S, B, row) of stacked seeds
+    assert stacked[0].shape == (4, 3, 2) and stacked[2].shape == (4, 3)

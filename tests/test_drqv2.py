@@ -84,8 +84,8 @@ def test_nstep_returns_and_frame_stacks_by_hand():
 
 
 def test_both_updates_sample_with_the_fixed_std_not_the_exploration_schedule(monkeypatch):
-    """PAPER/TemporalOT: std 0.1 (clip 0.3) in the critic target and the actor loss, whatever the
-    exploration std (0.4 at the start) is."""
+    """PAPER: App. B (TemporalOT's), std 0.1 (clip 0.3) in the critic target and the actor loss,
+    whatever the exploration std (0.4 at the start) is."""
     args = drqv2.resolve(drqv2.Args(batch_size=8, hidden_dim=16))
     torch.manual_seed(0)
     agent = drqv2.make_agent((39,), 4, args)
@@ -295,13 +295,13 @@ def test_resume_refuses_other_demos_and_an_old_checkpoint(tmp_path, monkeypatch)
         arrays = {k: z[k] + (k == "0_states") for k in z.files if k != "meta"}
     np.savez(other / demo.name, **arrays)
     again = dataclasses.replace(args, resume=True, demo_dir=str(other))
-    with pytest.raises(drqv2.UsageError, match="the demos differ from"):  # other demos
+    with pytest.raises(bk.UsageError, match="the demos differ from"):  # other demos
         drqv2.main(again)
     ckpt_path = tmp_path / "run" / RUN / "checkpoint.pt"
     ckpt = torch.load(ckpt_path, weights_only=True)
     del ckpt["replay"]  # as drqv2.py wrote it before the replay file was versioned
     torch.save(ckpt, ckpt_path)
-    with pytest.raises(drqv2.UsageError, match="before the replay file was versioned"):
+    with pytest.raises(bk.UsageError, match="before the replay file was versioned"):
         drqv2.main(dataclasses.replace(again, demo_dir=args.demo_dir))
     ckpt["replay"] = "replay_500.npz"
     torch.save(ckpt, ckpt_path)
@@ -309,10 +309,10 @@ def test_resume_refuses_other_demos_and_an_old_checkpoint(tmp_path, monkeypatch)
     with np.load(replay) as z:
         arrays = {k: z[k] for k in z.files}
     np.savez(replay, **arrays | {"obs": arrays["obs"][:, :3]})  # mis-shaped: obs (n, 3, 39)
-    with pytest.raises(drqv2.UsageError, match=r"replay_500.npz: obs has shape .* expected"):
+    with pytest.raises(bk.UsageError, match=r"replay_500.npz: obs has shape .* expected"):
         drqv2.main(dataclasses.replace(again, demo_dir=args.demo_dir))
     replay.write_bytes(b"truncated")
-    with pytest.raises(drqv2.UsageError, match="replay_500.npz is not a readable replay buffer"):
+    with pytest.raises(bk.UsageError, match="replay_500.npz is not a readable replay buffer"):
         drqv2.main(dataclasses.replace(again, demo_dir=args.demo_dir))
 
 

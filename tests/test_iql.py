@@ -20,6 +20,7 @@ import torch
 
 import bookkeeping as bk
 import iql
+import offline_data
 from tests.d4rl_fixtures import write_tiny_d4rl
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -91,15 +92,17 @@ def test_cosine_decay_on_the_policy_only():
     agent = iql.make_agent(11, 3, args)
     lrs = []
     for _ in range(10):
-        lrs.append([g["lr"] for g in agent.aq_opt.param_groups])
+        lrs.append([opt.param_groups[0]["lr"] for opt in (agent.actor_opt, agent.q_opt)])
         agent.scheduler.step()
     assert lrs[0] == pytest.approx([3e-4, 3e-4])
     assert lrs[5] == pytest.approx([1.5e-4, 3e-4])
-    assert [g["lr"] for g in agent.aq_opt.param_groups] == pytest.approx([0.0, 3e-4])
+    assert [agent.actor_opt.param_groups[0]["lr"], agent.q_opt.param_groups[0]["lr"]] == (
+        pytest.approx([0.0, 3e-4])
+    )
 
 
 def test_update_equals_sequential_otr_steps():
-    """The fused update (one backward/Adam call for actor + Q) equals OTR's plain sequence:
+    """The update (one backward for actor + Q, then their Adam steps) equals OTR's plain sequence:
     V step, actor step with the new V, Q step onto r + γ·mask·V_new(s'), Polyak."""
     args = iql.resolve(iql.Args(steps=4, hidden_dims=(16, 16), temperature=3.0))
     ours, ref = iql.make_agent(11, 3, args), iql.make_agent(11, 3, args)  # both seed 0
@@ -109,7 +112,7 @@ def test_update_equals_sequential_otr_steps():
     batches[..., 11 + 3 + 1] = (batches[..., 11 + 3 + 1] > -1).float()  # mask in {0, 1}
     for t, batch in enumerate(batches):
         iql.update(ours, batch, args)
-        obs, act, rew, mask, nxt = bk.split_batch(batch, 11, 3)
+        obs, act, rew, mask, nxt = offline_data.split_batch(batch, 11, 3)
         q = ref.q_target(obs, act).min(1).values.detach()
         iql.optimizer_step(opt["v"], iql.expectile_loss(q - ref.vf(obs).squeeze(-1), 0.7).sum())
         w = iql.awr_weights(q - ref.vf(obs).squeeze(-1).detach(), 3.0)
@@ -135,7 +138,7 @@ def test_stacked_seeds_start_and_update_as_their_single_seed_runs():
     singles = [iql.make_agent(11, 3, args, (s,)) for s in seeds]
     for name in ("vf", "actor", "qf", "q_target"):
         for k, single in enumerate(singles):
-            part = bk.seed_slice(getattr(stacked, name).state_dict(), k, 3)
+            part = iql.seed_slice(getattr(stacked, name).state_dict(), k, 3)
             for key, v in getattr(single, name).state_dict().items():
                 assert torch.equal(part[key], v), (name, key, k)
     batches = torch.randn(5, 3, 64, 2 * 11 + 3 + 2)
@@ -147,13 +150,13 @@ def test_stacked_seeds_start_and_update_as_their_single_seed_runs():
             for name, v in single_losses.items():
                 torch.testing.assert_close(losses[name][k : k + 1], v, rtol=1e-4, atol=1e-6)
     for k, single in enumerate(singles):
-        part = bk.seed_slice(stacked.actor.state_dict(), k, 3)
+        part = iql.seed_slice(stacked.actor.state_dict(), k, 3)
         for key, v in single.actor.state_dict().items():
             torch.testing.assert_close(part[key], v, rtol=1e-4, atol=1e-6)
-    opt_part = bk.seed_slice(stacked.aq_opt.state_dict(), 1, 3)
-    restacked = bk.seed_stack([bk.seed_slice(stacked.aq_opt.state_dict(), k, 3) for k in range(3)])
+    opt_part = iql.seed_slice(stacked.q_opt.state_dict(), 1, 3)
+    restacked = iql.seed_stack([iql.seed_slice(stacked.q_opt.state_dict(), k, 3) for k in range(3)])
     assert torch.equal(
-        restacked["state"][0]["exp_avg"], stacked.aq_opt.state_dict()["state"][0]["exp_avg"]
+        restacked["state"][0]["exp_avg"], stacked.q_opt.state_dict()["state"][0]["exp_avg"]
     )
     assert opt_part["state"][0]["step"] == 5
 
@@ -201,7 +204,7 @@ def assert_same_state(c1: dict, c2: dict) -> None:
     for name in ("vf", "actor", "qf", "q_target"):
         for k, v in c1[name].items():
             assert torch.equal(v, c2[name][k]), f"{name}.{k}"
-    for name in ("v_opt", "aq_opt"):
+    for name in ("v_opt", "actor_opt", "q_opt"):
         for i, st in c1[name]["state"].items():
             for k, v in st.items():
                 assert torch.equal(v, c2[name]["state"][i][k]), f"{name}.{i}.{k}"
@@ -290,7 +293,7 @@ def test_clear_errors(flags, message, monkeypatch, capsys):
 
 
 def test_unknown_reward_in_python_api():
-    with pytest.raises(iql.UsageError, match="unknown reward"):
+    with pytest.raises(bk.UsageError, match="unknown reward"):
         iql.resolve(iql.Args(reward="maxEnt"))  # type: ignore[arg-type]
 
 
@@ -331,10 +334,10 @@ def test_resume_refuses_a_truncated_checkpoint_and_other_data(tiny, tmp_path, ca
     with h5py.File(other, "r+") as f:
         f["rewards"][3] = f["rewards"][3] + 1.0
     resume = dataclasses.replace(args, resume=True)
-    with pytest.raises(iql.UsageError, match="dataset differs"):
+    with pytest.raises(bk.UsageError, match="dataset differs"):
         iql.main(dataclasses.replace(resume, dataset=str(other)))
     ckpt.write_bytes(ckpt.read_bytes()[:1000])  # a run killed while the disk was full
-    with pytest.raises(iql.UsageError, match="not a readable checkpoint"):
+    with pytest.raises(bk.UsageError, match="not a readable checkpoint"):
         iql.main(resume)
 
 
@@ -379,7 +382,7 @@ def test_stacked_seeds_write_single_seed_folders_and_resume_exactly(tiny, tmp_pa
     alone = iql.main(dataclasses.replace(args, out=str(tmp_path / "cut"), seeds=None, seed=1,
                                          resume=True))  # fmt: skip
     assert alone["normalized_scores"] == full[1]["normalized_scores"]
-    with pytest.raises(iql.UsageError, match="distinct"):
+    with pytest.raises(bk.UsageError, match="distinct"):
         iql.main(dataclasses.replace(args, seeds=(2, 2)))
 
 
@@ -491,7 +494,7 @@ def test_resume_of_a_finished_run_reads_it_and_writes_nothing(tiny, tmp_path):
 
 def test_a_run_folder_holds_one_configuration(tiny, tmp_path):
     iql.main(tiny_args(tiny, tmp_path, steps=20))
-    with pytest.raises(iql.UsageError, match="already holds a run.*--resume.*--out.*--overwrite"):
+    with pytest.raises(bk.UsageError, match="already holds a run.*--resume.*--out.*--overwrite"):
         iql.main(tiny_args(tiny, tmp_path, steps=20, gamma=0.5))
     again = iql.main(tiny_args(tiny, tmp_path, steps=20, gamma=0.5, overwrite=True))
     assert again["config"]["gamma"] == 0.5
@@ -509,7 +512,7 @@ def test_one_process_per_run_folder(tiny, tmp_path):
     )  # fmt: skip
     try:
         assert holder.stdout.readline().strip() == "locked"
-        with pytest.raises(iql.UsageError, match="in use by another process"):
+        with pytest.raises(bk.UsageError, match="in use by another process"):
             iql.main(tiny_args(tiny, tmp_path))
     finally:
         holder.kill()
@@ -552,7 +555,7 @@ def test_track_mirrors_the_run_to_wandb_offline(tiny, tmp_path, monkeypatch):
     monkeypatch.setenv("WANDB_SILENT", "true")
     iql.main(tiny_args(tiny, tmp_path, steps=20, track=True))
     assert list((run_dir(tmp_path, "oracle") / "wandb").glob("offline-run-*/*.wandb"))
-    with pytest.raises(iql.UsageError, match="--track"):
+    with pytest.raises(bk.UsageError, match="--track"):
         iql.resolve(tiny_args(tiny, tmp_path, track=True, seeds=(0, 1)))
 
 
@@ -589,3 +592,16 @@ def test_a_bad_mujoco_gl_is_one_line(learner, tiny, tmp_path, monkeypatch, capsy
     err = capsys.readouterr().err
     assert exit_info.value.code == 2 and len(err.strip().splitlines()) == 1
     assert "MUJOCO_GL=bogus" in err and "egl or osmesa" in err
+
+
+def test_stacked_seed_state_slices_and_stacks_back():
+    """seed_slice / seed_stack: seed k's rows of every member-axis tensor; scalars stay."""
+    net = torch.nn.Linear(2, 3)
+    stacked = {"w": torch.arange(12.0).reshape(4, 3), "step": torch.tensor(7.0), "lr": 0.1}
+    parts = [iql.seed_slice(stacked, k, 2) for k in range(2)]
+    assert parts[1]["w"].tolist() == [[6.0, 7.0, 8.0], [9.0, 10.0, 11.0]]
+    assert parts[0]["step"].item() == 7.0 and parts[0]["lr"] == 0.1
+    back = iql.seed_stack(parts)
+    assert torch.equal(back["w"], stacked["w"]) and back["lr"] == 0.1
+    state = net.state_dict()
+    assert all(torch.equal(v, state[k]) for k, v in iql.seed_stack([state]).items())

@@ -19,8 +19,10 @@ import torch
 
 import bookkeeping as bk
 import iql
+import offline_data
 import rebrac
 import rebrac_grid
+import rebrac_presets as presets
 from tests.d4rl_fixtures import write_tiny_d4rl
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -33,6 +35,11 @@ def small_args(tiny: Path, out: Path, **kw) -> rebrac.Args:
     base = dict(env=ENV, dataset=str(tiny), out=str(out), hidden_dim=32, batch_size=32,
                 eval_episodes=1, eval_max_steps=20, log_every=50)  # fmt: skip
     return rebrac.Args(**{**base, **kw})
+
+
+def source_of(args: rebrac.Args) -> str:
+    """summary.json's coefficients_source of a resolved run."""
+    return presets.coefficients_source(args, offline_data.dataset_info(args.env))
 
 
 def grid_args(tiny: Path, out: Path, **kw) -> rebrac_grid.GridArgs:
@@ -234,7 +241,7 @@ def test_default_presets_are_corls_configs():
     r = rebrac.resolve(rebrac.Args(env="hopper-medium-v2", actor_bc=0.7))  # one override
     assert (r.actor_bc, r.critic_bc) == (0.7, 0.01)
     assert rebrac.algo_name(r) == "rebrac"
-    with pytest.raises(rebrac.UsageError, match="pass --actor-bc and --critic-bc"):
+    with pytest.raises(bk.UsageError, match="pass --actor-bc and --critic-bc"):
         rebrac.resolve(rebrac.Args(env="mujoco/hopper/simple-v0"))
 
 
@@ -244,7 +251,7 @@ def test_td3bc_is_the_papers_untuned_reduction_by_default():
         r = rebrac.resolve(rebrac.Args(env=env, td3bc=True, reward="ot"))
         assert (r.actor_bc, r.critic_bc, r.n_layers, r.critic_ln) == (1.0, 0.0, 2, False), env
         assert rebrac.algo_name(r) == "td3bc"
-        assert rebrac.coefficients_source(r).startswith("PAPER p. 24")
+        assert source_of(r).startswith("PAPER p. 24")
     assert (r.critic_lr, r.gamma, r.reward_scale) == (5e-5, 0.99, 100.0)  # AntMaze
     r = rebrac.resolve(rebrac.Args(env="hopper-medium-v2", td3bc=True, preset="tuned"))
     assert (r.actor_bc, r.critic_bc, r.n_layers, r.critic_ln) == (0.05, 0.0, 2, False)
@@ -261,7 +268,7 @@ def test_tuned_preset_without_a_table_entry_says_so(capsys):
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "no temporalOT entry for antmaze-umaze" in err
     assert "actor_bc 0.003, critic_bc 0.002" in err and "γ 0.99" in err
-    assert rebrac.coefficients_source(r) == rebrac.FALLBACK
+    assert source_of(r) == presets.FALLBACK
     for kw in (
         dict(env="door-human-v1", reward="segMatch"),
         dict(env="pen-human-v1", reward="minDist"),
@@ -275,11 +282,11 @@ def test_tuned_preset_without_a_table_entry_says_so(capsys):
     ):  # the default preset
         r = rebrac.resolve(rebrac.Args(**kw))
         assert capsys.readouterr().err == "", kw
-    assert rebrac.coefficients_source(r) == "CORL's ReBRAC config"
+    assert source_of(r) == "CORL's ReBRAC config"
     r = rebrac.resolve(rebrac.Args(env="pen-human-v1", reward="segMatch", preset="tuned"))
-    assert rebrac.coefficients_source(r) == "PAPER Table 10"
+    assert source_of(r) == "PAPER Table 10"
     r = rebrac.resolve(rebrac.Args(env="pen-human-v1", actor_bc=0.3, critic_bc=0.0))
-    assert rebrac.coefficients_source(r) == "--actor-bc / --critic-bc"
+    assert source_of(r) == "--actor-bc / --critic-bc"
 
 
 # ----- end to end -----
@@ -311,7 +318,7 @@ def check_summary(d: Path, reward: str, steps: int, every: int, algo: str) -> di
     "kw, algo, source",
     [({"reward": "minDist"}, "rebrac", "CORL's ReBRAC config"),
      ({"reward": "ot", "preset": "tuned"}, "rebrac-tuned", "PAPER Table 9"),
-     ({"reward": "oracle", "td3bc": True}, "td3bc", rebrac.TD3BC_SOURCE)],
+     ({"reward": "oracle", "td3bc": True}, "td3bc", presets.TD3BC_SOURCE)],
 )  # fmt: skip
 def test_smoke_runs_in_process(tiny, tmp_path, kw, algo, source):
     result = rebrac.main(small_args(tiny, tmp_path, steps=100, eval_every=50, **kw))
@@ -319,8 +326,10 @@ def test_smoke_runs_in_process(tiny, tmp_path, kw, algo, source):
     summary = check_summary(d, kw["reward"], 100, 50, algo)
     assert result["normalized_scores"] == summary["normalized_scores"]
     extra = {"coefficients_source", "coefficients_dataset"}  # where (actor_bc, critic_bc) are from
-    progress = bk.new_progress({"labeling_seconds": 0})
-    assert set(summary) == set(bk.score_summary("iql", iql.resolve(iql.Args()), progress)) | extra
+    iql_run = iql.Args(env=ENV, dataset=str(tiny), out=str(tmp_path / "iql"), steps=2,
+                       eval_every=2, eval_episodes=1, eval_max_steps=5, hidden_dims=(8,),
+                       batch_size=8)  # fmt: skip
+    assert set(summary) == set(iql.main(iql_run)) | extra  # the offline learners' summary keys
     assert summary["coefficients_source"] == source
     assert summary["coefficients_dataset"] == "hopper-medium"  # the config of hopper-medium-v2
 
@@ -330,8 +339,8 @@ def test_oracle_rewards_are_the_datasets_own(tiny, tmp_path):
     args = rebrac.resolve(small_args(tiny, tmp_path))
     buffer = rebrac.load_buffer(args, rebrac.offline_data.dataset_info(ENV))
     data = rebrac.offline_data.load_dataset(ENV, str(tiny))
-    torch.testing.assert_close(buffer.labels.rewards, torch.as_tensor(data["rewards"]))
-    _, _, reward, _, _, next_act = bk.split_batch(buffer.rows, 11, 3)
+    torch.testing.assert_close(buffer.rewards, torch.as_tensor(data["rewards"]))
+    _, _, reward, _, _, next_act = offline_data.split_batch(buffer.rows, 11, 3)
     torch.testing.assert_close(reward, torch.as_tensor(data["rewards"]))
     torch.testing.assert_close(next_act, torch.as_tensor(data["next_actions"]))
 
@@ -438,11 +447,11 @@ def test_clear_errors(flags, message, monkeypatch, capsys):
 
 def test_resume_refuses_other_settings(tiny, tmp_path):
     rebrac.main(small_args(tiny, tmp_path, steps=20, eval_every=10))
-    with pytest.raises(rebrac.UsageError, match="critic_bc"):
+    with pytest.raises(bk.UsageError, match="critic_bc"):
         rebrac.main(small_args(tiny, tmp_path, steps=20, eval_every=10, critic_bc=0.3, resume=True))
     path = tmp_path / f"{ENV}__rebrac__oracle__0" / "checkpoint.pt"
     path.write_bytes(path.read_bytes()[:500])
-    with pytest.raises(rebrac.UsageError, match="not a readable checkpoint"):
+    with pytest.raises(bk.UsageError, match="not a readable checkpoint"):
         rebrac.main(
             dataclasses.replace(small_args(tiny, tmp_path, steps=20, eval_every=10), resume=True)
         )
@@ -494,7 +503,7 @@ def test_a_second_process_on_a_run_folder_is_refused(tiny, tmp_path):
     d.mkdir()
     with open(d / ".lock", "a") as other:  # another process's lock (another open file)
         fcntl.flock(other, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        with pytest.raises(rebrac.UsageError, match="in use by another process"):
+        with pytest.raises(bk.UsageError, match="in use by another process"):
             rebrac.main(small_args(tiny, tmp_path, steps=20, eval_every=10))
     assert not (d / "checkpoint.pt").exists()
 
@@ -521,7 +530,7 @@ def test_a_run_folder_holds_one_configuration(tiny, tmp_path, monkeypatch, capsy
     assert code == 2 and err.count("\n") == 1 and "already holds a run" in err, err
     assert "--resume" in err and "--overwrite" in err and "another --out" in err
     assert (d / "summary.json").read_text() == before
-    with pytest.raises(rebrac.UsageError, match="--resume continues a run"):
+    with pytest.raises(bk.UsageError, match="--resume continues a run"):
         rebrac.main(
             small_args(tiny, tmp_path, steps=20, eval_every=10, resume=True, overwrite=True)
         )

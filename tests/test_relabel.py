@@ -141,7 +141,7 @@ def test_relabel_warns_once_when_sinkhorn_has_not_converged(monkeypatch):
     assert len(record) == 1
 
 
-def test_relabel_rejects_bad_bounds_domain_and_obs_size():
+def test_relabel_rejects_bad_bounds_and_domain():
     d = tiny_dataset()
     d["traj_bounds"] = np.array([0.0, 2.0, 4.0])
     with pytest.raises(ValueError, match="integer"):
@@ -149,8 +149,6 @@ def test_relabel_rejects_bad_bounds_domain_and_obs_size():
     d = tiny_dataset()
     with pytest.raises(ValueError, match="unknown domain"):
         om.relabel(d, "segMatch", "locomotion")
-    with pytest.raises(ValueError, match="obs_size"):
-        om.relabel(d, "ot", "mujoco", obs_size=11)
 
 
 def test_otirl_min_imports_nothing_of_the_project():
