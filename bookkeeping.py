@@ -411,7 +411,23 @@ def check_finite(losses: dict, step: int) -> None:
             raise Diverged(f"step {step}: {name} is {shown}, not finite; the run diverged")
 
 
-# ===== summary.json =====
+# ===== Progress (kept in the checkpoint) and summary.json =====
+def new_progress(**extra) -> dict:
+    """A run's progress at step 0: its evaluations (history), its times, and the learner's extra
+    entries (JSON-able values: a checkpoint holds no arbitrary objects)."""
+    return dict(step=0, history=[], train_seconds=0.0, eval_seconds=0.0, wall_seconds=0.0, **extra)
+
+
+def run_times(progress: dict) -> dict:
+    """summary.json's times of a run (seconds, updates per second of training) and its first
+    losses (same seed, same first losses)."""
+    p, train_s = progress, progress["train_seconds"]
+    return dict(wall_seconds=p["wall_seconds"], train_seconds=train_s,
+                eval_seconds=p["eval_seconds"],
+                updates_per_second=p["step"] / train_s if train_s > 0 else None,
+                first_losses=p.get("first_losses"))  # fmt: skip
+
+
 def summary(args, *, algo: str, env: str, reward: str, seed: int, steps: int, total_steps: int,
             scores: list[dict], **extra) -> dict:  # fmt: skip
     """A run's summary.json: the keys every learner writes (results.py reads these), then the

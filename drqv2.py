@@ -198,7 +198,8 @@ def trunk(in_dim: int, feature_dim: int) -> nn.Sequential:
 
 
 def mlp(in_dim: int, hidden: int, out_dim: int) -> nn.Sequential:
-    """ReLUs in place (Linear's backward needs only its input): one 2 MB pass fewer per layer."""
+    """Linear -> ReLU -> Linear -> ReLU -> Linear; the ReLUs in place: 7-12% faster updates
+    (benchmarks/README.md, "Speed tricks")."""
     layers = [nn.Linear(in_dim, hidden), nn.ReLU(True), nn.Linear(hidden, hidden), nn.ReLU(True)]
     return nn.Sequential(*layers, nn.Linear(hidden, out_dim))
 
@@ -310,7 +311,7 @@ def update(agent: Agent, batch, args: Args) -> dict:
     agent.critic_opt.step()
     a_loss = actor_loss(agent, h.detach(), args)
     agent.actor_opt.zero_grad(set_to_none=True)
-    a_loss.backward(inputs=list(agent.actor.parameters()))
+    a_loss.backward(inputs=list(agent.actor.parameters()))  # actor only: 9-11% faster (benchmarks)
     agent.actor_opt.step()
     with torch.no_grad():
         for t, p in zip(agent.critic_target.parameters(), agent.critic.parameters(), strict=True):

@@ -227,8 +227,8 @@ def value_losses(agent: Agent, obs, act, args: Args):
 
 def policy_and_q_losses(agent: Agent, obs, act, reward, mask, next_obs, q, args: Args):
     """The actor's AWR loss and the critics' TD loss, both with the freshly updated V."""
-    with torch.no_grad(), bk.autocast(args.device, args.precision):  # V on s and s' in one pass
-        v, next_v = agent.vf(torch.cat([obs, next_obs], -2)).squeeze(-1).chunk(2, dim=-1)
+    with torch.no_grad(), bk.autocast(args.device, args.precision):
+        v, next_v = agent.vf(obs).squeeze(-1), agent.vf(next_obs).squeeze(-1)
     weights = awr_weights(q - v, args.temperature)
     target = td_target(reward, mask, next_v, args.gamma)
     with bk.autocast(args.device, args.precision):
@@ -281,26 +281,16 @@ class Run:
     started: float  # time.perf_counter() when this process started the run
 
 
-def new_progress(label_info: dict) -> dict:
-    """What a run has done (label_info as JSON text: a checkpoint holds no arbitrary objects)."""
-    times = dict(train_seconds=0.0, eval_seconds=0.0, wall_seconds=0.0)
-    text = json.dumps(label_info, default=bk.jsonable)
-    return dict(step=0, history=[], **times, labeling_seconds=label_info["labeling_seconds"],
-                label_info=text)  # fmt: skip
-
-
 def summary(s: SeedRun) -> dict:
     """summary.json: scores per evaluation, avg4, times, first losses, labeling statistics."""
     a, p = s.args, s.progress
-    scores, train_s = p["history"], p["train_seconds"]
+    scores = p["history"]
     return bk.summary(
         a, algo=ALGO, env=a.env, reward=a.reward, seed=a.seed, steps=p["step"],
         total_steps=a.steps, scores=scores,
         normalized_score_last=scores[-1]["normalized_score"] if scores else None,
-        labeling_seconds=p["labeling_seconds"], wall_seconds=p["wall_seconds"],
-        train_seconds=train_s, eval_seconds=p["eval_seconds"],
-        updates_per_second=p["step"] / train_s if train_s > 0 else None,
-        first_losses=p.get("first_losses"), label_info=json.loads(p["label_info"]),
+        labeling_seconds=p["labeling_seconds"], **bk.run_times(p),
+        label_info=json.loads(p["label_info"]),
     )  # fmt: skip
 
 
@@ -388,7 +378,11 @@ def start_run(args: Args) -> Run:
     gens = [torch.Generator(device=args.device).manual_seed(s) for s in seeds]
     if ckpts is None:
         bk.seed_everything(seeds[0])  # dropout draws from here, as in a single-seed run
-        progress = [new_progress(buffer.label_info) for _ in seeds]
+        labeled = dict(
+            labeling_seconds=buffer.label_info["labeling_seconds"],
+            label_info=json.dumps(buffer.label_info, default=bk.jsonable),
+        )
+        progress = [bk.new_progress(**labeled) for _ in seeds]
     else:
         for name in Agent.STATE:
             getattr(agent, name).load_state_dict(seed_stack([c[name] for c in ckpts]))
@@ -476,7 +470,7 @@ def resolve(args: Args) -> Args:
 # the critics, seed-major): one batched matmul per layer serves every seed, and Adam, being
 # elementwise, keeps the seeds independent; the seeds share no parameter, so summing their losses
 # leaves each seed's gradients its own. A single seed is S = 1. torch.func's stacking of
-# nn.Sequential MLPs (vmap) measured 1.33-1.35x slower eager, 2.4-2.9x compiled (iql_update --func).
+# nn.Sequential MLPs (vmap) ran 1.3x slower eager, 2.4-2.9x compiled (benchmarks/iql_update.py).
 class EnsembleMLP(nn.Module):
     """`n` independent MLPs, one batched matmul per layer: x (B, in) or (n, B, in) -> (n, B, out);
     dropout after each hidden ReLU (training only). Member k starts exactly as `mlp(...)` would."""
@@ -551,8 +545,8 @@ def seed_stack(states: list):
 @functools.cache
 def loss_functions(compiled: bool):
     """The two loss computations, or with --compile their torch.compile'd forms (which fuse each
-    bias add with its ReLU and the losses' elementwise maths: at S = 5 on an idle core 6.2 -> 5.6
-    ms per seed-update, after ~30-60 s of compiling; compiling Adam and Polyak gained nothing)."""
+    bias add with its ReLU and the losses' elementwise maths, after ~30-60 s of compiling: 1.1x
+    at S = 5, docs/iql.md "Update speed"; compiling Adam and Polyak gained nothing)."""
     fns = (value_losses, policy_and_q_losses)
     return tuple(torch.compile(f) for f in fns) if compiled else fns
 

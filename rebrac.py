@@ -124,8 +124,8 @@ class Actor(nn.Module):
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         x = obs
-        for layer in self.layers[:-1]:
-            x = layer(x).relu_()  # in place: Linear's backward needs only its input
+        for layer in self.layers[:-1]:  # ReLUs in place: ~5% faster (benchmarks/README.md)
+            x = layer(x).relu_()
         return torch.tanh(self.layers[-1](x)).float()  # float32 also under bf16 autocast
 
     @torch.no_grad()
@@ -138,7 +138,7 @@ def critic_mlp(in_dim: int, hidden: int, n_layers: int, layer_norm: bool) -> nn.
     """n_layers x [Linear -> ReLU -> LayerNorm] -> Linear(1); LayerNorm eps 1e-6 as Flax's."""
     layers, d = [], in_dim
     for _ in range(n_layers):
-        layers += [nn.Linear(d, hidden), nn.ReLU(inplace=True)]
+        layers += [nn.Linear(d, hidden), nn.ReLU(inplace=True)]  # in place: see Actor.forward
         layers += [nn.LayerNorm(hidden, eps=1e-6)] if layer_norm else []
         d = hidden
     net = nn.Sequential(*layers, nn.Linear(d, 1))
@@ -150,8 +150,7 @@ def critic_mlp(in_dim: int, hidden: int, n_layers: int, layer_norm: bool) -> nn.
 
 class TwinCritic(nn.Module):
     """Two critics on [s, a]: (obs, act) -> (2, B), as Flax's vmapped pair. Two modules, not one
-    batched-matmul ensemble as iql.py: at batch 1024 a stacked (2, B, 256) activation (2 MB) no
-    longer fits this CPU's L2 cache and its ReLU/LayerNorm passes ran 3-4x slower (benchmark)."""
+    batched-matmul ensemble as iql.py: faster at batch 1024 (docs/rebrac.md, "Update speed")."""
 
     def __init__(self, in_dim: int, hidden: int, n_layers: int, layer_norm: bool):
         super().__init__()
@@ -248,7 +247,8 @@ def actor_step(agent: Agent, obs, act, args) -> torch.Tensor:
         q_min = agent.critic(obs, pi).min(0).values
     loss = actor_loss(pi, act, q_min, args.actor_bc)
     agent.actor_opt.zero_grad(set_to_none=True)
-    loss.backward(inputs=list(agent.actor.parameters()))  # no critic weight gradients
+    # Into the actor's weights only: ~5% faster updates (benchmarks/README.md, "Speed tricks").
+    loss.backward(inputs=list(agent.actor.parameters()))
     agent.actor_opt.step()
     polyak_update(agent.critic_target, agent.critic, args.tau)
     return loss.detach()
@@ -284,29 +284,19 @@ class Run:
     coefficients_source: str  # where (actor_bc, critic_bc) came from: in summary.json
 
 
-def new_progress(label_info: dict) -> dict:
-    """What a run has done (label_info as JSON text: a checkpoint holds no arbitrary objects)."""
-    times = dict(train_seconds=0.0, eval_seconds=0.0, wall_seconds=0.0)
-    text = json.dumps(label_info, default=bk.jsonable)
-    return dict(step=0, history=[], **times, labeling_seconds=label_info["labeling_seconds"],
-                label_info=text)  # fmt: skip
-
-
 def summary(run: Run) -> dict:
     """summary.json: scores per evaluation, avg4, where the BC coefficients came from (the table
     and the dataset whose entry they are: for a -local set the D4RL dataset it follows), times."""
     a, p = run.args, run.progress
-    scores, train_s = p["history"], p["train_seconds"]
+    scores = p["history"]
     return bk.summary(
         a, algo=algo_name(a), env=a.env, reward=a.reward, seed=a.seed, steps=p["step"],
         total_steps=a.steps, scores=scores,
         normalized_score_last=scores[-1]["normalized_score"] if scores else None,
         coefficients_source=run.coefficients_source,
         coefficients_dataset=presets.preset_key(run.info),
-        labeling_seconds=p["labeling_seconds"], wall_seconds=p["wall_seconds"],
-        train_seconds=train_s, eval_seconds=p["eval_seconds"],
-        updates_per_second=p["step"] / train_s if train_s > 0 else None,
-        first_losses=p.get("first_losses"), label_info=json.loads(p["label_info"]),
+        labeling_seconds=p["labeling_seconds"], **bk.run_times(p),
+        label_info=json.loads(p["label_info"]),
     )  # fmt: skip
 
 
@@ -377,7 +367,11 @@ def start_run(args: Args) -> Run:
     agent = make_agent(info.obs_dim, info.act_dim, args)
     gen = torch.Generator(device=args.device).manual_seed(args.seed)
     if ckpt is None:
-        progress = new_progress(buffer.label_info)
+        labeled = dict(
+            labeling_seconds=buffer.label_info["labeling_seconds"],
+            label_info=json.dumps(buffer.label_info, default=bk.jsonable),
+        )
+        progress = bk.new_progress(**labeled)
     else:
         for name in Agent.STATE:
             getattr(agent, name).load_state_dict(ckpt[name])

@@ -1,15 +1,14 @@
 """Each speed trick in a learner's core functions against its plain form, in one process.
 
 A trick stays in the learner only with a measured gain (benchmarks/README.md); the plain forms
-here give the same numbers (tests/test_benchmarks.py checks the losses and weights agree):
+here give the same numbers (tests/test_benchmarks.py checks the weights agree):
   rebrac-inputs  rebrac.update, the actor's loss backpropagated into the actor only
                  (`backward(inputs=...)`), against a plain `backward()` that also fills the
                  critics' gradients (which the next critic step discards);
   rebrac-relu    rebrac.update with in-place ReLUs (actor and critics) against out-of-place ones;
   drqv2-inputs   drqv2.update at --hidden-dim 256 and 1024, the same for its actor step;
   drqv2-relu     drqv2.update, in-place ReLUs in the actor's and critics' MLPs against
-                 out-of-place;
-  iql-v-concat   iql.update, V(s) and V(s') in one pass against two.
+                 out-of-place.
 Each pair runs interleaved in rounds on the same batches; the median over rounds is reported
 (ms per update) with the plain form's time over the trick's.
 
@@ -33,7 +32,6 @@ import tyro
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import bookkeeping as bk  # noqa: E402
 import drqv2  # noqa: E402
-import iql  # noqa: E402
 import rebrac  # noqa: E402
 
 
@@ -75,29 +73,6 @@ def out_of_place_relu(*modules: nn.Module):
         torch.Tensor.relu_ = real
         for m in relus:
             m.inplace = True
-
-
-def v_in_two_passes(agent, obs, act, reward, mask, next_obs, q, args):
-    """iql.policy_and_q_losses with V(s) and V(s') as two passes of the value network."""
-    with torch.no_grad(), bk.autocast(args.device, args.precision):
-        v, next_v = agent.vf(obs).squeeze(-1), agent.vf(next_obs).squeeze(-1)
-    weights = iql.awr_weights(q - v, args.temperature)
-    target = iql.td_target(reward, mask, next_v, args.gamma)
-    with bk.autocast(args.device, args.precision):
-        policy, q_pred = agent.actor(obs), agent.qf(obs, act)
-    log_prob = iql.gaussian_log_prob(act, *policy)
-    return iql.actor_loss(weights, log_prob), iql.critic_loss(q_pred, target), v
-
-
-@contextlib.contextmanager
-def two_v_passes():
-    """iql.update's loss functions with v_in_two_passes in the block (eager)."""
-    original = iql.loss_functions
-    iql.loss_functions = lambda compiled: (iql.value_losses, v_in_two_passes)
-    try:
-        yield
-    finally:
-        iql.loss_functions = original
 
 
 def timed(pairs: dict, cfg: Config) -> dict:
@@ -168,31 +143,9 @@ def drqv2_pairs(cfg: Config, hidden: int) -> dict:
             f"drqv2-relu-h{hidden}": (run, run_out_of_place)}  # fmt: skip
 
 
-def iql_pairs(cfg: Config) -> dict:
-    args = iql.resolve(iql.Args(env="hopper-medium-v2"))
-    d, a, n = 11, 3, 200_000
-    agents = [iql.make_agent(d, a, args) for _ in range(2)]  # the same seed-0 weights
-    rows = torch.randn(n, 2 * d + a + 2)
-    rows[:, d + a + 1] = 1.0
-    gen = torch.Generator().manual_seed(0)
-    idx = [torch.randint(n, (1, args.batch_size), generator=gen)
-           for _ in range(cfg.updates_per_round)]  # fmt: skip
-
-    def run(agent=agents[0]):
-        for i in idx:
-            iql.update(agent, rows[i], args)
-
-    def run_two_passes():
-        with two_v_passes():
-            run(agents[1])
-
-    return {"iql-v-concat": (run, run_two_passes)}
-
-
 def main(cfg: Config) -> dict:
     torch.set_num_threads(cfg.threads)
     pairs = {**rebrac_pairs(cfg), **drqv2_pairs(cfg, 256), **drqv2_pairs(cfg, 1024)}
-    pairs |= iql_pairs(cfg)
     pairs = {k: v for k, v in pairs.items() if not cfg.only or any(o in k for o in cfg.only)}
     med = timed(pairs, cfg)
     for name, (trick, plain) in med.items():

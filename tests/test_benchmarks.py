@@ -67,16 +67,15 @@ def test_rebrac_update_benchmark_runs_and_its_port_matches_rebrac():
 
 
 def test_each_speed_trick_computes_what_its_plain_form_does():
-    """benchmarks/tricks.py's plain forms (a plain backward, out-of-place ReLUs, V(s) and V(s') in
-    two passes) give the learners' numbers: the tricks change speed only."""
+    """benchmarks/tricks.py's plain forms (a plain backward, out-of-place ReLUs) give the learners'
+    numbers, bit for bit: the tricks change speed only."""
     bench = load("tricks")
     import drqv2
-    import iql
     import rebrac
 
-    def same_weights(a, b, exact=True):
+    def same_weights(a, b):
         for x, y in zip(a.state_dict().values(), b.state_dict().values(), strict=True):
-            assert torch.equal(x, y) if exact else torch.allclose(x, y, rtol=1e-5, atol=1e-7)
+            assert torch.equal(x, y)
 
     args = rebrac.resolve(rebrac.Args(env="hopper-medium-v2", hidden_dim=16, batch_size=32))
     rows = torch.randn(6, 32, 2 * 11 + 2 * 3 + 2)
@@ -111,12 +110,3 @@ def test_each_speed_trick_computes_what_its_plain_form_does():
                 drqv2.update(agents[1], batch, args)
         same_weights(agents[0].actor, agents[1].actor)
         same_weights(agents[0].critic, agents[1].critic)
-
-    args = iql.resolve(iql.Args(env="hopper-medium-v2", hidden_dims=(16, 16), batch_size=32))
-    agents = [iql.make_agent(11, 3, args) for _ in range(2)]
-    for batch in torch.randn(4, 1, 32, 2 * 11 + 3 + 2):
-        iql.update(agents[0], batch, args)
-        with bench.two_v_passes():
-            iql.update(agents[1], batch, args)
-    same_weights(agents[0].actor, agents[1].actor, exact=False)
-    same_weights(agents[0].qf, agents[1].qf, exact=False)
