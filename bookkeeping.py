@@ -378,18 +378,19 @@ def claim_and_resume_seeds(folders: list[Path], args: list, unchecked: set, prog
     if not all(saved):
         missing = [str(d) for d, s in zip(folders, saved, strict=True) if not s]
         raise UsageError(f"--resume: no checkpoint in {missing}; resume those seeds on their own")
-    if len(saved) == 1 and len(saved[0]) == 1:  # one run, one checkpoint
-        return [load_checkpoint(saved[0][0], args[0], unchecked)]
+    loaded = [[load_checkpoint(p, a, unchecked) for p in paths]
+              for paths, a in zip(saved, args, strict=True)]  # fmt: skip
+    if len(loaded) == 1 and len(loaded[0]) == 1:  # one run, one checkpoint: nothing to match
+        return loaded[0]
     # Each seed's checkpoints by step (the latest, and a stacked seed's previous one): resume at
     # the latest step every seed has (a kill between two seeds' saves leaves them one save apart).
-    by_step = [{load_checkpoint(p, a, unchecked)["progress"]["step"]: p for p in paths}
-               for paths, a in zip(saved, args, strict=True)]  # fmt: skip
+    by_step = [{c["progress"]["step"]: c for c in cs} for cs in loaded]
     common = set.intersection(*(set(b) for b in by_step))
     if not common:
         steps = sorted({max(b) for b in by_step})
         raise UsageError(f"--resume: the seeds' checkpoints are at different steps {steps}")
     step = max(common)
-    return [load_checkpoint(b[step], a, unchecked) for b, a in zip(by_step, args, strict=True)]
+    return [b[step] for b in by_step]
 
 
 def check_data_hash(ckpt: dict, data_hash: str, path: Path, data: str = "dataset") -> None:

@@ -378,16 +378,16 @@ def summary(run: Run) -> dict:
     args, p, hist = run.args, run.progress, run.progress["history"]
     scores = [{"step": h["step"], "normalized_score": 100.0 * h["success_rate"]} for h in hist]
     per_second = lambda n, s: p[n] / p[s] if p[s] else None  # noqa: E731
-    avg4 = float(np.mean([s["normalized_score"] for s in scores[-4:]])) if scores else None
-    return bk.summary(
+    done = bk.summary(
         args, algo=algo_name(args), env=args.task, reward=args.reward, seed=args.seed,
         steps=p["env_steps"], total_steps=args.steps, scores=scores,
         task=args.task, obs=args.obs, cost_features=args.cost_features, evaluations=hist,
-        success_rate_avg4=avg4, env_steps_per_second=per_second("env_steps", "wall_train"),
+        env_steps_per_second=per_second("env_steps", "wall_train"),
         updates_per_second=per_second("updates", "update_seconds"),
         seconds={k: p[k] for k in TIMES}, reward_scale=run.labeler.scale,
         replay_mb=p.get("replay_mb"),
     )  # fmt: skip
+    return done | {"success_rate_avg4": done["normalized_score_avg4"]}  # the same, x100
 
 
 # ===== Training =====

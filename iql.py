@@ -82,8 +82,11 @@ def load_buffer(args: Args, info: offline_data.DatasetInfo, ckpts: list | None =
                                                     args.metric, name=info.name,
                                                     start_xy=info.start_xy)  # fmt: skip
         else:
-            rewards, label_info = offline_data.saved_rewards(ckpts, data), None
-    return offline_data.pack_buffer(data, rewards, label_info, args.normalize_states, args.device)
+            rewards, label_info = offline_data.saved_rewards(ckpts[0], data), None
+    buffer = offline_data.pack_buffer(data, rewards, label_info, args.normalize_states, args.device)
+    for ckpt in ckpts or []:  # resume on the data the checkpoints were trained on only
+        bk.check_data_hash(ckpt, buffer.data_hash, "the checkpoint")
+    return buffer
 
 
 # ===== Networks =====
@@ -298,14 +301,16 @@ def save(run: Run) -> list[dict]:
     """Each seed's checkpoint (its networks, optimizers, RNGs, progress and the rewards trained
     on) and summary.json, atomically; returns the summaries."""
     nets, S = {name: getattr(run.agent, name).state_dict() for name in Agent.STATE}, len(run.seeds)
+    summaries = []
     for k, s in enumerate(run.seeds):
         p = s.progress
         p["wall_seconds"] = p["wall_before"] + time.perf_counter() - run.started
         state = seed_slice(nets, k, S) | dict(rng=bk.rng_state(s.args.device, s.gen), progress=p)
         state |= dict(rewards=run.buffer.rewards, data_hash=run.buffer.data_hash)
         bk.save_checkpoint(s.folder, state, s.args, keep_previous=S > 1)
-        bk.write_summary(s.folder, summary(s))
-    return [summary(s) for s in run.seeds]
+        summaries.append(summary(s))
+        bk.write_summary(s.folder, summaries[-1])
+    return summaries
 
 
 @torch.no_grad()

@@ -633,17 +633,12 @@ class OfflineFlags:
 COUNT_FLAGS = ("steps", "eval_every", "eval_episodes", "eval_max_steps", "n_experts")  # >= 1
 
 
-def saved_rewards(ckpts: list, data: dict) -> np.ndarray:
-    """The rewards resumed runs trained on (their checkpoints'), once `data` is checked to be the
-    dataset they were trained on (content hash)."""
-    rewards = ckpts[0]["rewards"].numpy()
+def saved_rewards(ckpt: dict, data: dict) -> np.ndarray:
+    """The rewards a resumed run trained on (its checkpoint's), one per transition of `data` (the
+    learner checks the data's content hash against the checkpoint's: Buffer.data_hash)."""
+    rewards = ckpt["rewards"].numpy()
     if len(rewards) != len(data["rewards"]):
         raise ValueError(f"{len(rewards)} saved rewards for {len(data['rewards'])} transitions")
-    if any(ckpt.get("data_hash") != dataset_hash(data) for ckpt in ckpts):
-        raise ValueError(
-            "--resume: the dataset differs from what the checkpoint was trained on (content "
-            "hash); resume with the same dataset, or start a new run without --resume"
-        )
     return rewards
 
 

@@ -82,7 +82,7 @@ def load_buffer(args: Args, info: offline_data.DatasetInfo, ckpt: dict | None = 
     with bk.data_errors((ValueError, FileNotFoundError)):  # a bad file is one line
         data = offline_data.load_dataset(args.env, args.dataset)
         if ckpt is not None:
-            rewards, label_info = offline_data.saved_rewards([ckpt], data), None
+            rewards, label_info = offline_data.saved_rewards(ckpt, data), None
         else:
             rewards, label_info = otirl_min.relabel(data, args.reward, info.domain, args.n_experts,
                                                     args.metric, name=info.name,
@@ -95,8 +95,11 @@ def load_buffer(args: Args, info: offline_data.DatasetInfo, ckpt: dict | None = 
     # DEVIATION: on D4RL's AntMaze files the transitions dropped as episode ends are those where
     # infos/goal changes (OTR's timeout fix, offline_data.load_dataset), the same episodes the
     # labelers see; CORL's ReBRAC drops the ones its `timeouts` flag, so a few transitions differ.
-    return offline_data.pack_buffer(data, rewards, label_info, args.normalize_states, args.device,
-                                    extra=(data["next_actions"],))  # fmt: skip
+    buffer = offline_data.pack_buffer(data, rewards, label_info, args.normalize_states,
+                                      args.device, extra=(data["next_actions"],))  # fmt: skip
+    if ckpt is not None:  # resume on the data the checkpoint was trained on only
+        bk.check_data_hash(ckpt, buffer.data_hash, "the checkpoint")
+    return buffer
 
 
 # ===== Networks =====

@@ -6,8 +6,8 @@ here give the same numbers (tests/test_benchmarks.py checks the weights agree):
                  (`backward(inputs=...)`), against a plain `backward()` that also fills the
                  critics' gradients (which the next critic step discards);
   rebrac-relu    rebrac.update with in-place ReLUs (actor and critics) against out-of-place ones;
-  drqv2-inputs   drqv2.update at --hidden-dim 256 and 1024, the same for its actor step;
-  drqv2-relu     drqv2.update, in-place ReLUs in the actor's and critics' MLPs against
+  drqv2-h*-inputs  drqv2.update at --hidden-dim 256 and 1024, the same for its actor step;
+  drqv2-h*-relu  drqv2.update, in-place ReLUs in the actor's and critics' MLPs against
                  out-of-place.
 Each pair runs interleaved in rounds on the same batches; the median over rounds is reported
 (ms per update) with the plain form's time over the trick's.
@@ -18,7 +18,6 @@ Example: OMP_NUM_THREADS=1 python benchmarks/tricks.py --rounds 10
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import statistics
 import sys
 import time
@@ -89,6 +88,21 @@ def timed(pairs: dict, cfg: Config) -> dict:
     return {name: tuple(statistics.median(t) for t in ts) for name, ts in times.items()}
 
 
+def trick_pairs(name: str, run, agent) -> dict:
+    """`run` (a round of a learner's updates) against it with a plain backward, and against it
+    with out-of-place ReLUs in the agent's actor and critics."""
+
+    def run_plain_backward():
+        with plain_backward():
+            run()
+
+    def run_out_of_place():
+        with out_of_place_relu(agent.actor, agent.critic, agent.critic_target):
+            run()
+
+    return {f"{name}-inputs": (run, run_plain_backward), f"{name}-relu": (run, run_out_of_place)}
+
+
 def rebrac_pairs(cfg: Config) -> dict:
     args = rebrac.resolve(rebrac.Args(env="hopper-medium-v2"))  # batch 1024, CORL's MuJoCo
     d, a, n = 11, 3, 200_000
@@ -104,15 +118,7 @@ def rebrac_pairs(cfg: Config) -> dict:
         for step, i in enumerate(idx, 1):
             rebrac.update(agent, rows[i], args, step)
 
-    def run_plain_backward():
-        with plain_backward():
-            run()
-
-    def run_out_of_place():
-        with out_of_place_relu(agent.actor, agent.critic, agent.critic_target):
-            run()
-
-    return {"rebrac-inputs": (run, run_plain_backward), "rebrac-relu": (run, run_out_of_place)}
+    return trick_pairs("rebrac", run, agent)
 
 
 def drqv2_batch(b: int, gen: torch.Generator) -> tuple:
@@ -131,16 +137,7 @@ def drqv2_pairs(cfg: Config, hidden: int) -> dict:
         for batch in batches:
             drqv2.update(agent, batch, args)
 
-    def run_plain_backward():
-        with plain_backward():
-            run()
-
-    def run_out_of_place():
-        with out_of_place_relu(agent.actor, agent.critic, agent.critic_target):
-            run()
-
-    return {f"drqv2-inputs-h{hidden}": (run, run_plain_backward),
-            f"drqv2-relu-h{hidden}": (run, run_out_of_place)}  # fmt: skip
+    return trick_pairs(f"drqv2-h{hidden}", run, agent)
 
 
 def main(cfg: Config) -> dict:
@@ -157,4 +154,4 @@ def main(cfg: Config) -> dict:
 if __name__ == "__main__":
     config = tyro.cli(Config)
     print(bk.machine_line())
-    main(dataclasses.replace(config))
+    main(config)
