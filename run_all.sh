@@ -282,10 +282,12 @@ cpu_repro_jobs() {  # parts 1-3, K = 10 extra, ReBRAC, the cost-check runs, half
   local want e r k line rewards=${REWARDS:-oracle,ot,temporalOT,segMatch,minDist}
   want=",$(expand_envs "${ENVS:-$REPRO_ENVS,halfcheetah-medium-local,$REPRO_TASK,${REPRO_COST_TASKS// /,}}"),"
   for e in ${REPRO_ENVS//,/ } hopper-medium-replay-local/10 "$REPRO_TASK" \
-    walker2d-medium-replay-local/10 "$REPRO_REBRAC/rebrac" costs halfcheetah-medium-local; do
+    walker2d-medium-replay-local/10 "$REPRO_REBRAC/rebrac" costs "$REPRO_REBRAC/td3bc" \
+    halfcheetah-medium-local; do
     k=1
     [[ "$e" == */10 ]] && e=${e%/10} k=10
     if [[ "$e" == */rebrac ]]; then rebrac_repro_jobs "${e%/rebrac}" "$want"; continue; fi
+    if [[ "$e" == */td3bc ]]; then td3bc_repro_jobs "${e%/td3bc}" "$want"; continue; fi
     if [ "$e" = costs ]; then
       cost_check_jobs "$want"; screening_jobs "$want"; grid_jobs "$want"; continue
     fi
@@ -306,6 +308,15 @@ rebrac_repro_jobs() {  # dataset want -> ReBRAC, Table 6's tuned preset, seeds 0
   for r in ot segMatch temporalOT minDist oracle; do  # OT and Seg-match first (the paper's contrast)
     [[ ",${REWARDS:-$r}," == *",$r,"* ]] || continue
     for ((s = 0; s < SEEDS; s++)); do job_line rebrac-tuned "$1" "$r" "$s" 1; done
+  done
+}
+
+td3bc_repro_jobs() {  # dataset want -> TD3+BC as Table 8 runs it (untuned), the four labelers
+  local r s
+  [[ "$2" == *",$1,"* ]] || return 0
+  for r in ot segMatch temporalOT minDist; do  # after the grid: the issue's "if compute remains"
+    [[ ",${REWARDS:-$r}," == *",$r,"* ]] || continue
+    for ((s = 0; s < SEEDS; s++)); do job_line td3bc "$1" "$r" "$s" 1; done
   done
 }
 

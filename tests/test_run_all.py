@@ -173,6 +173,27 @@ def test_bad_flags(flags, message, tmp_path):
     assert not (tmp_path / "r").exists()
 
 
+def test_cpu_repro_suite_runs_its_blocks_in_the_protocols_order(tmp_path):
+    """results/README.md's blocks 5, 8 and 9 on their dataset and task: ReBRAC tuned x 5 rewards
+    (OT and Seg-match first), the online grid (OT and Seg-match first, then its oracle), then
+    TD3+BC untuned x the four labelers, last (the issue's "if compute remains")."""
+    envs = "hopper-medium-replay-local,stick-push-v3"
+    res = run_all("--dry-run", "--suite", "cpu-repro", "--envs", envs, "--out", str(tmp_path))
+    assert res.returncode == 0, res.stderr
+    lines = res.stdout.splitlines()
+    kinds = ["rebrac" if "--preset tuned" in x else "td3bc" if "--td3bc" in x else
+             "grid" if "online-grid" in x else "other" for x in lines]  # fmt: skip
+    order = [k for i, k in enumerate(kinds) if k not in kinds[:i]]
+    assert order[-3:] == ["rebrac", "grid", "td3bc"]
+    assert (kinds.count("rebrac"), kinds.count("grid"), kinds.count("td3bc")) == (15, 13, 12)
+    of = {kind: [x for x, k in zip(lines, kinds, strict=True) if k == kind] for kind in kinds}
+    rewards = [x.split("--reward ")[1].split()[0] for x in of["td3bc"]]
+    assert rewards == [r for r in ("ot", "segMatch", "temporalOT", "minDist") for _ in range(3)]
+    grid = of["grid"]
+    assert "--reward ot --seed 0" in grid[0] and "--reward segMatch --seed 0" in grid[1]
+    assert "--reward oracle" in grid[-1] and "--metric" not in grid[-1]
+
+
 def test_suites_keep_their_own_flags(tmp_path):
     out = tmp_path / "r"
     res = run_all(
