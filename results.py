@@ -24,6 +24,8 @@ Statistics (rliable): per table and reward, the mean and IQM over its (dataset, 
 OT) and P(X > oracle), and per dataset the difference of means, each with a 95% stratified-
 bootstrap interval (`tables/statistics.md`); from them the paper's five claims are decided by the
 README's rules (`tables/verdicts.md`). The bootstrap is seeded: a rerun writes the same bytes.
+Online runs: each run's MetaWorld dense return (first and last four evaluations, its change, its
+highest) beside its success rate, in `tables/online_progress.md`.
 """
 
 from __future__ import annotations
@@ -810,6 +812,94 @@ def write_statistics(out: Path, all_tables: list[Table], runs: list[Run]) -> lis
     return paths
 
 
+# ----- online progress: the task's own dense return, beside the success rate -----
+# Table 12 scores the success rate; at 0 success, MetaWorld's dense return (drqv2.py records it
+# per evaluation) still shows whether a run moves toward the task. The README's screening rule
+# reads its change from the first four to the last four evaluations.
+def progress(run: Run) -> dict | None:
+    """A DrQ-v2 run's success and dense return over its evaluations; None for a run recorded
+    before drqv2.py kept the dense return."""
+    ev = run.summary.get("evaluations") or []
+    if not ev or not all(is_score(e.get("dense_return")) for e in ev):
+        return None
+    dense = [float(e["dense_return"]) for e in ev]
+    success = [float(e.get("success_rate", 0.0)) for e in ev]
+    first, last = float(np.mean(dense[:4])), float(np.mean(dense[-4:]))
+    return {
+        "evaluations": len(ev),
+        "success": (max(success), ev[int(np.argmax(success))]["step"] if max(success) else None),
+        "first4": first,
+        "last4": last,
+        "change": (last - first) / abs(first) if first else math.nan,
+        "best": (max(dense), ev[int(np.argmax(dense))]["step"]),
+    }
+
+
+def at(value: float, step: int | None) -> str:
+    """A highest value and the env step of its evaluation (none for a run that never left 0)."""
+    return f"{value:.2f}" if step is None else f"{value:.2f} ({step})"
+
+
+def pct(change: float) -> str:
+    """A relative change in whole percent; n/a where the first four evaluations summed to 0."""
+    return "n/a" if math.isnan(change) else f"{change:+.0%}"
+
+
+def fmt2(values: list[float]) -> str:
+    """fmt with 2 decimals: the dense returns of stick-push are ~4 per episode."""
+    spread = f"{float(np.std(values)):.2f}" if len(values) > 1 else "n/a"
+    return f"{float(np.mean(values)):.2f} ± {spread} ({len(values)})"
+
+
+def progress_markdown(all_tables: list[Table], runs: list[Run]) -> str | None:
+    """tables/online_progress.md: per online run, then per (task, reward) over seeds."""
+    online = [t for t in all_tables if t.learner.startswith("drqv2")]
+    lines = ["# Online runs: success and MetaWorld's dense return per evaluation (results.py)", "",
+             "First 4 / last 4: the mean dense return (per episode) of the first and the last four "
+             "evaluations; change: (last 4 − first 4) / |first 4|. Highest: over all evaluations, "
+             "with the env step of the first evaluation that reached it.", ""]  # fmt: skip
+    found = False
+    for t in online:
+        rows = [
+            (r, p)
+            for r in runs
+            if r.table == (t.learner, t.k, t.steps)
+            if (p := progress(r)) is not None
+        ]
+        if not rows:
+            continue
+        found = True
+        rows.sort(key=lambda rp: (rp[0].env, METHODS.index(rp[0].reward), rp[0].seed))
+        lines += [f"## {t.learner}, {budget(t.steps)} steps", "",
+                  "| task | reward | seed | evaluations | success avg4 | highest success (step) | "
+                  "dense first 4 | dense last 4 | change | highest dense (step) |",
+                  "|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+        for r, p in rows:
+            lines.append(f"| {r.env} | {NAMES[r.reward]} | {r.seed} | {p['evaluations']} | "
+                         f"{r.score:.2f} | {at(*p['success'])} | "
+                         f"{p['first4']:.2f} | {p['last4']:.2f} | {pct(p['change'])} | "
+                         f"{at(*p['best'])} |")  # fmt: skip
+        cells = defaultdict(list)
+        for r, p in rows:
+            cells[(r.env, r.reward)].append(p)
+        lines += ["", "| task | reward | dense last 4: mean ± std (seeds) | change: mean |",
+                  "|---|---|---|---|"]  # fmt: skip
+        for (env, reward), ps in cells.items():
+            change = float(np.mean([p["change"] for p in ps]))
+            lines.append(f"| {env} | {NAMES[reward]} | {fmt2([p['last4'] for p in ps])} | "
+                         f"{pct(change)} |")  # fmt: skip
+        lines.append("")
+    return "\n".join(lines) if found else None
+
+
+def write_progress(out: Path, all_tables: list[Table], runs: list[Run]) -> list[Path]:
+    text = progress_markdown(all_tables, runs)
+    if text is None:
+        return []
+    atomic_write(out / "tables" / "online_progress.md", text)
+    return [out / "tables" / "online_progress.md"]
+
+
 # ----- figures -----
 def write_figures(out: Path, all_tables: list[Table], runs: list[Run]) -> list[Path]:
     import matplotlib
@@ -952,6 +1042,7 @@ def main(argv: list[str] | None = None) -> list[Path]:
         raise UsageError(f"no finished summary.json under {out} ({len(excluded)} left out)")
     all_tables = tables(runs, excluded, load_paper())
     written = write_tables(out, all_tables, excluded)
+    written += write_progress(out, all_tables, runs)
     written += write_statistics(out, all_tables, runs)
     written += [] if args.no_figures else write_figures(out, all_tables, runs)
     for path in written:

@@ -241,6 +241,40 @@ def test_a_field_added_later_at_its_old_value_is_the_same_configuration(tmp_path
     assert "15.0 ± 5.0 (2)" in (out / "tables" / "drqv2_4k.md").read_text()
 
 
+def online_fixture(folder: Path, reward, seed, success, dense):
+    """A finished drqv2 run with per-evaluation success rates and dense returns."""
+    d = fixture_summary(folder, "drqv2-h256", "stick-push-v3", reward, seed, success, obs="state")
+    s = json.loads((d / "summary.json").read_text())
+    s["success_rate_avg4"] = s.pop("normalized_score_avg4")
+    s["evaluations"] = [
+        {"step": h["step"], "success_rate": h["normalized_score"]}
+        | ({} if dense is None else {"dense_return": dense[i]})
+        for i, h in enumerate(s["normalized_scores"])
+    ]
+    (d / "summary.json").write_text(json.dumps(s))
+
+
+def test_online_progress_reports_the_dense_return_by_hand(tmp_path):
+    """tables/online_progress.md: first-4 / last-4 dense means, their change, the highest values
+    with their step; a run recorded before the dense return is not listed."""
+    out = tmp_path / "r"
+    online_fixture(out, "ot", 0, [0.0] * 8, [1, 2, 3, 4, 5, 6, 7, 8])
+    online_fixture(out, "ot", 1, [0.0, 0.0, 0.3, 0.0, 0.0, 0.0, 0.0, 0.0], [4] * 7 + [2])
+    online_fixture(out, "segMatch", 0, [0.0] * 8, None)
+    results.main(["--out", str(out), "--no-figures"])
+    text = (out / "tables" / "online_progress.md").read_text()
+    assert (
+        "| stick-push-v3 | OT | 0 | 8 | 0.00 | 0.00 | 2.50 | 6.50 | +160% | 8.00 (8000) |" in text
+    )
+    assert (
+        "| stick-push-v3 | OT | 1 | 8 | 0.00 | 0.30 (3000) | 4.00 | 3.50 | -12% | 4.00 (1000) |"
+        in text
+    )
+    # over seeds: last 4 = 6.5 and 3.5, change +160% and -12.5%
+    assert "| stick-push-v3 | OT | 5.00 ± 1.50 (2) | +74% |" in text
+    assert "Seg-match" not in text
+
+
 def test_paper_rows_and_numbers():
     assert results.paper_row("hopper-medium-replay-local") == "hopper-medium-replay"
     assert results.paper_row("antmaze-umaze-v2") == "antmaze-umaze-play"
