@@ -290,10 +290,10 @@ def num(v: float) -> str:
     return f"{v:.2g}"
 
 
-def fmt(values: list[float]) -> str:
+def fmt(values: list[float], show=num) -> str:
     """mean ± population std (ddof 0) (seeds); a single seed has no spread: n/a."""
-    spread = num(float(np.std(values))) if len(values) > 1 else "n/a"
-    return f"{num(float(np.mean(values)))} ± {spread} ({len(values)})"
+    spread = show(float(np.std(values))) if len(values) > 1 else "n/a"
+    return f"{show(float(np.mean(values)))} ± {spread} ({len(values)})"
 
 
 @dataclass
@@ -845,10 +845,9 @@ def pct(change: float) -> str:
     return "n/a" if math.isnan(change) else f"{change:+.0%}"
 
 
-def fmt2(values: list[float]) -> str:
-    """fmt with 2 decimals: the dense returns of stick-push are ~4 per episode."""
-    spread = f"{float(np.std(values)):.2f}" if len(values) > 1 else "n/a"
-    return f"{float(np.mean(values)):.2f} ± {spread} ({len(values)})"
+def two_decimals(v: float) -> str:
+    """The dense returns of stick-push are ~4 per episode: 1 decimal would hide their change."""
+    return f"{v:.2f}"
 
 
 def progress_markdown(all_tables: list[Table], runs: list[Run]) -> str | None:
@@ -885,8 +884,8 @@ def progress_markdown(all_tables: list[Table], runs: list[Run]) -> str | None:
         lines += ["", "| task | reward | dense last 4: mean ± std (seeds) | change: mean |",
                   "|---|---|---|---|"]  # fmt: skip
         for (env, reward), ps in cells.items():
-            change = float(np.mean([p["change"] for p in ps]))
-            lines.append(f"| {env} | {NAMES[reward]} | {fmt2([p['last4'] for p in ps])} | "
+            change, last4 = float(np.mean([p["change"] for p in ps])), [p["last4"] for p in ps]
+            lines.append(f"| {env} | {NAMES[reward]} | {fmt(last4, two_decimals)} | "
                          f"{pct(change)} |")  # fmt: skip
         lines.append("")
     return "\n".join(lines) if found else None

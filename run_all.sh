@@ -286,8 +286,13 @@ cpu_repro_jobs() {  # parts 1-3, K = 10 extra, ReBRAC, the cost-check runs, half
     halfcheetah-medium-local; do
     k=1
     [[ "$e" == */10 ]] && e=${e%/10} k=10
-    if [[ "$e" == */rebrac ]]; then rebrac_repro_jobs "${e%/rebrac}" "$want"; continue; fi
-    if [[ "$e" == */td3bc ]]; then td3bc_repro_jobs "${e%/td3bc}" "$want"; continue; fi
+    if [[ "$e" == */rebrac ]]; then  # OT and Seg-match first (the paper's contrast)
+      offline_repro_jobs rebrac-tuned "${e%/rebrac}" "$want" ot segMatch temporalOT minDist oracle
+      continue
+    fi
+    if [[ "$e" == */td3bc ]]; then  # Table 8, untuned; after the grid: "if compute remains"
+      offline_repro_jobs td3bc "${e%/td3bc}" "$want" ot segMatch temporalOT minDist; continue
+    fi
     if [ "$e" = costs ]; then
       cost_check_jobs "$want"; screening_jobs "$want"; grid_jobs "$want"; continue
     fi
@@ -302,21 +307,13 @@ cpu_repro_jobs() {  # parts 1-3, K = 10 extra, ReBRAC, the cost-check runs, half
   done
 }
 
-rebrac_repro_jobs() {  # dataset want -> ReBRAC, Table 6's tuned preset, seeds 0 .. N-1
-  local r s
-  [[ "$2" == *",$1,"* ]] || return 0
-  for r in ot segMatch temporalOT minDist oracle; do  # OT and Seg-match first (the paper's contrast)
+offline_repro_jobs() {  # algo dataset want rewards... -> the rewards x seeds 0 .. N-1, in order
+  local algo=$1 dataset=$2 want=$3 r s
+  shift 3
+  [[ "$want" == *",$dataset,"* ]] || return 0
+  for r in "$@"; do
     [[ ",${REWARDS:-$r}," == *",$r,"* ]] || continue
-    for ((s = 0; s < SEEDS; s++)); do job_line rebrac-tuned "$1" "$r" "$s" 1; done
-  done
-}
-
-td3bc_repro_jobs() {  # dataset want -> TD3+BC as Table 8 runs it (untuned), the four labelers
-  local r s
-  [[ "$2" == *",$1,"* ]] || return 0
-  for r in ot segMatch temporalOT minDist; do  # after the grid: the issue's "if compute remains"
-    [[ ",${REWARDS:-$r}," == *",$r,"* ]] || continue
-    for ((s = 0; s < SEEDS; s++)); do job_line td3bc "$1" "$r" "$s" 1; done
+    for ((s = 0; s < SEEDS; s++)); do job_line "$algo" "$dataset" "$r" "$s" 1; done
   done
 }
 
