@@ -750,8 +750,9 @@ def verdicts(all_tables: list[Table], all_stats: dict[str, Statistics], runs: li
                 if kn.k != 1:
                     found.append((4, claim_4(k_differences(t, kn, runs))))
         rows = [(c, *v) for c, v in found if v is not None]
-        if rows and min(st.seeds.values()) < MIN_SEEDS:
-            few = f" ({min(st.seeds.values())} seed(s) per cell, fewer than {MIN_SEEDS})"
+        short = ", ".join(f"{NAMES[m]} {n}" for m, n in st.seeds.items() if n < MIN_SEEDS)
+        if rows and short:  # the rule is the table's: one short reward makes every claim wait
+            few = f" (seeds per cell: {short}; fewer than {MIN_SEEDS})"
             rows = [(c, CANNOT_TELL, shown + few) for c, _, shown in rows]
         if rows:
             out.append((f"{t.learner}, {budget(t.steps)} steps", rows))

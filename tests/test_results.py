@@ -323,12 +323,12 @@ def test_probability_of_improvement_is_rliables():
     assert results.probability_of_improvement(x + 10, x)[0] == 1.0
 
 
-def verdict_fixture(out: Path, segmatch_shift: float) -> str:
+def verdict_fixture(out: Path, segmatch_shift: float, oracle_seeds: int = 3) -> str:
     """Two datasets x 3 seeds x the five rewards; Seg-match's scores shifted by segmatch_shift."""
     base = {"oracle": 60, "ot": 50, "temporalOT": 52, "segMatch": 51, "minDist": 49}
     for env_i, env in enumerate(("hopper-medium-v2", "walker2d-medium-v2")):
         for reward, level in base.items():
-            for seed in range(3):
+            for seed in range(oracle_seeds if reward == "oracle" else 3):
                 score = level + env_i + seed + (segmatch_shift if reward == "segMatch" else 0)
                 fixture_summary(out, "iql", env, reward, seed, [score] * 4)
     results.main(["--out", str(out), "--no-figures"])
@@ -348,6 +348,10 @@ def test_verdicts_flip_when_scores_move_past_the_margin(tmp_path):
     assert "*cannot tell*" in near
     text = (tmp_path / "a" / "tables" / "verdicts.md").read_text()
     assert "*does not reproduce*" in claim_line(text, 3)  # every labeler 8-11 below the oracle
+    short = verdict_fixture(tmp_path / "d", 0.0, oracle_seeds=1)  # the table's rule: all wait
+    for claim in (1, 2, 3):
+        assert "*cannot tell*" in claim_line(short, claim)
+        assert claim_line(short, claim).endswith("(seeds per cell: oracle 1; fewer than 3).")
 
 
 def test_readme_verdicts_are_the_computed_ones():
