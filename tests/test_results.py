@@ -324,7 +324,8 @@ def test_probability_of_improvement_is_rliables():
 
 
 def verdict_fixture(out: Path, segmatch_shift: float, oracle_seeds: int = 3) -> str:
-    """Two datasets x 3 seeds x the five rewards; Seg-match's scores shifted by segmatch_shift."""
+    """Two datasets x 3 seeds (the oracle: oracle_seeds) x the five rewards; Seg-match's scores
+    shifted by segmatch_shift."""
     base = {"oracle": 60, "ot": 50, "temporalOT": 52, "segMatch": 51, "minDist": 49}
     for env_i, env in enumerate(("hopper-medium-v2", "walker2d-medium-v2")):
         for reward, level in base.items():
