@@ -278,12 +278,14 @@ REPRO_COST_TASKS="stick-push-v3 basketball-v3 door-lock-v3"
 # The space label_check.py picked by the README's rule (2026-12-18: mean Spearman with the dense
 # return 0.46, against 0.21 raw cosine and 0.00 z-scored cosine).
 REPRO_COST_SPACE="--cost-features state-z --metric euclidean"
+# Two more IQL datasets (added 2026-12-22), so that a verdict rests on more than one collapse.
+REPRO_EXTRA_ENVS="halfcheetah-medium-local,halfcheetah-medium-replay-local"
 cpu_repro_jobs() {  # parts 1-3, K = 10 extra, ReBRAC, the cost-check runs, halfcheetah
   local want e r k line rewards=${REWARDS:-oracle,ot,temporalOT,segMatch,minDist}
-  want=",$(expand_envs "${ENVS:-$REPRO_ENVS,halfcheetah-medium-local,$REPRO_TASK,${REPRO_COST_TASKS// /,}}"),"
+  want=",$(expand_envs "${ENVS:-$REPRO_ENVS,$REPRO_EXTRA_ENVS,$REPRO_TASK,${REPRO_COST_TASKS// /,}}"),"
   for e in ${REPRO_ENVS//,/ } hopper-medium-replay-local/10 "$REPRO_TASK" \
     walker2d-medium-replay-local/10 "$REPRO_REBRAC/rebrac" costs "$REPRO_REBRAC/td3bc" \
-    halfcheetah-medium-local; do
+    ${REPRO_EXTRA_ENVS//,/ }; do
     k=1
     [[ "$e" == */10 ]] && e=${e%/10} k=10
     if [[ "$e" == */rebrac ]]; then  # OT and Seg-match first (the paper's contrast)
