@@ -21,7 +21,8 @@ them up, seeding, episodes, evaluation, demos, the Labeler), bookkeeping.py the 
   beside "total environment steps 1e6", so env steps: 20 evaluations per run) x 10 episodes.
   TemporalOT evaluates every 10k agent steps (20k env steps) x 100 episodes.
 - Rewards: transition t's reward is labeled from the state *after* the step (TemporalOT: agent
-  state t+1 against expert state t); --reward oracle: MetaWorld's sparse success flag. Costs on
+  state t+1 against expert state t); --reward oracle: MetaWorld's sparse success flag (the
+  paper's oracle); --reward dense: MetaWorld's dense reward (a capacity reference). Costs on
   --cost-features state (39 dims, the goal zeroed as TemporalOT recorded demo states), state-z
   (those z-scored with the demos' mean and std: a DEVIATION, see online_data.StandardizedStates)
   or frozen ImageNet ResNet-50 features of 224x224 frames (needs torchvision and its weights on
@@ -68,7 +69,7 @@ from online_data import FRAME_STACK, IMAGE, Labeler, MetaWorld, agent_horizon
 # "segment window size 10", an extra reward outside Table 12: window_reward with (a, b, c) =
 # (5, T_e/T, 4), i.e. exactly 10 expert states, [floor(bt) - 5, floor(bt) + 4], around the
 # time-aligned one (App. C.2's window; an even size cannot be centred, so one more behind).
-REWARDS = ("oracle", *otirl_min.ONLINE_REWARDS)
+REWARDS = (*online_data.TRUE, *otirl_min.ONLINE_REWARDS)
 
 
 @dataclass
@@ -77,7 +78,7 @@ class Args(bk.RunFlags):
     # (--log-every counts environment steps here).
     task: str = "button-press-topdown-v3"  # MetaWorld v3 task (the paper's -v2 names are aliases)
     obs: Literal["state", "pixels"] = "state"  # policy input: 39-dim state, or 3 stacked frames
-    reward: Literal[REWARDS] = "segMatch"  # the online labeler, or oracle: the success flag
+    reward: Literal[REWARDS] = "segMatch"  # a labeler, oracle (success flag) or dense (MetaWorld's)
     cost_features: Literal["state", "state-z", "resnet"] = "state"  # what the labelers compare
     metric: Literal["cosine", "euclidean"] = "cosine"  # the labelers' distance (PAPER: cosine)
     seed: int = 0  # seeds torch, numpy, python and the env resets (not the demos)
@@ -336,6 +337,7 @@ class Run:
     progress: dict  # counts, TIMES, evaluation history: saved in the checkpoint
     dir: Path
     demos_hash: str  # of the demos the rewards are labeled against (kept in the checkpoint)
+    reference: dict  # the progress scale's ends: random and expert dense return (online_data)
 
 
 def new_progress(args: Args) -> dict:
@@ -374,7 +376,8 @@ def resumed_replay(ckpt: dict, run_dir: Path, demos_hash: str) -> dict:
 
 def summary(run: Run) -> dict:
     """summary.json: success x100 per evaluation (PAPER: avg4 of the last four), the task's own
-    progress at each evaluation, speeds and times."""
+    progress at each evaluation (dense return, and its 0-100 scale from random to the expert's),
+    speeds and times."""
     args, p, hist = run.args, run.progress, run.progress["history"]
     scores = [{"step": h["step"], "normalized_score": 100.0 * h["success_rate"]} for h in hist]
     per_second = lambda n, s: p[n] / p[s] if p[s] else None  # noqa: E731
@@ -385,7 +388,7 @@ def summary(run: Run) -> dict:
         env_steps_per_second=per_second("env_steps", "wall_train"),
         updates_per_second=per_second("updates", "update_seconds"),
         seconds={k: p[k] for k in TIMES}, reward_scale=run.labeler.scale,
-        replay_mb=p.get("replay_mb"),
+        replay_mb=p.get("replay_mb"), dense_reference=run.reference,
     )  # fmt: skip
     return done | {"success_rate_avg4": done["normalized_score_avg4"]}  # the same, x100
 
@@ -400,6 +403,8 @@ def start_run(args: Args) -> Run:
     with bk.data_errors():
         demos = online_data.labeler_demos(args)
     demos_hash = online_data.demos_hash(demos)
+    with bk.data_errors():
+        reference = online_data.dense_reference(args.task, args.demo_seed, args.demo_dir)
     replay_state = None if ckpt is None else resumed_replay(ckpt, run_dir, demos_hash)
     env = MetaWorld(args.task, pixels, resnet)
     eval_env = MetaWorld(args.task, pixels, resnet, video=args.capture_video)
@@ -424,7 +429,7 @@ def start_run(args: Args) -> Run:
         bk.set_rng_state(ckpt["rng"], args.device)
     writer = bk.open_writer(run_dir, args, progress["env_steps"])
     return Run(args, env, eval_env, agent, replay, labeler, rng, writer, progress, run_dir,
-               demos_hash)  # fmt: skip
+               demos_hash, reference)  # fmt: skip
 
 
 def train_episode(run: Run) -> None:
@@ -434,7 +439,7 @@ def train_episode(run: Run) -> None:
     policy = lambda obs, t: act(run.agent, obs, args, agent_step + t)  # noqa: E731
     episode = online_data.run_episode(run.env, policy, seed)
     t0 = time.perf_counter()
-    rewards = run.labeler(episode["next"], episode["succ"])
+    rewards = run.labeler(episode["next"], episode["succ"], episode["dense"])
     p["label_seconds"] += time.perf_counter() - t0
     run.replay.add(episode["obs"], episode["act"], rewards)
     T, t0 = len(episode["act"]), time.perf_counter()
@@ -465,13 +470,13 @@ def evaluate_and_save(run: Run) -> float:
     gif = run.dir / f"eval_{step}.gif" if args.capture_video and step >= args.steps else None
     t0 = time.perf_counter()
     policy = lambda obs, t: act(run.agent, obs, args, None)  # noqa: E731  (PAPER: deterministic)
-    labeler = run.labeler if run.labeler.scale is not None or args.reward == "oracle" else None
+    labeled = run.labeler.scale is not None or args.reward in online_data.TRUE
     result = online_data.evaluate(run.eval_env, policy, args.eval_episodes, args.seed, step, gif,
-                                  labeler)  # fmt: skip
+                                  run.labeler if labeled else None, run.reference)  # fmt: skip
     p["eval_seconds"] += time.perf_counter() - t0
     p["history"].append(result)
     p["next_eval"] += args.eval_every
-    for name in ("success_rate", "dense_return", "success_steps", "labeled_return"):
+    for name in ("success_rate", "dense_return", "progress", "success_steps", "labeled_return"):
         if name in result:
             run.writer.add_scalar(f"eval/{name}", result[name], step)
     replay_file = save_checkpoint(run)
@@ -560,8 +565,10 @@ def resolve(args: Args) -> Args:
     bk.check_flags(args, CHECKS)
     if args.nstep > (horizon := agent_horizon(args.task)):
         raise bk.UsageError(f"--nstep must be <= {horizon} (the episode), got {args.nstep}")
-    if args.reward == "oracle" and (args.cost_features, args.metric) != ("state", "cosine"):
-        raise bk.UsageError("--cost-features and --metric are the labelers', not --reward oracle's")
+    if args.reward in online_data.TRUE and (args.cost_features, args.metric) != ("state", "cosine"):
+        raise bk.UsageError(
+            f"--cost-features and --metric are the labelers', not --reward {args.reward}'s"
+        )
     for flag in ("out", "demo_dir"):  # the first existing folder on the way must be a folder
         path = Path(getattr(args, flag))
         there = next(p for p in (path, *path.parents) if p.exists())

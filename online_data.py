@@ -20,7 +20,10 @@ offline_data.py for D4RL.
 - Demos: n per task from MetaWorld's V3 scripted policies, kept only if successful at the final
   step; seeded by the demo seed alone. A cache file that is not a valid demo file is refused with
   its name (delete it: it is collected again).
-- Labeler: a finished episode's rewards, the oracle's success flags or the labeled rewards against
+- Progress: dense_reference, the scripted expert's and a uniform-random policy's mean dense return
+  per task (cached beside the demos), puts an evaluation's dense return on a 0-100 scale.
+- Labeler: a finished episode's rewards, the oracle's success flags, MetaWorld's dense rewards
+  (--reward dense, a capacity reference) or the labeled rewards against
   the best-matching demo (otirl_min.online_episode_rewards), scaled by the first episode's
   10 / sum|r| (PAPER App. B.1).
 - Files: save_npz / load_npz (the demo cache, the learner's replay buffer). Errors on bad input
@@ -187,19 +190,21 @@ def run_episode(env: MetaWorld, policy, seed: int, video: list | None = None) ->
 
 
 def evaluate(env: MetaWorld, policy, episodes: int, seed: int, step: int, gif=None,
-             labeler=None) -> dict:  # fmt: skip
+             labeler=None, reference: dict | None = None) -> dict:  # fmt: skip
     """PAPER: success = the success flag at the final step, per episode. Beside it, per episode
     and averaged: MetaWorld's dense return (the task's own progress, which shows learning before
     any success), the steps with the success flag up, and with `labeler` the labeled return (the
     rewards the agent is trained on). Seeds from (seed, step, episode); gif: the first episode is
-    written there (needs MetaWorld(video=True))."""
+    written there (needs MetaWorld(video=True)); with `reference` (dense_reference) the dense
+    return's progress from a random policy (0) to the scripted expert (100)."""
     rows, video = [], [] if gif else None
     for ep in range(episodes):
         episode = run_episode(env, policy, seed_of(seed, step, ep, 1), video if ep == 0 else None)
         row = {"success": float(episode["success"]), "dense": float(episode["dense"].sum()),
                "success_steps": float(episode["succ"].sum())}  # fmt: skip
         if labeler is not None:
-            row["labeled"] = float(labeler(episode["next"], episode["succ"]).sum())
+            labeled = labeler(episode["next"], episode["succ"], episode["dense"])
+            row["labeled"] = float(labeled.sum())
         rows.append(row)
     if video:
         import imageio  # comes with metaworld
@@ -210,6 +215,8 @@ def evaluate(env: MetaWorld, policy, episodes: int, seed: int, step: int, gif=No
               "success_steps": mean("success_steps")}  # fmt: skip
     if labeler is not None:
         result["labeled_return"] = mean("labeled")
+    if reference is not None:
+        result["progress"] = task_progress(result["dense_return"], reference)
     return result | {"dense_returns": [r["dense"] for r in rows]}
 
 
@@ -280,7 +287,7 @@ def load_demos(task: str, n_demos: int, demo_seed: int, demo_dir: str, frames: b
 def labeler_demos(args) -> list[dict]:
     """The demos args.reward's labeler compares against (none for the oracle), with 224x224 frames
     for --cost-features resnet."""
-    if args.reward == "oracle":
+    if args.reward in TRUE:
         return []
     frames = args.cost_features == "resnet"
     return load_demos(args.task, args.n_demos, args.demo_seed, args.demo_dir, frames=frames)
@@ -340,6 +347,61 @@ def load_npz(path: Path, what: str, fix: str) -> dict:
         raise ValueError(f"{path} is not a readable {what} ({why}); {fix}") from e
 
 
+# ===== The progress scale: a uniform-random policy (0) to the scripted expert (100) =====
+REFERENCE_EPISODES = 20  # per policy; the scale's ends are means over this many episodes
+
+
+def dense_reference(task: str, demo_seed: int, demo_dir: str) -> dict:
+    """The mean MetaWorld dense return per episode of the scripted expert and of a uniform-random
+    policy, under the evaluation's resets and action repeat (the scale of `progress`). Computed
+    once per (task, demo seed) from seeds of the demo seed alone and cached beside the demos."""
+    path = Path(demo_dir) / f"{task}__seed{demo_seed}__dense_reference.json"
+    if path.exists():
+        return read_reference(path)
+    env = MetaWorld(task, pixels=False)
+    expert, rng = scripted_policy(task), np.random.default_rng(seed_of(demo_seed, 3))
+    act_dim = env.env.action_space.shape[0]
+    policies = {  # the expert acts on the state, as in collect_demo, once per agent step
+        "expert": lambda obs, t: np.clip(expert.get_action(obs), -1.0, 1.0),
+        "random": lambda obs, t: rng.uniform(-1.0, 1.0, act_dim),
+    }
+    reference = {"task": task, "demo_seed": demo_seed, "episodes": REFERENCE_EPISODES}
+    for key, (name, policy) in enumerate(policies.items()):
+        seeds = [seed_of(demo_seed, 8 + key, ep) for ep in range(REFERENCE_EPISODES)]
+        returns = [float(run_episode(env, policy, s)["dense"].sum()) for s in seeds]
+        reference[name] = float(np.mean(returns))
+    env.close()
+    if not reference["expert"] > reference["random"]:
+        raise ValueError(f"{task}: the scripted expert's dense return {reference['expert']:.2f} "
+                         f"is not above a random policy's {reference['random']:.2f}")  # fmt: skip
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(reference, indent=1) + "\n")
+    os.replace(tmp, path)
+    return reference
+
+
+def read_reference(path: Path) -> dict:
+    """A cached reference, checked: JSON with finite expert > random (else delete it: it is
+    computed again)."""
+    try:
+        reference = json.loads(path.read_text())
+        ends = [float(reference[k]) for k in ("expert", "random")]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise ValueError(f"{path} is not a dense-return reference ({type(e).__name__}); "
+                         "delete it and it is computed again") from e  # fmt: skip
+    if not (np.isfinite(ends).all() and ends[0] > ends[1]):
+        raise ValueError(f"{path}: expert {ends[0]} must be finite and above random {ends[1]}; "
+                         "delete it and it is computed again")  # fmt: skip
+    return reference
+
+
+def task_progress(dense_return: float, reference: dict) -> float:
+    """100 (dense - random) / (expert - random): 0 is a uniform-random policy, 100 the expert."""
+    random, expert = reference["random"], reference["expert"]
+    return 100.0 * (dense_return - random) / (expert - random)
+
+
 # ===== Cost features =====
 def state_features(states: np.ndarray) -> np.ndarray:
     """The 39-dim states with the goal zeroed (TemporalOT recorded demo states so): the goal is
@@ -394,9 +456,15 @@ class ResNetFeatures:
 
 
 # ===== The rewards of an online episode =====
+# The environment's own rewards, no labeler: the paper's oracle (the sparse success flag) and a
+# capacity reference, MetaWorld's dense reward ("can this learner learn this task at all?").
+TRUE = ("oracle", "dense")
+
+
 class Labeler:
-    """Rewards of a finished episode: the oracle's success flags, or the labeled rewards against
-    the best-matching demo, scaled by the first episode's 10 / sum|r| (kept in the checkpoint)."""
+    """Rewards of a finished episode: the oracle's success flags, MetaWorld's dense rewards, or the
+    labeled rewards against the best-matching demo, scaled by the first episode's 10 / sum|r|
+    (kept in the checkpoint)."""
 
     def __init__(self, args, demos: list[dict], scale: float | None = None):
         self.reward, self.scale = args.reward, scale
@@ -405,15 +473,26 @@ class Labeler:
         self.features = {"resnet": ResNetFeatures, "state": lambda: state_features,
                          "state-z": lambda: StandardizedStates([d["states"] for d in demos])}[
             args.cost_features]()  # fmt: skip
-        self.demos = [self.features(d[key]) for d in demos] if args.reward != "oracle" else []
+        self.demos = [self.features(d[key]) for d in demos] if args.reward not in TRUE else []
 
-    def __call__(self, next_states: np.ndarray, successes: np.ndarray) -> np.ndarray:
+    def __call__(self, next_states: np.ndarray, successes: np.ndarray, dense: np.ndarray
+                 ) -> np.ndarray:  # fmt: skip
         """next_states (T, ...): the state (or 224 frame) after each step; reward t is labeled
-        from state t + 1, TemporalOT's convention."""
+        from state t + 1, TemporalOT's convention. successes, dense: MetaWorld's success flag and
+        dense reward of each step (the oracle's and --reward dense's rewards)."""
         if self.reward == "oracle":
             return successes.astype(np.float32)
+        if self.reward == "dense":
+            return dense.astype(np.float32)
         raw = otirl_min.online_episode_rewards(self.features(next_states), self.demos, self.reward,
                                                self.metric)  # fmt: skip
         if self.scale is None:
             self.scale = otirl_min.first_episode_scale(raw)  # PAPER: App. B.1, fixed from now on
         return (self.scale * raw).astype(np.float32)
+
+
+if __name__ == "__main__":  # python online_data.py TASK ...: the tasks' progress scales, as JSON
+    import sys
+
+    tasks = [v3_task(t) for t in sys.argv[1:]]
+    print(json.dumps({t: dense_reference(t, 0, "data/demos") for t in tasks}, indent=1))

@@ -282,7 +282,8 @@ REPRO_COST_SPACE="--cost-features state-z --metric euclidean"
 REPRO_EXTRA_ENVS="halfcheetah-medium-local,halfcheetah-medium-replay-local"
 cpu_repro_jobs() {  # parts 1-3, K = 10 extra, ReBRAC, the cost-check runs, halfcheetah
   local want e r k line rewards=${REWARDS:-oracle,ot,temporalOT,segMatch,minDist}
-  want=",$(expand_envs "${ENVS:-$REPRO_ENVS,$REPRO_EXTRA_ENVS,$REPRO_TASK,${REPRO_COST_TASKS// /,}}"),"
+  want="$REPRO_ENVS,$REPRO_EXTRA_ENVS,$REPRO_TASK,${REPRO_COST_TASKS// /,},${REPRO_SCREEN_TASKS// /,}"
+  want=",$(expand_envs "${ENVS:-$want}"),"
   for e in ${REPRO_ENVS//,/ } hopper-medium-replay-local/10 "$REPRO_TASK" \
     walker2d-medium-replay-local/10 "$REPRO_REBRAC/rebrac" costs "$REPRO_REBRAC/td3bc" \
     ${REPRO_EXTRA_ENVS//,/ }; do
@@ -296,7 +297,8 @@ cpu_repro_jobs() {  # parts 1-3, K = 10 extra, ReBRAC, the cost-check runs, half
       offline_repro_jobs td3bc "${e%/td3bc}" "$want" ot segMatch temporalOT minDist; continue
     fi
     if [ "$e" = costs ]; then
-      cost_check_jobs "$want"; screening_jobs "$want"; grid_jobs "$want"; continue
+      cost_check_jobs "$want"; screening_jobs "$want"; grid_jobs "$want"
+      progress_screening_jobs "$want"; continue
     fi
     [[ "$want" == *",$e,"* ]] || continue
     for r in ${rewards//,/ }; do
@@ -362,6 +364,30 @@ grid_jobs() {  # want -> the four labelers x seeds, then the oracle, --preset cp
   line=$(OUT=$OUT/online-grid OBS=state STEPS=$REPRO_GRID_STEPS \
     job_line drqv2 "$REPRO_GRID_TASK" oracle 0 1)
   echo "${line/ --compile/} --preset cpu"
+}
+
+# The second screening (added 2026-12-22, the README's rule, fixed before its runs): Table 12's
+# tasks that the hand's path alone can do, OT and Seg-match (one labeler from each side of claim
+# 5) in the grid's cost space, then MetaWorld's dense reward (a capacity reference, no cost
+# space); seed 0, 150k env steps, in <out>/screening-150k/. stick-push-v3 and basketball-v3 enter
+# the rule with the runs they have.
+REPRO_SCREEN_TASKS="button-press-topdown-v3 door-open-v3 window-open-v3 door-lock-v3 lever-pull-v3"
+REPRO_SCREEN_STEPS=150000
+progress_screening_jobs() {  # want -> per task OT, Seg-match; then each task's dense run
+  local t r r1 line
+  for r in "ot segMatch" dense; do
+    for t in $REPRO_SCREEN_TASKS; do
+      [[ "$1" == *",$t,"* ]] || continue
+      for r1 in $r; do
+        [[ ",${REWARDS:-$r1}," == *",$r1,"* ]] || continue
+        line=$(OUT=$OUT/screening-150k OBS=state STEPS=$REPRO_SCREEN_STEPS \
+          job_line drqv2 "$t" "$r1" 0 1)
+        line="${line/ --compile/} --preset cpu"
+        [ "$r1" = dense ] || line+=" $REPRO_COST_SPACE"
+        echo "$line"
+      done
+    done
+  done
 }
 
 quick_online_job() {  # --quick: one short state-based MetaWorld run, --preset cpu (hidden 256)

@@ -35,17 +35,26 @@ def test_episode_end_relabel_rewards_the_state_after_each_step():
     off = demo[1].copy()
     off[:3] += 1.0  # only transition 1's next state is away from every demo state
     next_states = np.stack([demo[0], off, demo[2]])
-    r = labeler(next_states, np.zeros(3))
+    r = labeler(next_states, np.zeros(3), np.zeros(3))
     feats = online_data.state_features
     d = 1 - feats(off[None])[0] @ feats(demo[1:2])[0] / (
         np.linalg.norm(feats(off[None])) * np.linalg.norm(feats(demo[1:2]))
     )
     np.testing.assert_allclose(r, [0.0, -10.0, 0.0], atol=1e-5)  # scale 10 / sum|r| = 10 / d
     assert labeler.scale == pytest.approx(10.0 / d, rel=1e-6)
-    r2 = labeler(np.stack([off, off, off]), np.zeros(3))  # the scale stays the first episode's
+    r2 = labeler(np.stack([off, off, off]), np.zeros(3), np.zeros(3))  # the first episode's scale
     np.testing.assert_allclose(r2, -10.0 * np.ones(3), rtol=1e-5)
     oracle = online_data.Labeler(drqv2.Args(reward="oracle"), [])
-    assert oracle(next_states, np.array([0.0, 1.0, 1.0])).tolist() == [0.0, 1.0, 1.0]
+    assert oracle(next_states, np.array([0.0, 1.0, 1.0]), np.zeros(3)).tolist() == [0, 1, 1]
+
+
+def test_dense_reward_is_metaworlds_own_unscaled():
+    labeler = online_data.Labeler(drqv2.Args(reward="dense"), [])
+    dense = np.array([0.5, 2.25, 9.0])
+    r = labeler(np.zeros((3, 39)), np.array([0.0, 0.0, 1.0]), dense)
+    assert r.dtype == np.float32 and r.tolist() == [0.5, 2.25, 9.0]
+    assert labeler.scale is None and labeler.demos == []  # no labeler, no demos, no scale
+    assert online_data.labeler_demos(drqv2.Args(reward="dense")) == []
 
 
 def test_online_rewards_in_otirl_min():
@@ -221,6 +230,7 @@ def test_resume_continues_exactly(tmp_path, monkeypatch):
         (["--gamma", "1.5"], "gamma"),
         (["--reward", "oracle", "--cost-features", "resnet"], "oracle"),
         (["--reward", "oracle", "--metric", "euclidean"], "not --reward oracle"),
+        (["--reward", "dense", "--cost-features", "state-z"], "not --reward dense's"),
         (["--std-steps", "0"], "--std-steps must be >= 1"),
         (["--std-start", "nan"], "--std-start must be"),
         (["--std-end", "-0.1"], "--std-end must be"),

@@ -137,10 +137,36 @@ def test_run_episode_records_the_episode_and_evaluate_its_successes():
     assert (result["success_rate"], result["success_steps"]) == (0.0, 0.0)  # the arm stays put
     assert result["dense_return"] == np.mean(result["dense_returns"]) > 0  # near, not at, the goal
     assert "labeled_return" not in result
-    labeled = online_data.evaluate(env, lambda obs, t: np.zeros(4, np.float32), 2, 0, 100,
-                                   labeler=lambda states, succ: np.ones(len(succ)))  # fmt: skip
+    ones = lambda next_states, succ, dense: np.ones(len(succ))  # noqa: E731
+    still = lambda obs, t: np.zeros(4, np.float32)  # noqa: E731
+    labeled = online_data.evaluate(env, still, 2, 0, 100, labeler=ones)
     assert labeled["labeled_return"] == T and labeled["dense_return"] == result["dense_return"]
+    reference = {"random": result["dense_return"] - 10.0, "expert": result["dense_return"] + 30.0}
+    scaled = online_data.evaluate(env, lambda obs, t: np.zeros(4, np.float32), 2, 0, 100,
+                                  reference=reference)  # fmt: skip
+    assert scaled["progress"] == pytest.approx(25.0)  # 10 of the 40 from random to the expert
     env.close()
+
+
+def test_progress_scale_is_random_to_the_scripted_expert(tmp_path):
+    """dense_reference: the scripted expert's and a uniform-random policy's mean dense return over
+    REFERENCE_EPISODES evaluation-like episodes, seeded by the demo seed alone, cached beside the
+    demos; progress puts a dense return on that 0-100 scale."""
+    task = "button-press-topdown-v3"
+    ref = online_data.dense_reference(task, 0, str(tmp_path))
+    assert ref["episodes"] == online_data.REFERENCE_EPISODES >= 10
+    assert ref["expert"] > 5 * ref["random"] > 0  # the expert presses the button; random does not
+    assert online_data.task_progress(ref["random"], ref) == 0.0
+    assert online_data.task_progress(ref["expert"], ref) == pytest.approx(100.0)
+    cached = tmp_path / f"{task}__seed0__dense_reference.json"
+    assert json.loads(cached.read_text()) == ref  # computed once ...
+    assert online_data.dense_reference(task, 0, str(tmp_path / "again")) == ref  # ... the same
+    cached.write_text(json.dumps(ref | {"expert": ref["random"] - 1}))
+    with pytest.raises(ValueError, match="must be finite and above random.*computed again"):
+        online_data.dense_reference(task, 0, str(tmp_path))
+    cached.write_text("{not json")
+    with pytest.raises(ValueError, match="is not a dense-return reference"):
+        online_data.dense_reference(task, 0, str(tmp_path))
 
 
 def test_an_unreadable_npz_is_refused_naming_it(tmp_path):
