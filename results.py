@@ -11,8 +11,10 @@ evaluations) over the seeds of ONE configuration, beside the paper's number (`pa
 What makes a cell: runs of the same learner, dataset, reward, K, step budget and resolved
 hyperparameters (the `config` of summary.json, less the fields listed in NOT_RESULT), one run per
 seed. Everything else is left out and named, in one line each, in `tables/excluded.md` and on
-stderr: unreadable or unfinished summaries, NaN scores, a seed found twice, runs of other settings
-than the cell's, and `rebrac_grid.py` runs (their own table is the grid's grid.md).
+stderr: unreadable or unfinished summaries (a summary.json that is no regular file, a FIFO say,
+is unreadable), NaN scores, an algo, dataset or reward that is no name (a path: names become file
+names), a seed found twice, runs of other settings than the cell's, and `rebrac_grid.py` runs
+(their own table is the grid's grid.md).
 
 Totals add the same rows on both sides: per domain, the rows on which every reward in the table has
 a score, beside the paper's sum over those rows ("k of n rows"). A score is bold when it is within
@@ -37,6 +39,8 @@ import hashlib
 import json
 import math
 import os
+import re
+import stat
 import sys
 from collections import defaultdict
 from dataclasses import dataclass
@@ -44,7 +48,7 @@ from pathlib import Path
 
 import numpy as np
 
-from otirl_min import REWARDS
+from otirl_min import ONLINE_REWARDS, REWARDS
 
 ROOT = Path(__file__).resolve().parent
 PAPER = ROOT / "paper" / "scores.csv"
@@ -157,6 +161,17 @@ def config_hash(config: dict) -> str:
 
 
 SCORE_LIMIT = 1e4  # |score| beyond this is no normalized score (or success rate) but a broken file
+STEP_LIMIT = 10**12  # total_steps beyond this is no run but a broken file (it names a table)
+K_LIMIT = 10**6  # n_experts beyond this, the same
+# The names a summary gives that reach a file name (tables/<algo>_<budget>.md, figures/<algo>_*.png)
+# or a table's rows and columns: a summary is data, so they are checked, never written as they
+# come. A learner is lowercase letters, digits, '.' and '-' (no '_', which joins a table's name to
+# its K and budget; no path separator; no leading dot; no upper case, which a case-insensitive
+# file system would merge); a dataset id is such parts (any case) with at most two '/' (Minari's
+# ids); a reward is one the labelers know.
+LEARNER_NAME = re.compile(r"[a-z0-9][a-z0-9.-]{0,63}")
+DATASET_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}(/[A-Za-z0-9][A-Za-z0-9._-]{0,63}){0,2}")
+KNOWN_REWARDS = (*REWARDS, *(r for r in ONLINE_REWARDS if r not in REWARDS))
 
 
 def is_int(v) -> bool:
@@ -173,8 +188,13 @@ def bad_field(s: dict) -> str | None:
     for key in ("total_steps", "steps", "seed"):
         if not is_int(s.get(key)) or s[key] < 0:
             return f"{key} is {s.get(key)!r}, not an integer >= 0"
+    if s["total_steps"] > STEP_LIMIT:
+        return f"total_steps is beyond {STEP_LIMIT:.0e}"
     if not isinstance(s.get("config", {}), dict):
         return "config is not a JSON object"
+    k = s.get("config", {}).get("n_experts", 1)
+    if not is_int(k) or not 1 <= k <= K_LIMIT:
+        return f"config n_experts is {shown(k)}, not an integer in [1, {K_LIMIT:.0e}]"
     history = s.get("normalized_scores") or []
     if not isinstance(history, list) or not all(
         isinstance(h, dict) and is_int(h.get("step")) and is_score(h.get("normalized_score"))
@@ -186,15 +206,56 @@ def bad_field(s: dict) -> str | None:
     return None
 
 
+def shown(v) -> str:
+    """A value from a file, in a message: its repr, cut at 60 characters."""
+    text = repr(v)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def bad_name(s: dict) -> str | None:
+    """Why a summary's algo, env or reward cannot name a table, a figure, a row or a column."""
+    checks = (
+        ("algo", lambda v: LEARNER_NAME.fullmatch(v), "lowercase letters, digits, '.' and '-'"),
+        ("env", lambda v: DATASET_ID.fullmatch(v), "a dataset or task id"),
+        ("reward", lambda v: v in KNOWN_REWARDS, f"one of {', '.join(KNOWN_REWARDS)}"),
+    )
+    for key, fits, what in checks:
+        v = s.get(key)
+        if not isinstance(v, str) or not fits(v):
+            return f"{key} is {shown(v)}, not {what}"
+    return None
+
+
+KINDS = {stat.S_ISDIR: "a folder", stat.S_ISFIFO: "a FIFO", stat.S_ISCHR: "a character device"}
+KINDS |= {stat.S_ISBLK: "a block device", stat.S_ISSOCK: "a socket"}
+
+
+def read_regular(path: Path) -> str:
+    """The text of a regular file; anything else (a FIFO, whose read blocks until a writer comes,
+    a device, a folder) is a ValueError. Opened without blocking, then checked: no race."""
+    fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+    try:
+        mode = os.fstat(fd).st_mode
+        if not stat.S_ISREG(mode):
+            kind = next((name for test, name in KINDS.items() if test(mode)), "another kind")
+            raise ValueError(f"{kind}, not a regular file")
+        with os.fdopen(fd, "rb", closefd=False) as f:
+            return f.read().decode()
+    finally:
+        os.close(fd)
+
+
 def read_run(path: Path, out: Path) -> tuple[Run | None, str | None]:
     """One summary.json -> (the run, why it is left out); an unreadable file gives no run."""
     folder = str(path.parent.relative_to(out))
     try:
-        s = json.loads(path.read_text())
+        s = json.loads(read_regular(path))
         if not isinstance(s, dict):
             raise TypeError("not a JSON object")
         if (why := bad_field(s)) is not None:
             return None, f"unreadable summary.json ({why})"
+        if (why := bad_name(s)) is not None:
+            return None, f"a name results.py does not write ({why})"
         config, steps = s.get("config", {}), int(s["total_steps"])
         run = Run(
             folder,
@@ -454,19 +515,43 @@ def atomic_write(path: Path, text: str) -> None:
     write_atomically(path, lambda tmp: tmp.write_text(text))
 
 
+# A write that fails for the place, not the code: one line naming the path (a UsageError).
+NO_SPACE = "no space left on its device"
+CANNOT_WRITE = {errno.ENOSPC: NO_SPACE, errno.EDQUOT: NO_SPACE}
+CANNOT_WRITE[errno.EROFS] = (
+    "its file system is read-only (copy the folder to a writable place and run results.py --out "
+    "there)"
+)
+
+
+def one_line_write_errors(path: Path, action):
+    """action(); a full disk or a read-only file system at path is a UsageError."""
+    try:
+        return action()
+    except OSError as e:
+        if e.errno in CANNOT_WRITE:
+            raise UsageError(f"cannot write {path}: {CANNOT_WRITE[e.errno]}") from e
+        raise
+
+
+def make_folder(folder: Path) -> None:
+    one_line_write_errors(folder, lambda: folder.mkdir(parents=True, exist_ok=True))
+
+
 def write_atomically(path: Path, write) -> None:
     """write(tmp), then rename onto path; a full disk is one line; no temporary is left behind."""
-    path.parent.mkdir(parents=True, exist_ok=True)
+    make_folder(path.parent)
     tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
-    try:
+
+    def write_then_rename() -> None:
         write(tmp)
         os.replace(tmp, path)
-    except OSError as e:
-        if e.errno in (errno.ENOSPC, errno.EDQUOT):
-            raise UsageError(f"cannot write {path}: no space left on its device") from e
-        raise
+
+    try:
+        one_line_write_errors(path, write_then_rename)
     finally:
-        tmp.unlink(missing_ok=True)
+        if os.path.lexists(tmp):  # (unlink fails on a read-only file system, missing file or not)
+            tmp.unlink()
 
 
 def tables(runs: list[Run], excluded: list, paper: dict) -> list[Table]:
@@ -908,7 +993,7 @@ def write_figures(out: Path, all_tables: list[Table], runs: list[Run]) -> list[P
     import matplotlib.pyplot as plt
 
     folder, written = out / "figures", []
-    folder.mkdir(parents=True, exist_ok=True)
+    make_folder(folder)
     for t in all_tables:
         if t.k == 1 and t.totals:
             written.append(_bars(plt, folder, t))

@@ -3,8 +3,13 @@ left out by name, names outside the paper, and the tables rebuilt byte for byte.
 
 from __future__ import annotations
 
+import builtins
 import csv
+import errno
+import io
 import json
+import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -177,6 +182,143 @@ def test_summaries_of_the_wrong_types_or_ranges_are_left_out_by_name(tmp_path, c
     (out / "tables").write_text("a user's file")
     with pytest.raises(results.UsageError, match="tables is a file: results.py writes a folder"):
         results.main(["--out", str(out)])
+
+
+def test_names_from_summaries_are_checked_before_they_name_a_file(tmp_path, capsys):
+    """An algo, env, reward, K or budget that is no name (a path, '|', '_', a huge number) leaves
+    its run out by name: every table and figure stays inside --out/tables and --out/figures."""
+    out = tmp_path / "r"
+    fixture_summary(out, "iql", "hopper-medium-v2", "ot", 0, [30.0] * 4)
+    odd = {
+        1: ("algo", "../../x"),
+        2: ("algo", str(tmp_path / "abs")),
+        3: ("algo", "iql_K5"),  # would be the file of iql at K = 5
+        4: ("algo", "IQL"),  # iql's files on a case-insensitive file system
+        5: ("env", "../hopper-medium-v2"),
+        6: ("env", "hopper|medium-v2"),
+        7: ("reward", "ot|x"),
+        8: ("reward", "../y"),
+        9: ("n_experts", 10**200),
+        10: ("total_steps", 10**200),
+    }
+    for seed, (key, value) in odd.items():
+        path = fixture_summary(out, "iql", "hopper-medium-v2", "ot", seed, [1.0] * 4)
+        s = json.loads((path / "summary.json").read_text())
+        if key == "n_experts":
+            s["config"][key] = value
+        else:
+            s[key] = value
+            s["steps"] = value if key == "total_steps" else s["steps"]
+        (path / "summary.json").write_text(json.dumps(s))
+    results.main(["--out", str(out)])
+    outside = [p for p in tmp_path.rglob("*") if p != out and not p.is_relative_to(out)]
+    assert outside == []
+    made = {p.parent.name for p in out.rglob("*") if p.is_file() and p.name != "summary.json"}
+    assert made == {"tables", "figures"}
+    assert {p.name.split("_")[0] for p in (out / "figures").iterdir()} == {"iql"}
+    table = (out / "tables" / "iql_4k.md").read_text()
+    assert table_row(table, "hopper-medium")[2] == "**30.0 ± n/a (1)**"  # seed 0 alone
+    err = capsys.readouterr().err
+    for seed, (key, _) in odd.items():
+        head = f"left out {out / f'hopper-medium-v2__iql__ot__{seed}'}: "
+        line = next(x for x in err.splitlines() if x.startswith(f"results.py: {head}"))
+        kind = "a name results.py does not write"
+        kind = "unreadable summary.json" if key in ("n_experts", "total_steps") else kind
+        assert line.split(head)[1].startswith(f"{kind} (") and f"{key} is " in line
+    assert "algo is '../../x', not lowercase letters, digits, '.' and '-'" in err
+    assert "reward is 'ot|x', not one of oracle, ot, temporalOT, segMatch, minDist, segW" in err
+    assert "env is 'hopper|medium-v2', not a dataset or task id" in err
+    assert "total_steps is beyond 1e+12" in err and "config n_experts is 1000000000" in err
+
+
+def test_a_summary_that_is_no_regular_file_is_left_out_and_blocks_nothing(tmp_path, capsys):
+    """A FIFO named summary.json blocked results.py forever (a read waits for a writer): a FIFO,
+    a device or a folder is left out by name."""
+    out = tmp_path / "r"
+    fixture_summary(out, "iql", "hopper-medium-v2", "ot", 0, [30.0] * 4)
+    fifo, device, folder = (out / f"hopper-medium-v2__iql__ot__{seed}" for seed in (1, 2, 3))
+    for d in (fifo, device, folder):
+        d.mkdir()
+    os.mkfifo(fifo / "summary.json")
+    (device / "summary.json").symlink_to(os.devnull)
+    (folder / "summary.json").mkdir()
+
+    def blocked(*_):
+        pytest.fail("results.py blocked reading a FIFO")
+
+    previous = signal.signal(signal.SIGALRM, blocked)
+    signal.alarm(60)
+    try:
+        results.main(["--out", str(out), "--no-figures"])
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, previous)
+    table = (out / "tables" / "iql_4k.md").read_text()
+    assert table_row(table, "hopper-medium")[2] == "**30.0 ± n/a (1)**"
+    err = capsys.readouterr().err
+    why = "unreadable summary.json (ValueError: {}, not a regular file)"
+    assert f"left out {fifo}: " + why.format("a FIFO") in err
+    assert f"left out {device}: " + why.format("a character device") in err
+    assert f"left out {folder}: " + why.format("a folder") in err
+
+
+def read_only(monkeypatch, root: Path) -> None:
+    """Writes under root fail as on a read-only mount (EROFS): opening for writing, making a
+    folder (an existing one: EEXIST first, as Linux checks), renaming, unlinking (even a missing
+    file). Reading is left alone."""
+
+    def under(path) -> bool:
+        return isinstance(path, str | os.PathLike) and Path(path).resolve().is_relative_to(root)
+
+    def refuse(path):
+        raise OSError(errno.EROFS, os.strerror(errno.EROFS), str(path))
+
+    real_open = io.open
+
+    def fake_open(file, mode="r", *args, **kwargs):
+        if set(mode) & set("wax+") and under(file):
+            refuse(file)
+        return real_open(file, mode, *args, **kwargs)
+
+    def fake_mkdir(path, *args, real=os.mkdir, **kwargs):
+        if under(path) and not os.path.exists(path):
+            refuse(path)
+        return real(path, *args, **kwargs)
+
+    def deny(real):
+        def fake(*paths, **kwargs):
+            for path in paths:
+                if under(path):
+                    refuse(path)
+            return real(*paths, **kwargs)
+
+        return fake
+
+    monkeypatch.setattr(io, "open", fake_open)
+    monkeypatch.setattr(builtins, "open", fake_open)
+    monkeypatch.setattr(os, "mkdir", fake_mkdir)
+    for name in ("replace", "rename", "unlink"):
+        monkeypatch.setattr(os, name, deny(getattr(os, name)))
+
+
+@pytest.mark.parametrize("where", ["fresh", "rerun", "figures"])
+def test_a_read_only_file_system_is_one_line_naming_the_path(tmp_path, monkeypatch, where):
+    """--out on a read-only file system (a fresh folder, one with tables already, or figures/ read-
+    only alone): a UsageError naming the path and "read-only" (exit 2), not an OSError."""
+    out = tmp_path / "r"
+    for seed in range(2):
+        fixture_summary(out, "iql", "hopper-medium-v2", "ot", seed, [10.0 + seed] * 4)
+    if where != "fresh":
+        results.main(["--out", str(out)])
+    sub = "figures" if where == "figures" else "tables"
+    root = (out / "figures" if where == "figures" else out).resolve()
+    read_only(monkeypatch, root)
+    with pytest.raises(results.UsageError) as e:
+        results.main(["--out", str(out)])
+    message = str(e.value)
+    assert "\n" not in message and "its file system is read-only" in message
+    assert message.startswith(f"cannot write {out / sub}")
+    assert not [p for p in out.rglob("*.tmp")]
 
 
 def test_names_outside_the_paper_get_their_own_rows_and_columns(tmp_path):
