@@ -11,8 +11,8 @@
 # Every job line is checked first (run_plan.py: a bad value stops everything, exit 2). Runs finished
 # with the same settings are skipped, started ones resume (--resume), a folder holding a run of
 # other settings is named and left alone; a failed run is reported at the end with its log's last
-# line and does not stop the others; Ctrl-C stops the runs this script started. Each invocation
-# logs to its own <out>/logs/<time>/ (a SLURM array reads its own, unchanging job list there).
+# line and does not stop the others; Ctrl-C or a closed terminal (SIGHUP) stops the runs this script
+# started. Each invocation logs to its own <out>/logs/<time>/ (a SLURM array: its own, fixed list).
 set -uo pipefail
 cd "$(dirname "$0")"
 ROOT=$(pwd)
@@ -27,8 +27,8 @@ usage() {
 Flags: --suite {offline,online,experts,all,cpu-repro}
   --algo {iql,rebrac,rebrac-tuned,td3bc,drqv2}[,...]
   --envs LIST (ids or mujoco, adroit, antmaze, metaworld, local) --rewards LIST --seeds N
-  --steps N --experts 1,5,10,20 --metric {cosine,euclidean} (offline) --obs {state,pixels}
-  (online) --out DIR --jobs N --dry-run --launcher {local,slurm}
+  --steps N --experts 1,5,10,20 (each K 1 to 20) --metric {cosine,euclidean} (offline)
+  --obs {state,pixels} (online) --out DIR --jobs N --dry-run --launcher {local,slurm}
   --stack-seeds (IQL: all seeds of a cell in one process, iql.py --seeds)
   --overwrite (replace runs of other settings in the asked folders; default: left alone, exit 1)
   --compile (IQL: torch.compile the losses, ~10% faster after ~1 min; needs a C++ compiler)
@@ -48,7 +48,10 @@ while [ $# -gt 0 ]; do
     --suite|--algo|--envs|--rewards|--seeds|--steps|--experts|--metric|--obs|--out|--jobs|\
     --launcher|--partition|--time|--cpus-per-task|--mem|--gres|--eval-every|--eval-episodes)
       [ $# -ge 2 ] || die "$1 needs a value"
-      [ -n "${2//,/}" ] || die "$1 needs a value, got '$2'" ;;
+      [ -n "${2//,/}" ] || die "$1 needs a value, got '$2'"
+      # a newline would split a job line or end the #SBATCH block: shown escaped, on one line
+      [[ "$2" != *[[:cntrl:]]* ]] \
+        || die "$1 holds a control character ($(printf %q "$2")): give it without one" ;;
   esac
   case "$1" in
     --suite) SUITE=$2 SUITE_SET=1; shift ;;
@@ -123,9 +126,23 @@ case "$LAUNCHER" in local|slurm) ;; *) die "--launcher must be local or slurm" ;
 [ "$LAUNCHER" = local ] || [[ "$OUT$ROOT" != *[[:space:]]* ]] \
   || die "--launcher slurm: --out and the checkout's path must hold no spaces (#SBATCH lines" \
     "cannot quote them); got '$OUT'"
+[[ "$PYTHON" != *[[:cntrl:]]* ]] \
+  || die "\$PYTHON holds a control character ($(printf %q "$PYTHON")): give it without one"
 case "$METRIC" in ""|cosine|euclidean) ;; *) die "--metric must be cosine or euclidean" ;; esac
 case "$OBS" in ""|state|pixels) ;; *) die "--obs must be state or pixels" ;; esac
 check_int --jobs "$JOBS"
+check_int --cpus-per-task "$CPUS"
+# the SLURM flags in SLURM's own forms: no value can end the #SBATCH block or run in the script
+slurm_time='^(([0-9]+-)?[0-9]+(:[0-9]+){0,2}|INFINITE|UNLIMITED)$'  # M, M:S, H:M:S, D-H[:M[:S]]
+[[ -z "$PARTITION" || "$PARTITION" =~ ^[A-Za-z0-9_.,-]+$ ]] \
+  || die "--partition must be a name (or names, comma-separated) of [A-Za-z0-9_.,-]," \
+    "got '$PARTITION'"
+[[ -z "$TIME" || "$TIME" =~ $slurm_time ]] \
+  || die "--time must be SLURM's MM, MM:SS, HH:MM:SS, D-HH, D-HH:MM or D-HH:MM:SS, got '$TIME'"
+[[ -z "$MEM" || "$MEM" =~ ^[0-9]+[KMGTkmgt]?$ ]] \
+  || die "--mem must be a size such as 8G, 500M or 8000 (MB), got '$MEM'"
+[[ -z "$GRES" || "$GRES" =~ ^[A-Za-z0-9_.,:-]+$ ]] \
+  || die "--gres must be SLURM's name[:type][:count][,...] (such as gpu:1), got '$GRES'"
 for flag in SEEDS STEPS EVAL_EVERY EVAL_EPISODES; do
   name=${flag,,}
   [ -z "${!flag}" ] || check_int "--${name//_/-}" "${!flag}"
@@ -136,6 +153,9 @@ done
 seen=","
 for k in ${EXPERTS//,/ }; do
   check_int "--experts (each K)" "$k"
+  [ "${#k}" -le 2 ] && [ "$k" -le 20 ] || die "--experts: K = $k is over 20, Fig. 4's largest" \
+    "(the Adroit human sets hold 25 trajectories); a larger K on a larger dataset: iql.py or" \
+    "rebrac.py --n-experts"
   [[ "$seen" != *",$k,"* ]] || die "--experts lists K = $k twice"
   seen+="$k,"
 done
@@ -203,6 +223,14 @@ if [ "$SUITE" = cpu-repro ]; then  # the reduced-budget reproduction on this pro
   SEEDS=${SEEDS:-3} STEPS=${STEPS:-100000} STACK=1 COMPILE=1
   EVAL_EVERY=${EVAL_EVERY:-10000} EVAL_EPISODES=${EVAL_EPISODES:-10}
 fi
+
+# --out, or the first of its parents that exists, must be a folder (a file there: nothing could run)
+up=$OUT
+while [ ! -e "$up" ] && [ ! -L "$up" ] && [ "$(dirname "$up")" != "$up" ]; do
+  up=$(dirname "$up")
+done
+[ ! -e "$up" ] || [ -d "$up" ] || die "--out $OUT: $up is a file, not a folder: name another" \
+  "--out (or move the file away)"
 
 # ----- the candidate job list: one command per line (run_plan.py then skips or resumes) -----
 out_dir() {  # experts -> the --out of a run: Table 4's and K > 1 runs beside, not over, the rest
@@ -407,11 +435,12 @@ sbatch_script() {  # job-list path [file to count] -> the sbatch script of one a
 }
 
 CHILDREN=()
-stop_children() {
+stop_children() {  # exit status: 130 (Ctrl-C, SIGTERM) or 129 (SIGHUP: a closed terminal)
+  trap '' PIPE  # a dropped ssh: the message below must not end this script before the kills
   echo "run_all.sh: interrupted, stopping ${#CHILDREN[@]} run(s)" >&2
   for pid in "${CHILDREN[@]}"; do kill -- "-$pid" 2>/dev/null || kill "$pid" 2>/dev/null; done
   wait
-  exit 130
+  exit "${1:-130}"
 }
 
 run_local() {  # job-list file: at most $JOBS runs at once, one thread each
@@ -419,6 +448,7 @@ run_local() {  # job-list file: at most $JOBS runs at once, one thread each
   logs=$(dirname "$list") status=$(dirname "$list")/status.txt
   : > "$status"
   trap stop_children INT TERM
+  trap 'stop_children 129' HUP
   while IFS= read -r line; do
     while [ "$(jobs -rp | wc -l)" -ge "$JOBS" ]; do wait -n; done
     i=$((i + 1))
@@ -430,7 +460,7 @@ run_local() {  # job-list file: at most $JOBS runs at once, one thread each
     CHILDREN+=($!)
   done < "$list"
   wait
-  trap - INT TERM
+  trap - INT TERM HUP
   report "$status"
 }
 

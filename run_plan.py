@@ -126,7 +126,12 @@ def plan(line: str, modules: dict, overwrite: bool = False) -> tuple[list[str], 
     """One job line -> (the lines to run, the notes to print, the runs of other settings left
     alone). A stacked line runs its unfinished seeds only: the started ones resumed together,
     the new ones together; with `overwrite`, folders of other settings are replaced."""
-    tokens = shlex.split(line)
+    try:  # run_all.sh refuses newlines in its values; a line split by one still ends here
+        tokens = shlex.split(line)
+    except ValueError as e:
+        raise PlanError(f"cannot read the job line {line!r} ({e})") from e
+    if len(tokens) < 2:
+        raise PlanError(f"not a job line (python <learner>.py --flag value ...): {line!r}")
     script = Path(tokens[1]).stem
     if script not in LEARNERS:
         raise PlanError(f"not a learner: {tokens[1]}")

@@ -5,6 +5,7 @@ others, Ctrl-C, immutable SLURM job lists and --quick end to end (tables: tests/
 from __future__ import annotations
 
 import dataclasses
+import fcntl
 import json
 import os
 import signal
@@ -164,6 +165,15 @@ def test_dry_run_slurm_shows_the_array_script(tmp_path):
         (["--stack-seeds", "--algo", "td3bc"], "--stack-seeds is for IQL lines"),
         (["--suite", "online", "--compile"], "--compile is for IQL lines"),
         (["--suite", "cpu-repro", "--algo", "rebrac"], "--suite cpu-repro fixes its learners"),
+        (["--suite", "experts", "--experts", "1,5000"], "--experts: K = 5000 is over 20"),
+        (["--out", "r\nx"], "--out holds a control character ($'r\\nx')"),
+        (["--partition", "cpu\ntouch X"], "--partition holds a control character"),
+        (["--launcher", "slurm", "--partition", "cpu;touch X"], "--partition must be a name"),
+        (["--launcher", "slurm", "--time", "12h"], "--time must be SLURM's MM, MM:SS"),
+        (["--launcher", "slurm", "--time", "1:02:03:04"], "--time must be SLURM's"),
+        (["--launcher", "slurm", "--cpus-per-task", "abc"], "--cpus-per-task must be an integer"),
+        (["--launcher", "slurm", "--mem", "8 GB"], "--mem must be a size"),
+        (["--launcher", "slurm", "--gres", "gpu:1;x"], "--gres must be SLURM's"),
     ],
 )
 def test_bad_flags(flags, message, tmp_path):
@@ -171,6 +181,56 @@ def test_bad_flags(flags, message, tmp_path):
     assert res.returncode == 2 and message in res.stderr and res.stdout == "", res.stderr
     assert len(res.stderr.strip().splitlines()) == 1 and "Traceback" not in res.stderr
     assert not (tmp_path / "r").exists()
+
+
+def test_slurm_flags_in_slurms_forms_pass(tmp_path):
+    """Every form of --time SLURM reads, partition lists, sizes and GRES pass the checks (the
+    --seeds 0 after them is the first error)."""
+    for time_ in ("30", "30:00", "12:00:00", "2-12", "2-12:30", "2-12:30:00"):
+        res = run_all("--dry-run", "--launcher", "slurm", "--partition", "cpu,gpu.x_1-a",
+                      "--time", time_, "--mem", "8G", "--gres", "gpu:a100:2",
+                      "--cpus-per-task", "4", "--seeds", "0")  # fmt: skip
+        assert "--seeds must be" in res.stderr, (time_, res.stderr)
+
+
+def test_a_slurm_flag_cannot_add_lines_to_the_script(tmp_path):
+    """--partition $'cpu\\ntouch X' would be a command of the array script, and end its #SBATCH
+    block: refused in one line before anything is written or submitted."""
+    bin_ = tmp_path / "bin"
+    bin_.mkdir()
+    (bin_ / "sbatch").write_text(f"#!/usr/bin/env bash\ntouch {tmp_path}/submitted\n")
+    (bin_ / "sbatch").chmod(0o755)
+    out, env = tmp_path / "r", {"PATH": f"{bin_}:{os.environ['PATH']}"}
+    for flag, value in (("--partition", "cpu\ntouch X"), ("--cpus-per-task", "abc")):
+        res = run_all("--launcher", "slurm", "--envs", "hopper-medium-v2", "--rewards", "oracle",
+                      "--seeds", "1", flag, value, "--out", str(out), env=env)  # fmt: skip
+        assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1, res.stderr
+        assert flag in res.stderr and "Traceback" not in res.stderr
+        assert not out.exists() and not (tmp_path / "submitted").exists()
+
+
+def test_an_out_that_is_a_file_is_refused(tmp_path):
+    """A regular file as --out (or above it): one line, exit 2, nothing run, the file kept."""
+    stub = fake_python(tmp_path, f"touch {tmp_path}/ran")
+    file = tmp_path / "notes.txt"
+    file.write_text("mine")
+    for out in (file, file / "sub"):
+        res = run_all("--envs", "hopper-medium-v2", "--rewards", "oracle", "--seeds", "1",
+                      "--out", str(out), env={"PYTHON": stub})  # fmt: skip
+        err = res.stderr.strip().splitlines()
+        assert res.returncode == 2 and len(err) == 1 and "finished" not in res.stderr, err
+        assert f"{file} is a file, not a folder" in err[0]
+        assert file.read_text() == "mine" and not (tmp_path / "ran").exists()
+
+
+def test_run_plan_reads_a_broken_line_as_one_line_error():
+    """A job line split by a newline (an unclosed quote): one line each, exit 2, no traceback."""
+    broken = "python iql.py --env hopper-medium-v2 --out 'a\nb' --threads 1\n"
+    res = subprocess.run([sys.executable, "run_plan.py"], input=broken, capture_output=True,
+                         text=True, cwd=ROOT, timeout=120)  # fmt: skip
+    err = res.stderr.strip().splitlines()
+    assert res.returncode == 2 and res.stdout == "" and "Traceback" not in res.stderr, res.stderr
+    assert len(err) == 2 and all("No closing quotation" in line for line in err)
 
 
 def test_cpu_repro_suite_runs_its_blocks_in_the_protocols_order(tmp_path):
@@ -381,6 +441,51 @@ def test_ctrl_c_stops_the_runs_it_started(tmp_path):
     assert proc.wait(timeout=30) == 130
     time.sleep(0.2)
     assert not any(alive(pid) for pid in children)
+
+
+HOLDER = """import fcntl, os, sys, time
+lock = open(sys.argv[1], "a")
+fcntl.flock(lock, fcntl.LOCK_EX)  # as bookkeeping.claim_run_dir holds a run folder
+open(os.path.join(sys.argv[2], str(os.getpid())), "w").close()
+time.sleep(300)
+"""
+
+
+def hup_default() -> None:
+    signal.signal(signal.SIGHUP, signal.SIG_DFL)
+
+
+def test_a_closed_terminal_stops_the_runs_it_started(tmp_path):
+    """SIGHUP (a closed terminal, a dropped ssh) stops the runs as Ctrl-C does: exit 129, the
+    learner gone and its lock released."""
+    pids, lock, holder = tmp_path / "pids", tmp_path / ".lock", tmp_path / "holder.py"
+    pids.mkdir()
+    holder.write_text(HOLDER)
+    stub = fake_python(tmp_path, f"exec {sys.executable} {holder} {lock} {pids}")
+    cmd = ["bash", str(ROOT / "run_all.sh"), "--envs", "hopper-medium-v2", "--rewards", "oracle",
+           "--seeds", "1", "--out", str(tmp_path / "r")]  # fmt: skip
+    # SIGHUP not ignored (a pytest under nohup): a shell that starts with it ignored cannot trap it
+    proc = subprocess.Popen(cmd, env={**os.environ, "PYTHON": stub}, stderr=subprocess.PIPE,
+                            text=True, preexec_fn=hup_default)  # fmt: skip
+    deadline = time.time() + 60
+    while not list(pids.iterdir()) and time.time() < deadline:
+        time.sleep(0.05)
+    children = [int(p.name) for p in pids.iterdir()]
+    try:
+        assert len(children) == 1
+        proc.send_signal(signal.SIGHUP)
+        assert proc.wait(timeout=30) == 129
+        time.sleep(0.2)
+        assert not any(alive(pid) for pid in children)
+        with open(lock, "a") as f:  # free: taken at once
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    finally:
+        for pid in children:  # on failure, the learner this test started
+            if alive(pid):
+                os.kill(pid, signal.SIGKILL)
+        if proc.poll() is None:
+            proc.kill()
+        proc.communicate()
 
 
 def alive(pid: int) -> bool:
