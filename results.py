@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import errno
 import hashlib
 import json
@@ -171,7 +172,9 @@ K_LIMIT = 10**6  # n_experts beyond this, the same
 # ids); a reward is one the labelers know.
 LEARNER_NAME = re.compile(r"[a-z0-9][a-z0-9.-]{0,63}")
 DATASET_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}(/[A-Za-z0-9][A-Za-z0-9._-]{0,63}){0,2}")
-KNOWN_REWARDS = (*REWARDS, *(r for r in ONLINE_REWARDS if r not in REWARDS))
+# drqv2's --reward dense: MetaWorld's dense reward, a capacity reference (its own column)
+TRUE_ONLINE = ("dense",)
+KNOWN_REWARDS = (*REWARDS, *(r for r in ONLINE_REWARDS if r not in REWARDS), *TRUE_ONLINE)
 
 
 def is_int(v) -> bool:
@@ -586,7 +589,8 @@ MARGIN = BOLD_POINTS
 MIN_SEEDS = 3  # fewer seeds per cell: every verdict is "cannot tell" (1 seed: a point interval)
 LABELERS = REWARDS[1:]  # the IRL labelers
 NAMES = {"oracle": "oracle", "ot": "OT", "temporalOT": "TemporalOT", "segMatch": "Seg-match"}
-NAMES["minDist"] = "Min-Dist"
+NAMES |= {"minDist": "Min-Dist", "segWindow": "Seg-window", "dense": "dense (MetaWorld's)"}
+ORDER = [*METHODS, *(r for r in KNOWN_REWARDS if r not in METHODS)]  # rows: the paper's first
 
 
 def cell_scores(runs: list[Run], table: tuple) -> dict[tuple[str, str], list[float]]:
@@ -672,6 +676,60 @@ def mean_difference(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return np.array([np.mean(x) - np.mean(y)])
 
 
+def per_seed_means(x: np.ndarray) -> np.ndarray:
+    """(seeds, datasets) scores -> each seed's mean over the datasets."""
+    return x.mean(axis=1)
+
+
+def t_interval(x: np.ndarray) -> Estimate:
+    """The mean of per-seed means and its 95% one-sample t interval (a point for no spread)."""
+    from scipy import stats
+
+    m = per_seed_means(x)
+    if len(m) < 2 or np.ptp(m) == 0:
+        return Estimate(float(m.mean()), float(m.mean()), float(m.mean()))
+    ci = stats.ttest_1samp(m, 0.0).confidence_interval(0.95)
+    return Estimate(float(m.mean()), float(ci.low), float(ci.high))
+
+
+def welch(x: np.ndarray, y: np.ndarray) -> Estimate:
+    """mean(X) - mean(Y) of per-seed means and its 95% Welch t interval (a point for no spread)."""
+    from scipy import stats
+
+    a, b = per_seed_means(x), per_seed_means(y)
+    d = float(a.mean() - b.mean())
+    if min(len(a), len(b)) < 2 or np.ptp(a) == np.ptp(b) == 0:
+        return Estimate(d, d, d)
+    ci = stats.ttest_ind(a, b, equal_var=False).confidence_interval(0.95)
+    return Estimate(d, float(ci.low), float(ci.high))
+
+
+@dataclass(frozen=True)
+class Reading:
+    """How the intervals that the claims' rules read are made. BOOTSTRAP is the rule's: rliable's
+    stratified bootstrap over (dataset, seed) runs, "X beats Y" as P(X > Y) against 0.5.
+    SEED_LEVEL is a second opinion, not the rule: a seed's mean over the datasets is one value,
+    95% t intervals (Welch's for two rewards), "X beats Y" as mean(X) - mean(Y) against 0."""
+
+    name: str
+    mean: object  # (seeds, datasets) -> Estimate
+    improvement: object  # x, y -> Estimate
+    difference: object  # x, y -> Estimate
+    chance: float  # the improvement at which X and Y are even
+    beats: str  # how the improvement reads, of {x} and {y}
+
+
+BOOTSTRAP = Reading(
+    "bootstrap",
+    lambda x: estimate(x, aggregate_mean),
+    lambda x, y: estimate((x, y), probability_of_improvement),
+    lambda x, y: estimate((x, y), mean_difference),
+    0.5,
+    "P({x} > {y})",
+)
+SEED_LEVEL = Reading("seed level", t_interval, welch, welch, 0.0, "mean({x}) − mean({y})")
+
+
 @dataclass
 class Statistics:
     """One table's aggregates: per reward over all its (dataset, seed) runs, and per dataset."""
@@ -682,19 +740,24 @@ class Statistics:
     seeds: dict[str, int]  # reward -> the seeds per dataset used (the fewest any cell has)
     mean: dict[str, Estimate]
     iqm: dict[str, Estimate]
-    improvement: dict[tuple[str, str], Estimate]  # (X, Y) -> P(X > Y)
+    improvement: dict[tuple[str, str], Estimate]  # (X, Y) -> P(X > Y) (the reading's)
     difference: dict[tuple[str, str], Estimate]  # (X, Y) -> mean(X) - mean(Y), all datasets
     per_dataset: dict[tuple[str, str, str], Estimate]  # (env, X, Y) -> mean(X) - mean(Y)
+    reading: Reading = BOOTSTRAP
 
 
-def statistics(t: Table, runs: list[Run]) -> Statistics:
+def statistics(t: Table, runs: list[Run], reading: Reading = BOOTSTRAP, full: bool = True):
+    """The table's Statistics; full: with the IQM and the per-dataset differences (the bootstrap's
+    tables), else only what the claims read."""
     cells = cell_scores(runs, (t.learner, t.k, t.steps))
     present = [m for m in METHODS if any(r == m for _, r in cells)]
-    st = Statistics(t, {}, {}, {}, {}, {}, {}, {}, {})
+    st = Statistics(t, {}, {}, {}, {}, {}, {}, {}, {}, reading)
     for m in present:
         envs, x = score_matrices(cells, (m,))
         st.envs[m], st.runs[m], st.seeds[m] = envs, x[m].size, x[m].shape[0]
-        st.mean[m], st.iqm[m] = estimate(x[m], aggregate_mean), estimate(x[m], aggregate_iqm)
+        st.mean[m] = reading.mean(x[m])
+        if full:
+            st.iqm[m] = estimate(x[m], aggregate_iqm)
     for base in ("ot", "oracle"):
         for m in present:
             if m == base or base not in present or m not in LABELERS:
@@ -702,20 +765,20 @@ def statistics(t: Table, runs: list[Run]) -> Statistics:
             envs, x = score_matrices(cells, (m, base))
             if not envs:
                 continue
-            st.improvement[(m, base)] = estimate((x[m], x[base]), probability_of_improvement)
-            st.difference[(m, base)] = estimate((x[m], x[base]), mean_difference)
-            for i, env in enumerate(envs):
+            st.improvement[(m, base)] = reading.improvement(x[m], x[base])
+            st.difference[(m, base)] = reading.difference(x[m], x[base])
+            for i, env in enumerate(envs if full else ()):
                 pair = (x[m][:, i : i + 1], x[base][:, i : i + 1])
                 st.per_dataset[(env, m, base)] = estimate(pair, mean_difference)
     for m in LABELERS:  # claim 1: Seg-match against every other labeler
         if m != "segMatch" and {m, "segMatch"} <= set(present):
             envs, x = score_matrices(cells, ("segMatch", m))
             if envs:
-                st.difference[("segMatch", m)] = estimate((x["segMatch"], x[m]), mean_difference)
+                st.difference[("segMatch", m)] = reading.difference(x["segMatch"], x[m])
     return st
 
 
-def k_differences(k1: Table, kn: Table, runs: list[Run]) -> dict[str, Estimate]:
+def k_differences(k1: Table, kn: Table, runs: list[Run], reading: Reading = BOOTSTRAP):
     """reward -> mean(K = n) - mean(K = 1) over the datasets run at both K (Fig. 4's claim)."""
     one, many = (cell_scores(runs, (t.learner, t.k, t.steps)) for t in (k1, kn))
     out = {}
@@ -725,7 +788,7 @@ def k_differences(k1: Table, kn: Table, runs: list[Run]) -> dict[str, Estimate]:
             n = min(min(len(one[(e, m)]), len(many[(e, m)])) for e in envs)
             x = np.array([[many[(e, m)][i] for e in envs] for i in range(n)])
             y = np.array([[one[(e, m)][i] for e in envs] for i in range(n)])
-            out[m] = estimate((x, y), mean_difference)
+            out[m] = reading.difference(x, y)
     return out
 
 
@@ -752,6 +815,10 @@ def decide(good: bool, bad: bool) -> str:
     return REPRODUCES if good else DOES_NOT if bad else CANNOT_TELL
 
 
+def beats(st: Statistics, x: str, y: str) -> str:
+    return st.reading.beats.format(x=x, y=y)
+
+
 def claim_1(st: Statistics) -> tuple[str, str] | None:
     """Seg-match is the best or competitive: for every other labeler Y, the interval of
     mean(Seg-match) - mean(Y) lies above -MARGIN; does not if one lies below -MARGIN."""
@@ -764,11 +831,12 @@ def claim_1(st: Statistics) -> tuple[str, str] | None:
 
 
 def claim_2(st: Statistics) -> tuple[str, str] | None:
-    """Min-Dist does well offline: the interval of P(Min-Dist > OT) lies above 0.5 (below: not)."""
-    e = st.improvement.get(("minDist", "ot"))
+    """Min-Dist does well offline: the interval of P(Min-Dist > OT) lies above 0.5 (below: not);
+    the seed-level reading: mean(Min-Dist) - mean(OT) above 0."""
+    e, even = st.improvement.get(("minDist", "ot")), st.reading.chance
     if e is None:
         return None
-    return decide(above(e, 0.5), below(e, 0.5)), f"P(Min-Dist > OT) {e}"
+    return decide(above(e, even), below(e, even)), f"{beats(st, 'Min-Dist', 'OT')} {e}"
 
 
 def claim_3(st: Statistics) -> tuple[str, str] | None:
@@ -803,10 +871,12 @@ def claim_5(st: Statistics) -> tuple[str, str] | None:
     fail = st.mean.get("minDist")
     if None in (p, d, fail):
         return None
-    parts = [decide(above(p, 0.5), below(p, 0.5)),
+    even = st.reading.chance
+    parts = [decide(above(p, even), below(p, even)),
              decide(above(d, -MARGIN) and below(d, MARGIN), below(d, -MARGIN) or above(d, MARGIN)),
              decide(below(fail, MARGIN), above(fail, MARGIN))]  # fmt: skip
-    shown = f"P(Seg-match > OT) {p}; mean(Seg-match) − mean(TemporalOT) {d}; Min-Dist's mean {fail}"
+    shown = (f"{beats(st, 'Seg-match', 'OT')} {p}; mean(Seg-match) − mean(TemporalOT) {d}; "
+             f"Min-Dist's mean {fail}")  # fmt: skip
     return all_of(parts), shown
 
 
@@ -819,40 +889,128 @@ CLAIMS = {
 }
 
 
+def claims_of(t: Table, st: Statistics, all_tables: list[Table], runs: list[Run]) -> list:
+    """[(claim, (verdict, evidence) or None)] of one K = 1 table: claims 1-3 offline, 4 where the
+    same learner and budget ran at K > 1, 5 online."""
+    if t.learner.startswith("drqv2"):
+        return [(5, claim_5(st))]
+    found = [(1, claim_1(st)), (2, claim_2(st)), (3, claim_3(st))]
+    for kn in (u for u in all_tables if (u.learner, u.steps) == (t.learner, t.steps)):
+        if kn.k != 1:
+            found.append((4, claim_4(k_differences(t, kn, runs, st.reading))))
+    return found
+
+
+def decided(t: Table, all_tables: list[Table], runs: list[Run], reading: Reading) -> dict:
+    """claim -> (verdict, evidence) of the table's runs under a reading (the claims' rules)."""
+    st = statistics(t, runs, reading, full=False)
+    return {c: v for c, v in claims_of(t, st, all_tables, runs) if v is not None}
+
+
+def left_out_each(t: Table, all_tables: list[Table], runs: list[Run], envs: list[str]) -> dict:
+    """claim -> [(dataset, verdict with that dataset left out)], the rule's reading, for a table
+    of two or more datasets."""
+    out = defaultdict(list)
+    for env in envs if len(envs) > 1 else ():
+        kept = [r for r in runs if r.env != env]
+        for c, (verdict, _) in decided(t, all_tables, kept, BOOTSTRAP).items():
+            out[c].append((env, verdict))
+    return out
+
+
+def paper_numbers(t: Table, env: str) -> str | None:
+    """The paper's own scores of the row a one-dataset table ran on (what its claims compare)."""
+    row = next((r for r in t.rows if r["env"] == env), None)
+    shown = [f"{NAMES[m]} {num(row[f'{m}_paper'])}" for m in METHODS
+             if row is not None and row.get(f"{m}_paper") is not None]  # fmt: skip
+    if not shown:
+        return None
+    source = ", ".join(f"Table {n}" for n in t.paper_tables)
+    unit = "env steps" if t.learner.startswith("drqv2") else "updates"
+    return f"the paper's {paper_row(env)} row ({source}, 1M {unit}): {', '.join(shown)}"
+
+
 def verdicts(all_tables: list[Table], all_stats: dict[str, Statistics], runs: list[Run]) -> list:
-    """(table heading, [(claim, verdict, evidence)]) per learner and budget: claims 1-3 offline,
-    4 where the same learner and budget ran at K > 1, 5 online."""
+    """(table heading, [(claim, verdict, evidence, notes)]) per learner and budget; the notes: the
+    verdict with each dataset left out, the seed-level second opinion and, for a table of one
+    dataset, the paper's numbers on it."""
     out = []
     for t in all_tables:
         if t.k != 1:
             continue
-        st, found = all_stats[t.name], []
-        if t.learner.startswith("drqv2"):
-            found.append((5, claim_5(st)))
-        else:
-            found += [(1, claim_1(st)), (2, claim_2(st)), (3, claim_3(st))]
-            for kn in (u for u in all_tables if (u.learner, u.steps) == (t.learner, t.steps)):
-                if kn.k != 1:
-                    found.append((4, claim_4(k_differences(t, kn, runs))))
-        rows = [(c, *v) for c, v in found if v is not None]
+        st = all_stats[t.name]
+        rows = [(c, *v) for c, v in claims_of(t, st, all_tables, runs) if v is not None]
         short = ", ".join(f"{NAMES[m]} {n}" for m, n in st.seeds.items() if n < MIN_SEEDS)
         if rows and short:  # the rule is the table's: one short reward makes every claim wait
             few = f" (seeds per cell: {short}; fewer than {MIN_SEEDS})"
             rows = [(c, CANNOT_TELL, shown + few) for c, _, shown in rows]
-        if rows:
-            out.append((f"{t.learner}, {budget(t.steps)} steps", rows))
+        if not rows:
+            continue
+        envs = sorted({e for es in st.envs.values() for e in es})
+        dropped = left_out_each(t, all_tables, runs, envs)
+        seed_level = decided(t, all_tables, runs, SEED_LEVEL)
+        paper = paper_numbers(t, envs[0]) if len(envs) == 1 else None
+        noted = []
+        for c, verdict, shown in rows:
+            notes = []
+            if dropped.get(c):
+                each = ", ".join(f"{row_label(e)} *{v}*" for e, v in dropped[c])
+                flips = [row_label(e) for e, v in dropped[c] if v != verdict]
+                hinge = f"it hinges on {', '.join(flips)}" if flips else "no single dataset"
+                notes.append(f"each dataset left out: {each}; {hinge}")
+            if c in seed_level:
+                v, seen = seed_level[c]
+                notes.append(f"seed level (Welch t intervals of per-seed means; a second opinion, "
+                             f"not the rule): *{v}*; {seen}")  # fmt: skip
+            if paper is not None:
+                notes.append(f"on one dataset only: {paper}")
+            noted.append((c, verdict, shown, notes))
+        out.append((f"{t.learner}, {budget(t.steps)} steps", noted))
     return out
 
 
-def verdicts_markdown(found: list) -> str:
+def progress_verdicts(all_tables: list[Table], runs: list[Run], references: dict) -> list:
+    """Claim 5's second reading, not the paper's measure: its rule applied to progress avg4 (the
+    mean progress of the last four evaluations, 0 random to 100 the expert), margin MARGIN
+    progress points; per online table with progress for every run."""
+    out = []
+    for t in all_tables:
+        if t.k != 1 or not t.learner.startswith("drqv2"):
+            continue
+        table_runs = [r for r in runs if r.table == (t.learner, t.k, t.steps)]
+        scored = [(r, progress_avg4(r, references)) for r in table_runs]
+        if not scored or any(p is None for _, p in scored):
+            continue
+        st = statistics(t, [dataclasses.replace(r, score=p) for r, p in scored], full=False)
+        if (found := claim_5(st)) is None:
+            continue
+        verdict, shown = found
+        short = ", ".join(f"{NAMES[m]} {n}" for m, n in st.seeds.items() if n < MIN_SEEDS)
+        if short:  # the table's rule, as for success
+            verdict, shown = CANNOT_TELL, f"{shown} (seeds per cell: {short}; fewer than 3)"
+        out.append((f"{t.learner}, {budget(t.steps)} steps", verdict, shown))
+    return out
+
+
+def verdicts_markdown(found: list, on_progress: list = ()) -> str:
     lines = ["# The paper's claims, decided by the README's rules (results.py)", "",
              f"95% stratified-bootstrap intervals (rliable, {REPS} replications, seed "
              f"{CI_SEED}) over each table's (dataset, seed) runs; margin {MARGIN:g} normalized "
-             "points."]  # fmt: skip
+             "points. Under each verdict: the verdict with each dataset left out, and a "
+             "seed-level second opinion (95% Welch t intervals of the per-seed means over the "
+             "datasets; P(X > Y) read as mean(X) − mean(Y) against 0), neither of which is the "
+             "rule."]  # fmt: skip
     for heading, rows in found:
         lines += ["", f"## {heading}", ""]
-        lines += [f"- Claim {c} ({heading}), {CLAIMS[c]}: *{verdict}*; {shown}."
-                  for c, verdict, shown in rows]  # fmt: skip
+        for c, verdict, shown, notes in rows:
+            lines.append(f"- Claim {c} ({heading}), {CLAIMS[c]}: *{verdict}*; {shown}.")
+            lines += [f"  - {note}." for note in notes]
+    if on_progress:
+        lines += ["", "## Claim 5 on progress (not the paper's measure)", "",
+                  "The same rule on progress avg4 (0: a uniform-random policy, 100: the scripted "
+                  f"expert), margin {MARGIN:g} progress points.", ""]  # fmt: skip
+        lines += [f"- Claim 5 on progress ({heading}): *{verdict}*; {shown}."
+                  for heading, verdict, shown in on_progress]  # fmt: skip
     return "\n".join(lines) + "\n"
 
 
@@ -884,7 +1042,7 @@ def statistics_markdown(st: Statistics) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_statistics(out: Path, all_tables: list[Table], runs: list[Run]) -> list[Path]:
+def write_statistics(out: Path, all_tables: list[Table], runs: list[Run], references: dict):
     """tables/statistics.md (every table's intervals) and tables/verdicts.md (the claims)."""
     all_stats = {t.name: statistics(t, runs) for t in all_tables}
     text = "# Aggregates with 95% stratified-bootstrap intervals (rliable)\n\n"
@@ -894,31 +1052,81 @@ def write_statistics(out: Path, all_tables: list[Table], runs: list[Run]) -> lis
     text += "\n".join(statistics_markdown(st) for st in all_stats.values())
     paths = [out / "tables" / "statistics.md", out / "tables" / "verdicts.md"]
     atomic_write(paths[0], text)
-    atomic_write(paths[1], verdicts_markdown(verdicts(all_tables, all_stats, runs)))
+    found = verdicts(all_tables, all_stats, runs)
+    on_progress = progress_verdicts(all_tables, runs, references)
+    atomic_write(paths[1], verdicts_markdown(found, on_progress))
     return paths
 
 
 # ----- online progress: the task's own dense return, beside the success rate -----
 # Table 12 scores the success rate; at 0 success, MetaWorld's dense return (drqv2.py records it
-# per evaluation) still shows whether a run moves toward the task. The README's screening rule
-# reads its change from the first four to the last four evaluations.
-def progress(run: Run) -> dict | None:
-    """A DrQ-v2 run's success and dense return over its evaluations; None for a run recorded
-    before drqv2.py kept the dense return."""
+# per evaluation) still shows whether a run moves toward the task, and on the scale of `progress`
+# how far: 0 is a uniform-random policy, 100 the scripted expert (online_data.dense_reference).
+REFERENCES = "dense_references.json"  # in --out: the scales of runs recorded before progress
+
+
+def load_references(out: Path) -> dict:
+    """task -> {expert, random} from <out>/dense_references.json (none: {}); a bad file is one
+    line (it is data: read as JSON, checked)."""
+    path = out / REFERENCES
+    if not path.exists():
+        return {}
+    try:
+        found = json.loads(read_regular(path))
+        refs = {t: (float(r["expert"]), float(r["random"])) for t, r in found.items()}
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as e:
+        raise UsageError(f"{path} is not a table of dense references ({type(e).__name__})") from e
+    if not all(math.isfinite(e) and math.isfinite(r) and e > r for e, r in refs.values()):
+        raise UsageError(f"{path}: every expert return must be finite and above the random one")
+    return {t: {"expert": e, "random": r} for t, (e, r) in refs.items()}
+
+
+def progress_series(run: Run, references: dict) -> list[float] | None:
+    """A DrQ-v2 run's progress per evaluation: as recorded, else from its dense returns on the
+    scale its summary or `references` gives; None without either."""
+    ev = run.summary.get("evaluations") or []
+    if ev and all(is_score(e.get("progress")) for e in ev):
+        return [float(e["progress"]) for e in ev]
+    ref = run.summary.get("dense_reference") or references.get(run.env)
+    if not ev or not isinstance(ref, dict) or not all(is_score(e.get("dense_return")) for e in ev):
+        return None
+    low, high = ref.get("random"), ref.get("expert")
+    if not (is_score(low) and is_score(high) and high > low):
+        return None
+    return [100.0 * (float(e["dense_return"]) - low) / (high - low) for e in ev]
+
+
+def progress_avg4(run: Run, references: dict) -> float | None:
+    """The mean progress of the last four evaluations (the avg4 of success, on progress)."""
+    series = progress_series(run, references)
+    return None if series is None else float(np.mean(series[-4:]))
+
+
+def best(values: list[float], ev: list[dict]) -> tuple[float, int]:
+    """The highest value and the env step of the first evaluation that reached it."""
+    return max(values), ev[int(np.argmax(values))]["step"]
+
+
+def progress(run: Run, references: dict) -> dict | None:
+    """A DrQ-v2 run's success, progress and dense return over its evaluations; None for a run
+    recorded before drqv2.py kept the dense return."""
     ev = run.summary.get("evaluations") or []
     if not ev or not all(is_score(e.get("dense_return")) for e in ev):
         return None
     dense = [float(e["dense_return"]) for e in ev]
     success = [float(e.get("success_rate", 0.0)) for e in ev]
     first, last = float(np.mean(dense[:4])), float(np.mean(dense[-4:]))
+    series = progress_series(run, references)
     return {
         "evaluations": len(ev),
         "success": (max(success), ev[int(np.argmax(success))]["step"] if max(success) else None),
         "first4": first,
         "last4": last,
         "change": (last - first) / abs(first) if first else math.nan,
-        "best": (max(dense), ev[int(np.argmax(dense))]["step"]),
-    }
+        "best": best(dense, ev),
+        "progress": None if series is None else (float(np.mean(series[:4])),
+                                                 float(np.mean(series[-4:])), best(series, ev)),
+    }  # fmt: skip
 
 
 def at(value: float, step: int | None) -> str:
@@ -936,12 +1144,25 @@ def two_decimals(v: float) -> str:
     return f"{v:.2f}"
 
 
-def progress_markdown(all_tables: list[Table], runs: list[Run]) -> str | None:
+def progress_cells(p: dict) -> str:
+    """A run's progress columns: first 4, last 4, highest (step); blank without a scale."""
+    if p["progress"] is None:
+        return "— | — | —"
+    first, last, top = p["progress"]
+    return f"{first:.2f} | {last:.2f} | {at(*top)}"
+
+
+def progress_markdown(all_tables: list[Table], runs: list[Run], references: dict) -> str | None:
     """tables/online_progress.md: per online run, then per (task, reward) over seeds."""
     online = [t for t in all_tables if t.learner.startswith("drqv2")]
-    lines = ["# Online runs: success and MetaWorld's dense return per evaluation (results.py)", "",
-             "First 4 / last 4: the mean dense return (per episode) of the first and the last four "
-             "evaluations; change: (last 4 − first 4) / |first 4|. Highest: over all evaluations, "
+    lines = ["# Online runs: success, progress and MetaWorld's dense return per evaluation "
+             "(results.py)", "",
+             "Progress: 100 · (dense − random) / (expert − random), where random and expert are "
+             "the mean dense returns per episode of a uniform-random policy and of the scripted "
+             "expert under the evaluation's resets (online_data.dense_reference; for runs "
+             f"recorded before it, {REFERENCES}): 0 is the random policy, 100 the expert. "
+             "First 4 / last 4: the mean of the first and the last four evaluations; change: "
+             "(last 4 − first 4) / |first 4| of the dense return. Highest: over all evaluations, "
              "with the env step of the first evaluation that reached it.", ""]  # fmt: skip
     found = False
     for t in online:
@@ -949,36 +1170,42 @@ def progress_markdown(all_tables: list[Table], runs: list[Run]) -> str | None:
             (r, p)
             for r in runs
             if r.table == (t.learner, t.k, t.steps)
-            if (p := progress(r)) is not None
+            if (p := progress(r, references)) is not None
         ]
         if not rows:
             continue
         found = True
-        rows.sort(key=lambda rp: (rp[0].env, METHODS.index(rp[0].reward), rp[0].seed))
+        rows.sort(key=lambda rp: (rp[0].env, ORDER.index(rp[0].reward), rp[0].seed))
         lines += [f"## {t.learner}, {budget(t.steps)} steps", "",
                   "| task | reward | seed | evaluations | success avg4 | highest success (step) | "
+                  "progress first 4 | progress last 4 | highest progress (step) | "
                   "dense first 4 | dense last 4 | change | highest dense (step) |",
-                  "|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
         for r, p in rows:
             lines.append(f"| {r.env} | {NAMES[r.reward]} | {r.seed} | {p['evaluations']} | "
-                         f"{r.score:.2f} | {at(*p['success'])} | "
+                         f"{r.score:.2f} | {at(*p['success'])} | {progress_cells(p)} | "
                          f"{p['first4']:.2f} | {p['last4']:.2f} | {pct(p['change'])} | "
                          f"{at(*p['best'])} |")  # fmt: skip
         cells = defaultdict(list)
         for r, p in rows:
-            cells[(r.env, r.reward)].append(p)
-        lines += ["", "| task | reward | dense last 4: mean ± std (seeds) | change: mean |",
-                  "|---|---|---|---|"]  # fmt: skip
-        for (env, reward), ps in cells.items():
+            cells[(r.env, r.reward)].append((r, p))
+        lines += ["", "| task | reward | success avg4: mean ± std (seeds) | progress last 4: "
+                  "mean ± std | dense last 4: mean ± std | change: mean |",
+                  "|---|---|---|---|---|---|"]  # fmt: skip
+        for (env, reward), rps in cells.items():
+            ps = [p for _, p in rps]
             change, last4 = float(np.mean([p["change"] for p in ps])), [p["last4"] for p in ps]
-            lines.append(f"| {env} | {NAMES[reward]} | {fmt(last4, two_decimals)} | "
-                         f"{pct(change)} |")  # fmt: skip
+            prog = [p["progress"][1] for p in ps if p["progress"] is not None]
+            shown = fmt(prog, two_decimals) if len(prog) == len(ps) else "—"
+            success = fmt([r.score for r, _ in rps], two_decimals)
+            lines.append(f"| {env} | {NAMES[reward]} | {success} | {shown} | "
+                         f"{fmt(last4, two_decimals)} | {pct(change)} |")  # fmt: skip
         lines.append("")
     return "\n".join(lines) if found else None
 
 
-def write_progress(out: Path, all_tables: list[Table], runs: list[Run]) -> list[Path]:
-    text = progress_markdown(all_tables, runs)
+def write_progress(out: Path, all_tables: list[Table], runs: list[Run], references: dict):
+    text = progress_markdown(all_tables, runs, references)
     if text is None:
         return []
     atomic_write(out / "tables" / "online_progress.md", text)
@@ -1127,8 +1354,9 @@ def main(argv: list[str] | None = None) -> list[Path]:
         raise UsageError(f"no finished summary.json under {out} ({len(excluded)} left out)")
     all_tables = tables(runs, excluded, load_paper())
     written = write_tables(out, all_tables, excluded)
-    written += write_progress(out, all_tables, runs)
-    written += write_statistics(out, all_tables, runs)
+    references = load_references(out)
+    written += write_progress(out, all_tables, runs, references)
+    written += write_statistics(out, all_tables, runs, references)
     written += [] if args.no_figures else write_figures(out, all_tables, runs)
     for path in written:
         print(path)

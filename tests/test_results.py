@@ -405,16 +405,38 @@ def test_online_progress_reports_the_dense_return_by_hand(tmp_path):
     online_fixture(out, "segMatch", 0, [0.0] * 8, None)
     results.main(["--out", str(out), "--no-figures"])
     text = (out / "tables" / "online_progress.md").read_text()
+    none = "— | — | —"  # no progress scale: no summary reference, no dense_references.json
     assert (
-        "| stick-push-v3 | OT | 0 | 8 | 0.00 | 0.00 | 2.50 | 6.50 | +160% | 8.00 (8000) |" in text
-    )
-    assert (
-        "| stick-push-v3 | OT | 1 | 8 | 0.00 | 0.30 (3000) | 4.00 | 3.50 | -12% | 4.00 (1000) |"
+        f"| stick-push-v3 | OT | 0 | 8 | 0.00 | 0.00 | {none} | 2.50 | 6.50 | +160% | 8.00 (8000) |"
         in text
     )
-    # over seeds: last 4 = 6.5 and 3.5, change +160% and -12.5%
-    assert "| stick-push-v3 | OT | 5.00 ± 1.50 (2) | +74% |" in text
+    assert (
+        f"| OT | 1 | 8 | 0.00 | 0.30 (3000) | {none} | 4.00 | 3.50 | -12% | 4.00 (1000) |" in text
+    )
+    # over seeds: success avg4 0 and 0 (0.3 is not in the last four), dense last 4 = 6.5 and
+    # 3.5, change +160% and -12.5%
+    assert "| stick-push-v3 | OT | 0.00 ± 0.00 (2) | — | 5.00 ± 1.50 (2) | +74% |" in text
     assert "Seg-match" not in text
+    # the scale: 100 (dense - random) / (expert - random), random 1 and expert 9 (task's file)
+    (out / "dense_references.json").write_text(
+        json.dumps({"stick-push-v3": {"expert": 9.0, "random": 1.0, "episodes": 20}})
+    )
+    results.main(["--out", str(out), "--no-figures"])
+    text = (out / "tables" / "online_progress.md").read_text()
+    # seed 0: dense 1..8 -> progress 0, 12.5, ..., 87.5; first 4 18.75, last 4 68.75
+    assert "| OT | 0 | 8 | 0.00 | 0.00 | 18.75 | 68.75 | 87.50 (8000) | 2.50 | 6.50 |" in text
+    assert "| stick-push-v3 | OT | 0.00 ± 0.00 (2) | 50.00 ± 18.75 (2) | 5.00 ± 1.50 (2) |" in text
+    # a run's own recorded progress wins over the file's scale
+    run = out / "stick-push-v3__drqv2-h256__ot__1" / "summary.json"
+    s = json.loads(run.read_text())
+    s["evaluations"] = [e | {"progress": 1.0} for e in s["evaluations"]]
+    run.write_text(json.dumps(s))
+    results.main(["--out", str(out), "--no-figures"])
+    text = (out / "tables" / "online_progress.md").read_text()
+    assert "| OT | 1 | 8 | 0.00 | 0.30 (3000) | 1.00 | 1.00 | 1.00 (1000) | 4.00 |" in text
+    (out / "dense_references.json").write_text(json.dumps({"stick-push-v3": {"expert": 0}}))
+    with pytest.raises(results.UsageError, match="is not a table of dense references"):
+        results.main(["--out", str(out), "--no-figures"])
 
 
 def test_paper_rows_and_numbers():
@@ -497,11 +519,75 @@ def test_verdicts_flip_when_scores_move_past_the_margin(tmp_path):
         assert claim_line(short, claim).endswith("(seeds per cell: oracle 1; fewer than 3).")
 
 
+def test_a_verdict_names_the_dataset_it_hinges_on(tmp_path):
+    """Seg-match 10 below the other labelers on two datasets and 40 above on a third: pooled it is
+    competitive (claim 1 reproduces); without the third it is not, and the note says so."""
+    envs = ("hopper-medium-v2", "walker2d-medium-v2", "halfcheetah-medium-v2")
+    for env in envs:
+        for reward in ("oracle", "ot", "temporalOT", "segMatch", "minDist"):
+            for seed in range(3):
+                shift = (40 if env.startswith("halfcheetah") else -10) * (reward == "segMatch")
+                fixture_summary(tmp_path, "iql", env, reward, seed, [50 + seed + shift] * 4)
+    results.main(["--out", str(tmp_path), "--no-figures"])
+    text = (tmp_path / "tables" / "verdicts.md").read_text()
+    assert "*reproduces*" in claim_line(text, 1)
+    lines = text.splitlines()
+    note = lines[lines.index(claim_line(text, 1)) + 1]
+    assert note == (
+        "  - each dataset left out: halfcheetah-medium *does not reproduce*, hopper-medium "
+        "*reproduces*, walker2d-medium *reproduces*; it hinges on halfcheetah-medium."
+    )
+    seed_level = lines[lines.index(claim_line(text, 1)) + 2]
+    assert seed_level.startswith("  - seed level (Welch t intervals of per-seed means")
+    two = claim_line(text, 2)  # Min-Dist = OT on every dataset: no dataset changes "cannot tell"
+    assert "*cannot tell*" in two and "no single dataset." in lines[lines.index(two) + 1]
+
+
+def test_seed_level_intervals_are_welchs_by_hand():
+    """Per-seed means over the datasets, then Welch's t interval (unequal variances, Welch-
+    Satterthwaite degrees of freedom), computed here from its formula."""
+    from scipy import stats
+
+    x = np.array([[1.0, 3.0], [4.0, 6.0], [2.0, 2.0]])  # per-seed means 2, 5, 2
+    y = np.array([[0.0, 0.0], [1.0, 1.0], [0.0, 2.0], [3.0, 1.0]])  # 0, 1, 1, 2
+    a, b = np.array([2.0, 5.0, 2.0]), np.array([0.0, 1.0, 1.0, 2.0])
+    va, vb = a.var(ddof=1) / 3, b.var(ddof=1) / 4
+    df = (va + vb) ** 2 / (va**2 / 2 + vb**2 / 3)
+    half = stats.t.ppf(0.975, df) * np.sqrt(va + vb)
+    e = results.welch(x, y)
+    assert e.point == pytest.approx(2.0)
+    assert (e.low, e.high) == pytest.approx((2.0 - half, 2.0 + half))
+    one = results.t_interval(x)  # one sample: mean 3, sd sqrt(3), 2 degrees of freedom
+    assert (one.low, one.high) == pytest.approx(3.0 + np.array([-1, 1]) * stats.t.ppf(0.975, 2))
+    flat = results.welch(np.ones((3, 1)), np.zeros((3, 1)))  # no spread: a point
+    assert (flat.point, flat.low, flat.high) == (1.0, 1.0, 1.0)
+
+
+def test_claim_5_has_a_second_reading_on_progress(tmp_path):
+    """Every success 0 (claim 5 cannot tell); on progress, Seg-match 50 ≈ TemporalOT 50 ≫ OT 10
+    and Min-Dist 2 < M: its second reading reproduces, marked as not the paper's measure."""
+    level = {"ot": 10.0, "temporalOT": 50.0, "segMatch": 50.0, "minDist": 2.0}
+    for reward, v in level.items():
+        for seed in range(3):
+            online_fixture(tmp_path, reward, seed, [0.0] * 4, [v + 0.1 * seed] * 4)
+    (tmp_path / "dense_references.json").write_text(
+        json.dumps({"stick-push-v3": {"expert": 100.0, "random": 0.0}})  # progress = dense
+    )
+    results.main(["--out", str(tmp_path), "--no-figures"])
+    text = (tmp_path / "tables" / "verdicts.md").read_text()
+    assert "*cannot tell*" in claim_line(text, 5)
+    assert "## Claim 5 on progress (not the paper's measure)" in text
+    line = next(x for x in text.splitlines() if x.startswith("- Claim 5 on progress"))
+    assert line.startswith("- Claim 5 on progress (drqv2-h256, 4k steps): *reproduces*;")
+    assert "P(Seg-match > OT) 1.0 [1.0, 1.0]" in line
+
+
 def test_readme_verdicts_are_the_computed_ones():
-    """The README's verdict lines are tables/verdicts.md's of the committed runs, word for word."""
+    """The README's verdict lines, and the notes under them, are tables/verdicts.md's of the
+    committed runs, word for word."""
     computed = (ROOT / "results" / "cpu-repro" / "tables" / "verdicts.md").read_text()
     readme = (ROOT / "README.md").read_text()
-    lines = [line for line in computed.splitlines() if line.startswith("- Claim ")]
+    lines = [line for line in computed.splitlines() if line.startswith(("- Claim ", "  - "))]
     assert lines and all(line in readme for line in lines)
 
 
