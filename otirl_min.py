@@ -376,7 +376,8 @@ def relabel(dataset: dict, reward: str, domain: str = "mujoco", n_experts: int =
     from offline_data.load_dataset. reward: "oracle" (true rewards, OTR's use_dataset_reward
     scaling) or a LABELERS name. domain: "mujoco", "adroit" or "antmaze" (sets squashing, expert
     rule, bias). name: for the report; start_xy: AntMaze's evaluation start in the dataset's frame
-    (None: (0, 0), D4RL's).
+    (None: (0, 0), D4RL's). A missing key, rewards of another length than the observations or
+    bad bounds are a ValueError naming them.
     """
     obs, true_r, bounds = _checked_dataset(dataset, reward, domain)
     antmaze, t0 = domain == "antmaze", time.perf_counter()
@@ -685,6 +686,14 @@ def _checked_cost(cost, epsilon, mask) -> tuple[np.ndarray, np.ndarray | None]:
     return C, mask
 
 
+DATASET_KEYS = {  # what relabel reads from a dataset, and what each holds
+    "observations": "the states, (N, S)",
+    "rewards": "the true rewards, (N,)",
+    "traj_bounds": "the trajectory starts, then N (e.g. [0, 1000, 2000] for two trajectories of "
+    "1000 steps), as offline_data.load_dataset gives them",
+}
+
+
 def _checked_dataset(dataset: dict, reward: str, domain: str) -> tuple[np.ndarray, ...]:
     """relabel's inputs: observations (N, S), true rewards (N,) float64 and trajectory bounds (an
     integer array increasing strictly from 0 to N), for a known reward and domain."""
@@ -692,7 +701,18 @@ def _checked_dataset(dataset: dict, reward: str, domain: str) -> tuple[np.ndarra
         raise ValueError(f"unknown reward {reward!r}; choose one of {REWARDS}")
     if domain not in DOMAINS:
         raise ValueError(f"unknown domain {domain!r}; choose one of {DOMAINS}")
+    for key, holds in DATASET_KEYS.items():
+        if key not in dataset:
+            raise ValueError(f"the dataset has no {key!r}: relabel needs {holds}")
     obs, bounds = np.asarray(dataset["observations"]), np.asarray(dataset["traj_bounds"])
+    true_r = np.asarray(dataset["rewards"], dtype=np.float64)
+    if obs.ndim != 2:
+        raise ValueError(f"the dataset's observations must be (N, S), got shape {obs.shape}")
+    if true_r.shape != (len(obs),):
+        raise ValueError(
+            f"the dataset's rewards {true_r.shape} and observations {obs.shape} differ in length: "
+            f"relabel needs one reward per observation, rewards ({len(obs)},)"
+        )
     if bounds.ndim != 1 or not np.issubdtype(bounds.dtype, np.integer):
         raise ValueError(
             f"traj_bounds must be a 1-D integer array, got {bounds.dtype} {bounds.shape}"
@@ -700,4 +720,4 @@ def _checked_dataset(dataset: dict, reward: str, domain: str) -> tuple[np.ndarra
     n = len(obs)
     if len(bounds) < 2 or bounds[0] != 0 or bounds[-1] != n or (np.diff(bounds) <= 0).any():
         raise ValueError(f"traj_bounds must increase strictly from 0 to {n}")
-    return obs, np.asarray(dataset["rewards"], dtype=np.float64), bounds
+    return obs, true_r, bounds

@@ -151,6 +151,29 @@ def test_relabel_rejects_bad_bounds_and_domain():
         om.relabel(d, "segMatch", "locomotion")
 
 
+@pytest.mark.parametrize("key", ["traj_bounds", "rewards", "observations"])
+def test_relabel_names_a_missing_key_and_what_it_holds(key):
+    d = tiny_dataset()
+    del d[key]
+    with pytest.raises(ValueError, match=f"no '{key}': relabel needs the") as e:
+        om.relabel(d, "segMatch", "mujoco", verbose=False)
+    if key == "traj_bounds":
+        assert "trajectory starts, then N" in str(e.value)
+
+
+@pytest.mark.parametrize("reward", ["oracle", "segMatch", "ot"])
+def test_relabel_refuses_rewards_of_another_length_than_the_observations(reward):
+    """39 rewards for 40 observations: labeled silently (or numpy's concatenate error) before."""
+    rng = np.random.default_rng(0)
+    d = {"observations": rng.normal(size=(40, 3)), "rewards": np.ones(39),
+         "traj_bounds": np.array([0, 20, 40])}  # fmt: skip
+    with pytest.raises(ValueError, match=r"rewards \(39,\) and observations \(40, 3\) differ"):
+        om.relabel(d, reward, "mujoco", verbose=False)
+    d["rewards"], d["observations"] = np.ones(40), rng.normal(size=40)
+    with pytest.raises(ValueError, match=r"observations must be \(N, S\), got shape \(40,\)"):
+        om.relabel(d, reward, "mujoco", verbose=False)
+
+
 def test_otirl_min_imports_nothing_of_the_project():
     import subprocess
     import sys
