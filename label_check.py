@@ -112,12 +112,24 @@ def markdown(result: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def check_output(path: Path) -> None:
+    """--json's file can be written: its folder exists and it is not a folder itself."""
+    if path.is_dir():
+        raise CheckError(f"--json {path} is a folder; give a file, e.g. {path / 'check.json'}")
+    if not path.parent.is_dir():
+        what = "is a file" if path.parent.exists() else "does not exist"
+        raise CheckError(f"--json {path}: its folder {path.parent} {what}; create the folder or "
+                         "give another --json")  # fmt: skip
+
+
 def main(argv: list[str] | None = None) -> list[dict]:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--run", nargs="+", required=True, help="drqv2.py run folders (state mode)")
     p.add_argument("--demo-dir", default="data/demos", help="the runs' demo cache")
     p.add_argument("--json", help="also write the results here")
     args = p.parse_args(argv)
+    if args.json:  # checked before the work: the results would be lost at the end
+        check_output(Path(args.json))
     found = [check(Path(run), args.demo_dir) for run in args.run]
     for result in found:
         print(markdown(result))
