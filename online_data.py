@@ -33,6 +33,7 @@ offline_data.py for D4RL.
 
 from __future__ import annotations
 
+import difflib
 import hashlib
 import json
 import math
@@ -153,8 +154,11 @@ def v3_task(task: str) -> str:
     if task.endswith("-v2") and f"{task[:-3]}-v3" in TASKS:
         print(f"online_data: {task} is MetaWorld 3's {task[:-3]}-v3 (the v2 names are gone)")
         task = f"{task[:-3]}-v3"
-    if task not in TASKS:
-        raise ValueError(f"unknown task {task!r}; choose one of {', '.join(TASKS)}")
+    if task not in TASKS:  # a typo of a -v2 name is matched as its -v3 name
+        typed = f"{task[:-3]}-v3" if task.endswith("-v2") else task
+        close = difflib.get_close_matches(typed, TASKS, n=3)
+        hint = f"did you mean {' or '.join(close)}? " if close else ""
+        raise ValueError(f"unknown task {task!r}; {hint}choose one of {', '.join(TASKS)}")
     return task
 
 

@@ -248,6 +248,24 @@ def test_clear_errors(flags, message, monkeypatch, capsys, tmp_path):
     assert len(err.splitlines()) == 1 and sorted(p.name for p in tmp_path.iterdir()) == ["FILE"]
 
 
+@pytest.mark.parametrize(
+    "task, suggested",
+    [("button-press-topdwn-v3", "did you mean button-press-topdown-v3? "),
+     ("stick-psh-v2", "did you mean stick-push-v3 or push-v3? "),  # a -v2 name's typo: its -v3
+     ("door-close-v3", "did you mean door-open-v3 or door-lock-v3? ")],
+)  # fmt: skip
+def test_a_task_typo_suggests_the_closest_tasks(task, suggested, monkeypatch, capsys, tmp_path):
+    """As iql.py's dataset ids (offline_data.dataset_info): difflib's closest names, in one line."""
+    argv = ["drqv2.py", "--out", str(tmp_path / "out"), "--task", task]
+    monkeypatch.setattr(sys, "argv", argv)
+    with pytest.raises(SystemExit) as exit_info:
+        drqv2.cli()
+    err = capsys.readouterr().err.strip()
+    assert exit_info.value.code == 2 and len(err.splitlines()) == 1
+    assert err.startswith(f"drqv2.py: error: unknown task {task!r}; {suggested}choose one of ")
+    assert list(tmp_path.iterdir()) == []
+
+
 RUN = "button-press-topdown-v3__drqv2__segMatch__0"
 
 
