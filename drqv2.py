@@ -570,6 +570,10 @@ def resolve(args: Args) -> Args:
                 f"--{flag.replace('_', '-')} {path}: {there} is a file, not a folder"
             )
     bk.check_tracking(args)
+    if args.obs == "pixels" or args.cost_features == "resnet" or args.capture_video:
+        bk.check_mujoco_gl()  # a value MuJoCo refuses is said as such first
+        with bk.data_errors():  # MUJOCO_GL must render frames (its GL library installed)
+            online_data.check_rendering()
     return args
 
 

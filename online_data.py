@@ -33,11 +33,13 @@ offline_data.py for D4RL.
 
 from __future__ import annotations
 
+import ctypes
 import difflib
 import hashlib
 import json
 import math
 import os
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -69,6 +71,43 @@ BASKETBALL_GOAL_X = 0.025
 
 
 # ===== Environment =====
+# MUJOCO_GL values gymnasium's MuJoCo renderer takes (exactly these), and the library the headless
+# ones load through PyOpenGL, with its Debian/Ubuntu package.
+RENDER_GL = ("egl", "osmesa", "glfw")
+GL_LIBRARIES = {"egl": ("EGL", "libegl1"), "osmesa": ("OSMesa", "libosmesa6")}
+
+
+def gl_library_found(name: str) -> bool:
+    """Whether lib<name> loads as PyOpenGL loads it: lib<name>.so, else lib<name>.so.9 ... .0."""
+    for file in [f"lib{name}.so", *(f"lib{name}.so.{i}" for i in reversed(range(10)))]:
+        try:
+            ctypes.CDLL(file)
+            return True
+        except OSError:
+            continue
+    return False
+
+
+def check_rendering() -> None:
+    """$MUJOCO_GL can render frames (pixels, ResNet-50 features, videos): a ValueError in one
+    line, before any work, instead of PyOpenGL's NullFunctionError at the first renderer (and
+    AttributeErrors from its half-built contexts)."""
+    if not sys.platform.startswith("linux"):
+        return
+    gl = os.environ.get("MUJOCO_GL", "")
+    if gl not in RENDER_GL:
+        raise ValueError(f"MUJOCO_GL={gl} cannot render frames: gymnasium's MuJoCo renderer takes "
+                         "egl or osmesa (headless) or glfw (a display)")  # fmt: skip
+    if gl in GL_LIBRARIES and not gl_library_found(GL_LIBRARIES[gl][0]):
+        lib, package = GL_LIBRARIES[gl]
+        found = [g for g, (name, _) in GL_LIBRARIES.items() if g != gl and gl_library_found(name)]
+        works = (f"use MUJOCO_GL={found[0]} (its lib{GL_LIBRARIES[found[0]][0]} is installed) or "
+                 "glfw (a display)" if found else "no headless GL library is installed here: "
+                 "MUJOCO_GL=glfw needs a display")  # fmt: skip
+        raise ValueError(f"MUJOCO_GL={gl} needs lib{lib}, which is not installed here (Debian/"
+                         f"Ubuntu: apt install {package}); {works}")  # fmt: skip
+
+
 class MetaWorld:
     """One MetaWorld v3 task as TemporalOT set it up: goal observable, object and goal randomised
     per reset, `horizon` raw steps, action repeat 2; pixels: 84x84 frames, stack of 3."""
@@ -81,6 +120,8 @@ class MetaWorld:
         self.task, self.pixels, self.large_frames = task, pixels, large_frames
         self.horizon, camera = TASKS[task]
         render = "rgb_array" if pixels or large_frames or video else None
+        if render:
+            check_rendering()
         self.env = GOAL_OBSERVABLE[f"{task}-goal-observable"](render_mode=render)
         # PAPER: App. B (TemporalOT's setup), a new object and goal position every reset
         self.env._freeze_rand_vec = False

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -263,6 +264,57 @@ def test_a_task_typo_suggests_the_closest_tasks(task, suggested, monkeypatch, ca
     err = capsys.readouterr().err.strip()
     assert exit_info.value.code == 2 and len(err.splitlines()) == 1
     assert err.startswith(f"drqv2.py: error: unknown task {task!r}; {suggested}choose one of ")
+    assert list(tmp_path.iterdir()) == []
+
+
+def osmesa_installed() -> bool:
+    """libOSMesa loads (as PyOpenGL loads it), found without drqv2's own check."""
+    import ctypes
+
+    for name in ["libOSMesa.so", *(f"libOSMesa.so.{i}" for i in range(10))]:
+        try:
+            ctypes.CDLL(name)
+            return True
+        except OSError:
+            pass
+    return False
+
+
+@pytest.mark.skipif(osmesa_installed(), reason="libOSMesa is installed: osmesa renders here")
+def test_osmesa_without_its_library_is_one_line_before_any_work(tmp_path):
+    """--obs pixels under MUJOCO_GL=osmesa without libOSMesa: PyOpenGL's NullFunctionError, then
+    AttributeErrors from the half-built contexts, before; now one line naming the library."""
+    cmd = cli(tmp_path / "out", "--obs", "pixels", "--reward", "oracle", "--steps", "1")
+    env = {**os.environ, "MUJOCO_GL": "osmesa", "OMP_NUM_THREADS": "1"}
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env)
+    err = res.stderr.strip()
+    assert res.returncode == 2 and "Traceback" not in err and len(err.splitlines()) == 1, err
+    assert err.startswith("drqv2.py: error: MUJOCO_GL=osmesa needs libOSMesa, which is not ")
+    assert "apt install libosmesa6" in err and "glfw" in err and not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize(
+    "gl, found, message",
+    [("osmesa", {"EGL"}, "needs libOSMesa, which is not installed here (Debian/Ubuntu: apt "
+      "install libosmesa6); use MUJOCO_GL=egl (its libEGL is installed) or glfw (a display)"),
+     ("egl", set(), "needs libEGL, which is not installed here (Debian/Ubuntu: apt install "
+      "libegl1); no headless GL library is installed here: MUJOCO_GL=glfw needs a display"),
+     ("glx", {"EGL", "OSMesa"}, "cannot render frames: gymnasium's MuJoCo renderer takes egl or "
+      "osmesa (headless) or glfw (a display)")],
+)  # fmt: skip
+def test_a_mujoco_gl_that_cannot_render_is_one_line(gl, found, message, monkeypatch, capsys,
+                                                    tmp_path):  # fmt: skip
+    """Frames need a MUJOCO_GL that gymnasium takes and whose library is installed (simulated)."""
+    monkeypatch.setenv("MUJOCO_GL", gl)
+    monkeypatch.setattr(online_data, "gl_library_found", lambda name: name in found)
+    monkeypatch.setattr(drqv2, "MetaWorld", None)  # no env is made
+    out = str(tmp_path / "out")
+    argv = ["drqv2.py", "--out", out, "--obs", "pixels", "--reward", "oracle", "--steps", "1"]
+    monkeypatch.setattr(sys, "argv", argv)
+    with pytest.raises(SystemExit) as exit_info:
+        drqv2.cli()
+    err = capsys.readouterr().err.strip()
+    assert exit_info.value.code == 2 and err == f"drqv2.py: error: MUJOCO_GL={gl} {message}"
     assert list(tmp_path.iterdir()) == []
 
 
