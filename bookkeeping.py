@@ -151,6 +151,22 @@ def check_flags(args, checks: dict) -> None:
             raise UsageError(f"--{name.replace('_', '-')} must be {must}, got {value}")
 
 
+def check_writable(path: Path, flag: str) -> None:
+    """Files can be written at `path` (a folder or a file, made later): a probe file is created
+    and removed in its nearest existing folder, before any work. A read-only file system (which
+    chmod cannot make for root) or a refusal is one line naming the place."""
+    there = next(p for p in (path, *path.parents) if p.is_dir())
+    probe = there / f".write-check.{os.getpid()}.tmp"
+    try:
+        probe.touch()
+        probe.unlink()
+    except OSError as e:
+        why = "a read-only file system" if e.errno == errno.EROFS else e.strerror
+        raise UsageError(
+            f"{flag} {path}: cannot write in {there} ({why}); give another {flag}"
+        ) from e
+
+
 # ===== Device and seeds =====
 # MuJoCo's accepted MUJOCO_GL values on Linux (mujoco/gl_context.py): others raise at import.
 MUJOCO_GL = ("egl", "osmesa", "glx", "glfw", "", "enable", "enabled", "on", "true", "1")

@@ -569,6 +569,10 @@ def resolve(args: Args) -> Args:
             raise bk.UsageError(
                 f"--{flag.replace('_', '-')} {path}: {there} is a file, not a folder"
             )
+    frames = args.cost_features == "resnet"
+    demos = online_data.demo_path(args.demo_dir, args.task, args.n_demos, args.demo_seed, frames)
+    if args.reward != "oracle" and not demos.exists():  # collected now, cached there
+        bk.check_writable(Path(args.demo_dir), "--demo-dir")
     bk.check_tracking(args)
     if args.obs == "pixels" or args.cost_features == "resnet" or args.capture_video:
         bk.check_mujoco_gl()  # a value MuJoCo refuses is said as such first

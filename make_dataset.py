@@ -12,6 +12,7 @@ D4RL (Fu et al. 2020, Sec. 5 and scripts/generation/mujoco).
 from __future__ import annotations
 
 import dataclasses
+import errno
 import hashlib
 import json
 import math
@@ -556,7 +557,25 @@ def write_hdf5(path: Path, data: dict, metadata: dict) -> None:
             for k, v in metadata.items():
                 meta.attrs[k] = v
 
-    bk.atomic_write(path, write)
+    try:
+        bk.atomic_write(path, write)
+    except (OSError, bk.DiskFull) as e:
+        # A file system made read-only since the start (remounted so after errors, say): h5py's
+        # EROFS, which atomic_write reads as a full disk where next to nothing is free, and then
+        # its cleanup's unlink fails with EROFS too.
+        if not read_only(e):
+            raise
+        raise ValueError(f"cannot write {path}: its file system is read-only; write to another "
+                         "--out (nothing was written)") from e  # fmt: skip
+
+
+def read_only(error: BaseException | None) -> bool:
+    """Whether `error`, or one it was raised from or while handling, is EROFS."""
+    while error is not None:
+        if isinstance(error, OSError) and error.errno == errno.EROFS:
+            return True
+        error = error.__cause__ or error.__context__
+    return False
 
 
 def output_path(args: BuildArgs) -> Path:
@@ -569,6 +588,7 @@ def output_path(args: BuildArgs) -> Path:
     above = next(p for p in out.parents if p.exists())  # the nearest existing folder above
     if not above.is_dir():
         raise ValueError(f"cannot write {out}: {above} is a file, not a folder")
+    bk.check_writable(out, "--out")  # a read-only file system: before the rollouts, not after
     return out
 
 

@@ -21,6 +21,7 @@ import bookkeeping as bk
 import drqv2
 import online_data
 import otirl_min as om
+from tests import read_only
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = dict(update_after=100, random_steps=50, batch_size=16, hidden_dim=32, eval_episodes=1)
@@ -316,6 +317,36 @@ def test_a_mujoco_gl_that_cannot_render_is_one_line(gl, found, message, monkeypa
     err = capsys.readouterr().err.strip()
     assert exit_info.value.code == 2 and err == f"drqv2.py: error: MUJOCO_GL={gl} {message}"
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_read_only_demo_dir_is_one_line_before_any_work(tmp_path, monkeypatch, capsys):
+    """The demos to cache in a read-only --demo-dir (simulated): an OSError traceback after
+    collecting them before; now one line naming the place, before the run folder is made."""
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    read_only.simulate(monkeypatch, ro)
+    argv = ["drqv2.py", "--out", str(tmp_path / "out"), "--demo-dir", str(ro / "demos")]
+    monkeypatch.setattr(sys, "argv", [*argv, "--steps", "1"])
+    with pytest.raises(SystemExit) as exit_info:
+        drqv2.cli()
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2 and err == (
+        f"drqv2.py: error: --demo-dir {ro / 'demos'}: cannot write in {ro} (a read-only file "
+        "system); give another --demo-dir\n"
+    )
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ro"]
+
+
+@pytest.mark.skipif(not read_only.can_mount(), reason="needs unshare -m and mount (root)")
+def test_a_read_only_mount_as_demo_dir_is_one_line(tmp_path):
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    cmd = cli(tmp_path / "out", "--demo-dir", str(ro), "--steps", "1")
+    res = read_only.run_on_mount(ro, cmd, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 2 and res.stderr == (
+        f"drqv2.py: error: --demo-dir {ro}: cannot write in {ro} (a read-only file system); "
+        "give another --demo-dir\n"
+    )
 
 
 RUN = "button-press-topdown-v3__drqv2__segMatch__0"

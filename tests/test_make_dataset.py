@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import sys
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -12,7 +14,9 @@ import torch
 
 import bookkeeping as bk
 import make_dataset as md
+from tests import read_only
 
+ROOT = Path(__file__).resolve().parents[1]
 N = 3000  # transitions per tiny build
 MANIFEST = md.load_manifest(md.POLICY_DIR, "hopper")
 
@@ -293,3 +297,53 @@ def test_temporary_files_are_per_process_and_never_left_behind(tmp_path):
     with pytest.raises(OSError):  # the final rename onto a folder fails
         md.write_hdf5(folder, data, {})
     assert sorted(p.name for p in tmp_path.iterdir()) == ["folder", "log.json", "log.tmp"]
+
+
+def test_a_read_only_out_is_one_line_before_the_rollouts(tmp_path, monkeypatch, capsys):
+    """A read-only --out (simulated): an OSError traceback after the rollouts before (EROFS read
+    as a full disk, then the cleanup's unlink failing too); now one line, before any work."""
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    rollouts = []
+    real_rollout = md.rollout
+    monkeypatch.setattr(md, "rollout", lambda *a: rollouts.append(a) or real_rollout(*a))
+    read_only.simulate(monkeypatch, ro)
+    out = ro / "sub" / "x.hdf5"
+    with pytest.raises(SystemExit) as e:
+        md.cli(
+            ["--env", "hopper-random-local", "--size", "50", "--num-envs", "1", "--out", str(out)]
+        )
+    err = capsys.readouterr().err
+    assert (
+        e.value.code == 2
+        and rollouts == []
+        and err
+        == (
+            f"make_dataset.py: error: --out {out}: cannot write in {ro} (a read-only file system); "
+            "give another --out\n"
+        )
+    )
+
+
+def test_a_file_system_made_read_only_before_the_write_is_one_line(tmp_path, monkeypatch):
+    """Read-only by the time the file is written (remounted so, say): not a full disk, and not
+    the OSError of atomic_write's cleanup (an unlink on a read-only mount fails too)."""
+    data = md.rollout("Hopper-v5", None, size=10, seed=0, num_envs=1)
+    read_only.simulate(monkeypatch, tmp_path)
+    with pytest.raises(ValueError, match=r"cannot write .*x.hdf5: its file system is read-only; "):
+        md.write_hdf5(tmp_path / "x.hdf5", data, {})
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.skipif(not read_only.can_mount(), reason="needs unshare -m and mount (root)")
+def test_a_read_only_mount_as_out_is_one_line(tmp_path):
+    """The same on a real read-only tmpfs (1 MiB, which bookkeeping.no_space read as full)."""
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    cmd = [sys.executable, str(ROOT / "make_dataset.py"), "--env", "hopper-random-local"]
+    cmd += ["--size", "50", "--num-envs", "1", "--out", str(ro / "x.hdf5")]
+    res = read_only.run_on_mount(ro, cmd, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 2 and res.stderr == (
+        f"make_dataset.py: error: --out {ro / 'x.hdf5'}: cannot write in {ro} (a read-only file "
+        "system); give another --out\n"
+    )
