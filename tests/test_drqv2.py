@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -20,6 +21,7 @@ import bookkeeping as bk
 import drqv2
 import online_data
 import otirl_min as om
+from tests import read_only
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = dict(update_after=100, random_steps=50, batch_size=16, hidden_dim=32, eval_episodes=1)
@@ -256,6 +258,105 @@ def test_clear_errors(flags, message, monkeypatch, capsys, tmp_path):
     err = capsys.readouterr().err.strip()
     assert exit_info.value.code == 2 and message in err and "Traceback" not in err
     assert len(err.splitlines()) == 1 and sorted(p.name for p in tmp_path.iterdir()) == ["FILE"]
+
+
+@pytest.mark.parametrize(
+    "task, suggested",
+    [("button-press-topdwn-v3", "did you mean button-press-topdown-v3? "),
+     ("stick-psh-v2", "did you mean stick-push-v3 or push-v3? "),  # a -v2 name's typo: its -v3
+     ("door-close-v3", "did you mean door-open-v3 or door-lock-v3? ")],
+)  # fmt: skip
+def test_a_task_typo_suggests_the_closest_tasks(task, suggested, monkeypatch, capsys, tmp_path):
+    """As iql.py's dataset ids (offline_data.dataset_info): difflib's closest names, in one line."""
+    argv = ["drqv2.py", "--out", str(tmp_path / "out"), "--task", task]
+    monkeypatch.setattr(sys, "argv", argv)
+    with pytest.raises(SystemExit) as exit_info:
+        drqv2.cli()
+    err = capsys.readouterr().err.strip()
+    assert exit_info.value.code == 2 and len(err.splitlines()) == 1
+    assert err.startswith(f"drqv2.py: error: unknown task {task!r}; {suggested}choose one of ")
+    assert list(tmp_path.iterdir()) == []
+
+
+def osmesa_installed() -> bool:
+    """libOSMesa loads (as PyOpenGL loads it), found without drqv2's own check."""
+    import ctypes
+
+    for name in ["libOSMesa.so", *(f"libOSMesa.so.{i}" for i in range(10))]:
+        try:
+            ctypes.CDLL(name)
+            return True
+        except OSError:
+            pass
+    return False
+
+
+@pytest.mark.skipif(osmesa_installed(), reason="libOSMesa is installed: osmesa renders here")
+def test_osmesa_without_its_library_is_one_line_before_any_work(tmp_path):
+    """--obs pixels under MUJOCO_GL=osmesa without libOSMesa: PyOpenGL's NullFunctionError, then
+    AttributeErrors from the half-built contexts, before; now one line naming the library."""
+    cmd = cli(tmp_path / "out", "--obs", "pixels", "--reward", "oracle", "--steps", "1")
+    env = {**os.environ, "MUJOCO_GL": "osmesa", "OMP_NUM_THREADS": "1"}
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env)
+    err = res.stderr.strip()
+    assert res.returncode == 2 and "Traceback" not in err and len(err.splitlines()) == 1, err
+    assert err.startswith("drqv2.py: error: MUJOCO_GL=osmesa needs libOSMesa, which is not ")
+    assert "apt install libosmesa6" in err and "glfw" in err and not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize(
+    "gl, found, message",
+    [("osmesa", {"EGL"}, "needs libOSMesa, which is not installed here (Debian/Ubuntu: apt "
+      "install libosmesa6); use MUJOCO_GL=egl (its libEGL is installed) or glfw (a display)"),
+     ("egl", set(), "needs libEGL, which is not installed here (Debian/Ubuntu: apt install "
+      "libegl1); no headless GL library is installed here: MUJOCO_GL=glfw needs a display"),
+     ("glx", {"EGL", "OSMesa"}, "cannot render frames: gymnasium's MuJoCo renderer takes egl or "
+      "osmesa (headless) or glfw (a display)")],
+)  # fmt: skip
+def test_a_mujoco_gl_that_cannot_render_is_one_line(gl, found, message, monkeypatch, capsys,
+                                                    tmp_path):  # fmt: skip
+    """Frames need a MUJOCO_GL that gymnasium takes and whose library is installed (simulated)."""
+    monkeypatch.setenv("MUJOCO_GL", gl)
+    monkeypatch.setattr(online_data, "gl_library_found", lambda name: name in found)
+    monkeypatch.setattr(drqv2, "MetaWorld", None)  # no env is made
+    out = str(tmp_path / "out")
+    argv = ["drqv2.py", "--out", out, "--obs", "pixels", "--reward", "oracle", "--steps", "1"]
+    monkeypatch.setattr(sys, "argv", argv)
+    with pytest.raises(SystemExit) as exit_info:
+        drqv2.cli()
+    err = capsys.readouterr().err.strip()
+    assert exit_info.value.code == 2 and err == f"drqv2.py: error: MUJOCO_GL={gl} {message}"
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_read_only_demo_dir_is_one_line_before_any_work(tmp_path, monkeypatch, capsys):
+    """The demos to cache in a read-only --demo-dir (simulated): an OSError traceback after
+    collecting them before; now one line naming the place, before the run folder is made."""
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    read_only.simulate(monkeypatch, ro)
+    argv = ["drqv2.py", "--out", str(tmp_path / "out"), "--demo-dir", str(ro / "demos")]
+    monkeypatch.setattr(sys, "argv", [*argv, "--steps", "1"])
+    with pytest.raises(SystemExit) as exit_info:
+        drqv2.cli()
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2 and err == (
+        f"drqv2.py: error: --demo-dir {ro / 'demos'}: cannot write in {ro} (a read-only file "
+        "system); give another --demo-dir\n"
+    )
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ro"]
+
+
+@pytest.mark.skipif(not read_only.can_mount(), reason="needs unshare -m and mount (root)")
+def test_a_read_only_mount_as_demo_dir_is_one_line(tmp_path):
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    cmd = cli(tmp_path / "out", "--demo-dir", str(ro), "--steps", "1")
+    res = read_only.run_on_mount(ro, cmd, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 2 and res.stderr == (
+        f"drqv2.py: error: --demo-dir {ro}: cannot write in {ro} (a read-only file system); "
+        "give another --demo-dir\n"
+    )
 
 
 RUN = "button-press-topdown-v3__drqv2__segMatch__0"
