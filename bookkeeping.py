@@ -11,10 +11,12 @@ import contextlib
 import dataclasses
 import errno
 import fcntl
+import hashlib
 import json
 import math
 import os
 import random
+import re
 import shlex
 import shutil
 import sys
@@ -30,6 +32,17 @@ UNCHECKED = {"out", "resume", "overwrite", "device", "threads", "log_every"}
 UNCHECKED |= {"track", "wandb_project", "wandb_entity"}
 CHECKPOINT, SUMMARY, LOCK = "checkpoint.pt", "summary.json", ".lock"
 PREVIOUS = "checkpoint.prev.pt"  # a stacked seed's checkpoint before its latest save
+HASH = ".sha256"  # <checkpoint>.sha256: its content hash (see atomic_write)
+# Every name a learner writes in its run folder (--overwrite removes these and nothing else):
+# bookkeeping's files (all learners), TensorBoard's events, drqv2.py's replay buffers and
+# --capture-video GIFs; each maybe with a content hash (.sha256) and as a write's per-process
+# temporary (atomic_write, online_data.save_npz: <name>.<pid>.tmp).
+LEARNER_FILE = re.compile(
+    r"(checkpoint\.pt|checkpoint\.prev\.pt|summary\.json|events\.out\.tfevents\..+"
+    r"|replay_\d+\.npz|eval_\d+\.gif)(\.sha256)?(\.\d+\.tmp)?"
+)
+TEMPORARY = re.compile(r".+\.\d+\.tmp")
+LEARNER_FOLDERS = ("wandb",)  # --track: W&B's local files (wandb.init(dir=<run folder>))
 
 
 @dataclasses.dataclass
@@ -252,11 +265,19 @@ def run_folder(out: str, target: str, algo: str, reward: str, seed: int) -> Path
     return Path(out) / f"{target}__{algo}__{reward}__{seed}"
 
 
-def claim_run_dir(run_dir: Path, args) -> None:
+def claim_run_dir(run_dir: Path, args, prog: str = "bookkeeping") -> None:
     """Make `run_dir` this process's: lock it (a second process is refused), and refuse to mix
-    two configurations in it (an existing run needs --resume, another --out or --overwrite)."""
-    if getattr(args, "overwrite", False) and args.resume:
+    two configurations in it (an existing run needs --resume, another --out or --overwrite).
+    --overwrite removes the learners' files only (LEARNER_FILE, LEARNER_FOLDERS), never follows
+    a link, and refuses a run folder that is one; a killed write's temporary is removed."""
+    overwrite = getattr(args, "overwrite", False)
+    if overwrite and args.resume:
         raise UsageError("--resume continues a run and --overwrite replaces it: give one")
+    if overwrite and run_dir.is_symlink():
+        raise UsageError(
+            f"--overwrite: {run_dir} is a symbolic link (to {os.readlink(run_dir)}), not a run "
+            "folder; remove the link, or write to another --out"
+        )
     try:
         run_dir.mkdir(parents=True, exist_ok=True)
         key = run_dir.resolve()
@@ -272,14 +293,20 @@ def claim_run_dir(run_dir: Path, args) -> None:
         ) from e
     _LOCKS[key] = lock
     files = [p for p in run_dir.iterdir() if p.name != LOCK]
-    if getattr(args, "overwrite", False):
-        for p in files:
-            shutil.rmtree(p) if p.is_dir() else p.unlink()
+    # A learner's temporary in a folder this process now holds locked is a killed write's.
+    left = [p for p in files if LEARNER_FILE.fullmatch(p.name) and TEMPORARY.fullmatch(p.name)]
+    for p in left:
+        p.unlink()
+    if left:
+        names = ", ".join(sorted(p.name for p in left))
+        print(f"{prog}: note: removed {names} from {run_dir} (left by a killed write)",
+              file=sys.stderr)  # fmt: skip
+    files = [p for p in files if p not in left]
+    if overwrite:
+        files = remove_learner_files(run_dir, files, prog)
     # A run is there once it saved (checkpoint.pt or summary.json); events alone are a run killed
     # before its first save, which a fresh start's purge_step=0 hides in TensorBoard.
-    if getattr(args, "overwrite", False) or not any(
-        p.name in (CHECKPOINT, PREVIOUS, SUMMARY) for p in files
-    ):
+    if overwrite or not any(p.name in (CHECKPOINT, PREVIOUS, SUMMARY) for p in files):
         return
     if not args.resume:
         raise UsageError(
@@ -293,12 +320,45 @@ def claim_run_dir(run_dir: Path, args) -> None:
         )
 
 
-def atomic_write(path: Path, write) -> None:
+def remove_learner_files(run_dir: Path, files: list[Path], prog: str) -> list[Path]:
+    """--overwrite: remove the learners' files and folders from `files` (a link of such a name is
+    unlinked, never followed); the others stay, named in a note. Returns those kept."""
+    kept = []
+    for p in files:
+        if LEARNER_FILE.fullmatch(p.name) and (p.is_symlink() or not p.is_dir()):
+            p.unlink()
+        elif p.name in LEARNER_FOLDERS:
+            p.unlink() if p.is_symlink() or not p.is_dir() else shutil.rmtree(p)
+        else:
+            kept.append(p)
+    if kept:
+        names = ", ".join(sorted(p.name for p in kept))
+        print(f"{prog}: note: --overwrite kept {names} in {run_dir} (not a learner's files)",
+              file=sys.stderr)  # fmt: skip
+    return kept
+
+
+def atomic_write(path: Path, write, hashed: bool = False, hash_file: bool = False) -> str | None:
     """write(tmp), then rename onto path: a reader never sees a half-written file, and a failed
-    write leaves path as it was and no tmp behind; tmp is per process, so writers never share it."""
+    write leaves path as it was and no tmp behind; tmp is per process, so writers never share it.
+
+    hashed: return the new file's sha256 (of the temporary, before the rename). hash_file: also
+    record it in <path>.sha256, which check_hash verifies. The hash file is written (atomically)
+    *before* the rename and lists two hashes, the new file's and the one of the file it replaces,
+    and check_hash accepts either. So a kill at any point leaves a file whose hash is listed:
+    before the hash file, the old pair; between the hash file and the rename, the old file (the
+    second line); after, the new pair. Writing the hash after the rename instead would leave, after
+    a kill between the two, a good new file beside the old hash: a good run refused as corrupt."""
     tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+    digest = None
     try:
         write(tmp)
+        if hashed or hash_file:
+            digest = sha256(tmp)
+        if hash_file:
+            lines = [digest, known_hash(path) if path.exists() else None]
+            text = "".join(f"{h}  {path.name}\n" for h in dict.fromkeys(lines) if h)
+            atomic_write(hash_path(path), lambda t: t.write_text(text))
         os.replace(tmp, path)
     except (OSError, RuntimeError) as e:
         if no_space(e, path.parent):
@@ -307,6 +367,78 @@ def atomic_write(path: Path, write) -> None:
         raise
     finally:
         tmp.unlink(missing_ok=True)
+    if digest is not None:
+        _HASHES[os.path.abspath(path)] = digest
+    return digest
+
+
+# ===== Content hashes: a corrupt but readable checkpoint or replay file is refused =====
+# Cost (measured on a busy AMD EPYC core, hashlib's sha256 of a file just written): 0.55 GB/s,
+# 9 ms for a 5.4 MB IQL checkpoint (default widths, 1M rewards; its save takes 72 ms), 42 ms for
+# a full 150k-transition drqv2 state replay of 24 MB (its compressed save: 3.7 s); once per save,
+# and once per file on resume.
+_HASHES: dict[str, str | None] = {}  # file -> its sha256 as this process wrote or checked it
+
+
+def hash_path(path: Path) -> Path:
+    return path.with_name(path.name + HASH)
+
+
+def sha256(path: Path) -> str:
+    with open(path, "rb") as f:
+        return hashlib.file_digest(f, "sha256").hexdigest()
+
+
+def known_hash(path: Path) -> str | None:
+    """The sha256 of `path` as this process wrote or checked it (else read now); None for a file
+    found corrupt (whose hash no hash file may list)."""
+    key = os.path.abspath(path)
+    if key not in _HASHES:
+        _HASHES[key] = sha256(path)
+    return _HASHES[key]
+
+
+class Corrupt(UsageError):
+    """A file's content is not what was written (its content hash), or it cannot be read: the
+    `problem`, then the `fix`."""
+
+    def __init__(self, path: Path, problem: str, fix: str):
+        super().__init__(f"{problem}; {fix}")
+        self.problem = problem
+        _HASHES[os.path.abspath(path)] = None  # never listed as a good file's hash
+
+
+def check_hash(path: Path, what: str, fix: str, recorded: list[str] | None = None,
+               prog: str = "bookkeeping") -> None:  # fmt: skip
+    """Refuse (Corrupt, one line naming `path`, `what` it should be and the `fix`) a file whose
+    sha256 is not a recorded one: `recorded`, or those in <path>.sha256. A file without a recorded
+    hash (written before hashes were kept) is used unchecked, with a note."""
+    if recorded is None and hash_path(path).exists():
+        try:
+            recorded = [line.split()[0] for line in hash_path(path).read_text().splitlines()]
+        except (OSError, IndexError, UnicodeDecodeError):
+            recorded = ["unreadable"]
+    if recorded is None:
+        print(f"{prog}: note: {path} has no recorded content hash (written before hashes were "
+              "kept): used unchecked", file=sys.stderr)  # fmt: skip
+    try:
+        digest = sha256(path)
+    except OSError as e:
+        raise Corrupt(path, f"{path} is not a readable {what} ({e.strerror})", fix) from e
+    if recorded is not None and digest not in recorded:
+        raise Corrupt(path, f"{path} is not a readable {what} (corrupt: its sha256 is not the one "
+                      "recorded when it was written)", fix)  # fmt: skip
+    _HASHES[os.path.abspath(path)] = digest
+
+
+def save_arrays(path: Path, arrays: dict) -> str:
+    """Compressed .npz (no pickle), atomically; returns its sha256 (check_hash's `recorded`)."""
+
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as f:  # a file object: savez would append ".npz" to the .tmp name
+            np.savez_compressed(f, **arrays)
+
+    return atomic_write(path, write, hashed=True)
 
 
 # ===== Settings: one rule for "the same run" =====
@@ -330,31 +462,51 @@ def changed_settings(recorded: dict, now: dict, unchecked: set, defaults: dict |
 # ===== Checkpoints and exact resume =====
 def save_checkpoint(folder: Path, state: dict, args, keep_previous: bool = False) -> None:
     """`state` (state_dicts, RNG states, progress, ...) plus the run's config, atomically, as
-    <folder>/checkpoint.pt. With keep_previous (stacked seeds, saved one after another) the one it
-    replaces stays as PREVIOUS, so that a kill between two seeds' saves leaves every seed a
-    checkpoint at one common step."""
+    <folder>/checkpoint.pt, with its content hash (atomic_write). With keep_previous (stacked
+    seeds, saved one after another) the one it replaces stays as PREVIOUS, so that a kill between
+    two seeds' saves leaves every seed a checkpoint at one common step."""
     path, state = folder / CHECKPOINT, {**state, "config": config_of(args)}
     if keep_previous and path.exists():
-        os.replace(path, path.with_name(PREVIOUS))
-    atomic_write(path, lambda tmp: torch.save(state, tmp))
+        prev = path.with_name(PREVIOUS)
+        # PREVIOUS's hash file first, listing the file that becomes PREVIOUS and the one there now
+        # (the rule of atomic_write): a kill between the two renames leaves both accepted.
+        lines = [known_hash(path), known_hash(prev) if prev.exists() else None]
+        text = "".join(f"{h}  {PREVIOUS}\n" for h in dict.fromkeys(lines) if h)
+        atomic_write(hash_path(prev), lambda tmp: tmp.write_text(text))
+        os.replace(path, prev)
+        _HASHES[os.path.abspath(prev)] = _HASHES.pop(os.path.abspath(path))
+    atomic_write(path, lambda tmp: torch.save(state, tmp), hash_file=True)
 
 
-def load_checkpoint(path: Path, args, unchecked: set = frozenset()) -> dict:
-    """The checkpoint of a run to resume, refused (one line) if unreadable or made with other
-    settings than `args` (changed_settings; `unchecked`: the learner's flags that change no
-    result)."""
+CORRUPT_FIX = "start the run again with --overwrite, or write to another --out"
+
+
+def read_checkpoint(path: Path, device: str, prog: str = "bookkeeping") -> dict:
+    """A checkpoint's content, once its content hash is checked; Corrupt (one line) if it is not
+    the file that was written or cannot be read."""
+    check_hash(path, "checkpoint", CORRUPT_FIX, prog=prog)
     try:
-        ckpt = torch.load(path, weights_only=True, map_location=args.device)
-        config = ckpt["config"]
+        ckpt = torch.load(path, weights_only=True, map_location=device)
+        ckpt["config"]  # noqa: B018  (a checkpoint without it is not one)
     except Exception as e:  # truncated zip, unpickling error, missing keys: all "unreadable"
-        raise UsageError(
-            f"{path} is not a readable checkpoint ({type(e).__name__}: {str(e)[:120]}); "
-            "delete it to start again, or run without --resume"
-        ) from e
-    diff = changed_settings(config, config_of(args), unchecked)
+        why = f"{type(e).__name__}: {str(e)[:120]}"
+        raise Corrupt(path, f"{path} is not a readable checkpoint ({why})", CORRUPT_FIX) from e
+    return ckpt
+
+
+def check_settings(ckpt: dict, args, unchecked: set = frozenset()) -> dict:
+    """Refuse (one line) a checkpoint made with other settings than `args` (changed_settings;
+    `unchecked`: the learner's flags that change no result)."""
+    diff = changed_settings(ckpt["config"], config_of(args), unchecked)
     if diff:
         raise UsageError(f"--resume with settings that differ from the checkpoint's: {diff}")
     return ckpt
+
+
+def load_checkpoint(path: Path, args, unchecked: set = frozenset()) -> dict:
+    """The checkpoint of a run to resume, refused (one line) if corrupt, unreadable or made with
+    other settings than `args` (read_checkpoint, check_settings)."""
+    return check_settings(read_checkpoint(path, args.device), args, unchecked)
 
 
 def claim_and_resume(folder: Path, args, unchecked: set, prog: str) -> dict | None:
@@ -366,9 +518,10 @@ def claim_and_resume(folder: Path, args, unchecked: set, prog: str) -> dict | No
 
 def claim_and_resume_seeds(folders: list[Path], args: list, unchecked: set, prog: str):
     """claim_and_resume for S stacked seeds (one run folder each, with that seed's `args`): their
-    checkpoints, all at one step, or None for a fresh start."""
+    checkpoints, all at one step, or None for a fresh start. A corrupt checkpoint is left out,
+    named in a note, when the others still give every seed one common step; else it is refused."""
     for d, a in zip(folders, args, strict=True):
-        claim_run_dir(d, a)
+        claim_run_dir(d, a, prog)
     saved = [[d / n for n in (CHECKPOINT, PREVIOUS) if (d / n).exists()] for d in folders]
     if not args[0].resume or not any(saved):
         if args[0].resume:
@@ -378,19 +531,34 @@ def claim_and_resume_seeds(folders: list[Path], args: list, unchecked: set, prog
     if not all(saved):
         missing = [str(d) for d, s in zip(folders, saved, strict=True) if not s]
         raise UsageError(f"--resume: no checkpoint in {missing}; resume those seeds on their own")
-    loaded = [[load_checkpoint(p, a, unchecked) for p in paths]
-              for paths, a in zip(saved, args, strict=True)]  # fmt: skip
-    if len(loaded) == 1 and len(loaded[0]) == 1:  # one run, one checkpoint: nothing to match
-        return loaded[0]
+    loaded, bad = [], []  # each seed's good checkpoints; the corrupt ones
+    for paths, a in zip(saved, args, strict=True):
+        good = []
+        for p in paths:
+            try:
+                good.append(check_settings(read_checkpoint(p, a.device, prog), a, unchecked))
+            except Corrupt as e:
+                bad.append(e)
+        if not good:  # this seed has no checkpoint left: its (latest) one's error
+            raise bad[-len(paths)]
+        loaded.append(good)
+    for e in bad:
+        print(f"{prog}: note: {e.problem}; resuming from the other checkpoints", file=sys.stderr)
+    if len(loaded) == 1:  # one run: its latest good checkpoint
+        return [loaded[0][0]]
     # Each seed's checkpoints by step (the latest, and a stacked seed's previous one): resume at
     # the latest step every seed has (a kill between two seeds' saves leaves them one save apart).
     by_step = [{c["progress"]["step"]: c for c in cs} for cs in loaded]
     common = set.intersection(*(set(b) for b in by_step))
     if not common:
         steps = sorted({max(b) for b in by_step})
+        if bad:  # the one that would have matched them
+            problems = "; ".join(e.problem for e in bad)
+            raise UsageError(f"--resume: {problems}, and the seeds' other checkpoints are at "
+                             f"different steps {steps}: resume each seed on its own (--seed), "
+                             "or start again with --overwrite")  # fmt: skip
         raise UsageError(f"--resume: the seeds' checkpoints are at different steps {steps}")
-    step = max(common)
-    return [b[step] for b in by_step]
+    return [b[max(common)] for b in by_step]
 
 
 def check_data_hash(ckpt: dict, data_hash: str, path: Path, data: str = "dataset") -> None:

@@ -344,13 +344,16 @@ def new_progress(args: Args) -> dict:
 
 
 def save_checkpoint(run: Run) -> Path:
-    """replay_<env step>.npz, then checkpoint.pt naming it, then the older replays go: a kill at
-    any point leaves a checkpoint whose replay file is there. Returns the replay file."""
+    """replay_<env step>.npz, then checkpoint.pt naming it and its content hash (checked on
+    resume), then the older replays go: a kill at any point leaves a checkpoint whose replay file
+    is there. Returns the replay file."""
     replay = f"replay_{run.progress['env_steps']}.npz"
-    online_data.save_npz(run.dir / replay, run.replay.state_dict())
+    # The replay's hash lives in the checkpoint, written after it: no kill leaves them apart.
+    replay_hash = bk.save_arrays(run.dir / replay, run.replay.state_dict())
     state = {name: module.state_dict() for name, module in vars(run.agent).items()}
     rng = bk.rng_state(run.args.device) | {"sampler": json.dumps(run.rng.bit_generator.state)}
     state |= {"rng": rng, "progress": run.progress, "scale": run.labeler.scale, "replay": replay}
+    state |= {"replay_sha256": replay_hash}
     bk.save_checkpoint(run.dir, state | {"data_hash": run.demos_hash}, run.args)
     for old in set(run.dir.glob("replay_*.npz")) - {run.dir / replay}:
         old.unlink()
@@ -366,10 +369,11 @@ def resumed_replay(ckpt: dict, run_dir: Path, demos_hash: str) -> dict:
             "may be newer than it): it cannot resume exactly; start again with --overwrite"
         )
     bk.check_data_hash(ckpt, demos_hash, path, "demos")
+    what, fix = f"replay buffer of {path}", "start again with --overwrite"
+    recorded = [ckpt["replay_sha256"]] if "replay_sha256" in ckpt else None  # None: unchecked
+    bk.check_hash(run_dir / ckpt["replay"], what, fix, recorded, "drqv2.py")
     with bk.data_errors():
-        return online_data.load_npz(
-            run_dir / ckpt["replay"], f"replay buffer of {path}", "start again with --overwrite"
-        )
+        return online_data.load_npz(run_dir / ckpt["replay"], what, fix)
 
 
 def summary(run: Run) -> dict:

@@ -272,3 +272,164 @@ def test_a_full_disk_on_a_real_tmpfs(tmp_path):
         assert not list(mount.rglob("*.tmp"))
     finally:
         subprocess.run(["umount", str(mount)], capture_output=True)
+
+
+# ----- issue 43: --overwrite and links, content hashes, leftover temporaries, stacked resume -----
+def learner_and_user_files(run: Path, user: Path) -> None:
+    """A run folder holding every kind of file a learner writes, and a user's files and links."""
+    run.mkdir(parents=True)
+    for name in ("checkpoint.pt", "checkpoint.pt.sha256", "checkpoint.prev.pt",
+                 "checkpoint.prev.pt.sha256", "events.out.tfevents.1.host.2.0", "replay_500.npz",
+                 "eval_1000.gif", "checkpoint.pt.123.tmp", "replay_1000.npz.77.tmp"):  # fmt: skip
+        (run / name).write_text("learner")
+    (run / "wandb" / "run-1").mkdir(parents=True)
+    (run / "wandb" / "run-1" / "x.wandb").write_text("learner")
+    user.mkdir()
+    (user / "thesis.tex").write_text("mine")
+    (run / "notes.txt").write_text("mine")
+    (run / "data").symlink_to(user)  # a link to a folder, under a name no learner writes
+    (run / "summary.json").symlink_to(user / "thesis.tex")  # a link under a learner's name
+
+
+def test_overwrite_refuses_a_run_folder_that_is_a_link(tmp_path):
+    user = tmp_path / "mine"
+    user.mkdir()
+    (user / "thesis.tex").write_text("mine")
+    (user / "checkpoint.pt").write_text("mine")
+    run = tmp_path / "env__algo__ot__0"
+    run.symlink_to(user)
+    with pytest.raises(bk.UsageError, match="is a symbolic link.*remove the link") as e:
+        bk.claim_run_dir(run, Args(overwrite=True))
+    assert "\n" not in str(e.value)
+    assert sorted(p.name for p in user.iterdir()) == ["checkpoint.pt", "thesis.tex"]
+    release_run_dirs()
+
+
+def test_overwrite_removes_only_the_learners_files_and_follows_no_link(tmp_path, capsys):
+    run, user = tmp_path / "env__algo__ot__0", tmp_path / "mine"
+    learner_and_user_files(run, user)
+    bk.claim_run_dir(run, Args(overwrite=True), "x.py")
+    assert sorted(p.name for p in run.iterdir()) == [bk.LOCK, "data", "notes.txt"]
+    assert (run / "data").is_symlink() and (user / "thesis.tex").read_text() == "mine"
+    err = capsys.readouterr().err
+    assert "x.py: note: --overwrite kept data, notes.txt in" in err
+    release_run_dirs()
+
+
+def test_a_killed_writes_temporary_is_removed_and_named(tmp_path, capsys):
+    run = tmp_path / "run"
+    run.mkdir()
+    bk.save_checkpoint(run, {"w": torch.ones(2)}, Args())
+    for name in ("checkpoint.pt.4242.tmp", "summary.json.4242.tmp", "mine.1.tmp"):
+        (run / name).write_text("")
+    bk.claim_run_dir(run, Args(resume=True), "x.py")
+    names = sorted(p.name for p in run.iterdir())
+    assert names == [bk.LOCK, "checkpoint.pt", "checkpoint.pt.sha256", "mine.1.tmp"]
+    err = capsys.readouterr().err.strip()
+    assert err == (f"x.py: note: removed checkpoint.pt.4242.tmp, summary.json.4242.tmp from {run} "
+                   "(left by a killed write)")  # fmt: skip
+    release_run_dirs()
+
+
+def zero_64_bytes_inside(path: Path) -> None:
+    data = bytearray(path.read_bytes())
+    middle = len(data) // 2
+    data[middle : middle + 64] = bytes(64)
+    path.write_bytes(bytes(data))
+
+
+def test_a_corrupt_but_readable_checkpoint_is_refused(tmp_path):
+    path, args = tmp_path / "checkpoint.pt", Args()
+    bk.save_checkpoint(tmp_path, {"w": torch.arange(4096.0)}, args)
+    assert (tmp_path / "checkpoint.pt.sha256").read_text().endswith("  checkpoint.pt\n")
+    zero_64_bytes_inside(path)
+    assert not torch.equal(torch.load(path, weights_only=True)["w"], torch.arange(4096.0))
+    with pytest.raises(bk.UsageError, match="checkpoint.pt is not a readable checkpoint .corrupt: "
+                       "its sha256 is not the one recorded.*--overwrite") as e:  # fmt: skip
+        bk.load_checkpoint(path, args)
+    assert "\n" not in str(e.value)
+
+
+def test_a_kill_between_the_hash_and_the_rename_leaves_a_good_checkpoint(tmp_path, monkeypatch):
+    """The hash file lists the new file's hash and the one it replaces: a kill after the hash
+    file, before the checkpoint's rename (alone, with keep_previous, or twice) resumes."""
+    args, real = Args(), os.replace
+    bk.save_checkpoint(tmp_path, {"step": 1}, args, keep_previous=True)
+    bk.save_checkpoint(tmp_path, {"step": 2}, args, keep_previous=True)
+
+    def killed_before(name):
+        def replace(src, dst):
+            if Path(dst).name == name:
+                raise KeyboardInterrupt
+            real(src, dst)
+
+        return replace
+
+    def steps() -> list[int | None]:
+        bk._HASHES.clear()  # as a new process sees them
+        paths = [tmp_path / bk.CHECKPOINT, tmp_path / bk.PREVIOUS]
+        return [bk.load_checkpoint(p, args)["step"] if p.exists() else None for p in paths]
+
+    for name, keep, saved, after in (("checkpoint.prev.pt", True, 3, [2, 1]),
+                                     ("checkpoint.pt", False, 4, [2, 1]),
+                                     ("checkpoint.pt", False, 5, [2, 1]),  # killed twice
+                                     ("checkpoint.pt", True, 6, [None, 2])):  # fmt: skip
+        monkeypatch.setattr(os, "replace", killed_before(name))
+        with pytest.raises(KeyboardInterrupt):
+            bk.save_checkpoint(tmp_path, {"step": saved}, args, keep_previous=keep)
+        monkeypatch.setattr(os, "replace", real)
+        assert steps() == after, name
+    bk.save_checkpoint(tmp_path, {"step": 7}, args, keep_previous=True)
+    assert steps() == [7, 2]
+
+
+def test_a_checkpoint_without_a_hash_file_is_used_with_a_note(tmp_path, capsys):
+    bk.save_checkpoint(tmp_path, {"w": 1}, Args())
+    (tmp_path / "checkpoint.pt.sha256").unlink()  # as written before hashes were kept
+    assert bk.load_checkpoint(tmp_path / bk.CHECKPOINT, Args())["w"] == 1
+    assert "has no recorded content hash" in capsys.readouterr().err
+
+
+def stacked_run(tmp_path: Path, steps: list[list[int]]) -> tuple[list[Path], list[Args]]:
+    """Two stacked seeds' folders with checkpoints saved at `steps` (per seed, in order)."""
+    folders = [tmp_path / f"env__algo__ot__{seed}" for seed in (0, 1)]
+    for folder, saves in zip(folders, steps, strict=True):
+        folder.mkdir()
+        for step in saves:
+            bk.save_checkpoint(folder, {"progress": {"step": step}}, Args(), keep_previous=True)
+    return folders, [Args(resume=True), Args(resume=True)]
+
+
+def test_a_corrupt_previous_checkpoint_leaves_a_stacked_resume_the_good_ones(tmp_path, capsys):
+    folders, args = stacked_run(tmp_path, [[100, 200], [100, 200]])
+    prev = folders[0] / bk.PREVIOUS
+    prev.write_bytes(prev.read_bytes()[:100])  # unreadable
+    ckpts = bk.claim_and_resume_seeds(folders, args, set(), "x.py")
+    assert [c["progress"]["step"] for c in ckpts] == [200, 200]
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"x.py: note: {prev} is not a readable checkpoint") and "\n" not in err
+    assert "delete it" not in err
+    release_run_dirs()
+    # a corrupt latest checkpoint: the seeds' previous ones still meet at step 100
+    (tmp_path / "b").mkdir()
+    folders2, args2 = stacked_run(tmp_path / "b", [[100, 200], [100, 200]])
+    zero_64_bytes_inside(folders2[1] / bk.CHECKPOINT)
+    ckpts = bk.claim_and_resume_seeds(folders2, args2, set(), "x.py")
+    assert [c["progress"]["step"] for c in ckpts] == [100, 100]
+    assert "checkpoint.pt is not a readable checkpoint (corrupt" in capsys.readouterr().err
+    release_run_dirs()
+
+
+def test_a_corrupt_checkpoint_the_seeds_need_is_named(tmp_path):
+    """Killed between two seeds' saves (seed 0 at 200, seed 1 at 100): seed 0's checkpoint at 100
+    is the one they share; corrupt, it is named, and the seeds resume on their own."""
+    folders, args = stacked_run(tmp_path, [[100, 200], [100]])
+    prev = folders[0] / bk.PREVIOUS
+    zero_64_bytes_inside(prev)
+    with pytest.raises(bk.UsageError) as e:
+        bk.claim_and_resume_seeds(folders, args, set(), "x.py")
+    message = str(e.value)
+    assert message.startswith(f"--resume: {prev} is not a readable checkpoint (corrupt")
+    assert "different steps [100, 200]" in message and "on its own" in message
+    assert "delete it" not in message and "\n" not in message
+    release_run_dirs()

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -299,8 +300,9 @@ def test_resume_refuses_other_demos_and_an_old_checkpoint(tmp_path, monkeypatch)
         drqv2.main(again)
     ckpt_path = tmp_path / "run" / RUN / "checkpoint.pt"
     ckpt = torch.load(ckpt_path, weights_only=True)
-    del ckpt["replay"]  # as drqv2.py wrote it before the replay file was versioned
-    torch.save(ckpt, ckpt_path)
+    del ckpt["replay"], ckpt["replay_sha256"]  # as drqv2.py wrote it before the replay file was
+    torch.save(ckpt, ckpt_path)  # versioned (and before content hashes were kept)
+    (ckpt_path.parent / "checkpoint.pt.sha256").unlink()
     with pytest.raises(bk.UsageError, match="before the replay file was versioned"):
         drqv2.main(dataclasses.replace(again, demo_dir=args.demo_dir))
     ckpt["replay"] = "replay_500.npz"
@@ -314,6 +316,32 @@ def test_resume_refuses_other_demos_and_an_old_checkpoint(tmp_path, monkeypatch)
     replay.write_bytes(b"truncated")
     with pytest.raises(bk.UsageError, match="replay_500.npz is not a readable replay buffer"):
         drqv2.main(dataclasses.replace(again, demo_dir=args.demo_dir))
+
+
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory) -> Path:
+    """A finished 500-step run (one evaluation) and its demos, copied by the tests below."""
+    base = tmp_path_factory.mktemp("finished")
+    drqv2.main(tiny_args(base, "run", steps=500))
+    return base
+
+
+def copy_of(finished: Path, tmp_path: Path) -> tuple[drqv2.Args, Path]:
+    shutil.copytree(finished, tmp_path, dirs_exist_ok=True, symlinks=True)
+    return tiny_args(tmp_path, "run", steps=500, resume=True), tmp_path / "run" / RUN
+
+
+def test_resume_refuses_a_replay_file_of_other_content(finished, tmp_path):
+    """Actions set to 5.0, shapes kept: a replay file the checkpoint's content hash refuses."""
+    args, folder = copy_of(finished, tmp_path)
+    replay = folder / "replay_500.npz"
+    with np.load(replay) as z:
+        arrays = {k: z[k] for k in z.files}
+    np.savez_compressed(replay, **arrays | {"act": np.full_like(arrays["act"], 5.0)})
+    with pytest.raises(bk.UsageError, match=r"replay_500.npz is not a readable replay buffer .*"
+                       r"\(corrupt: .*--overwrite") as e:  # fmt: skip
+        drqv2.main(args)
+    assert "\n" not in str(e.value)
 
 
 def test_a_diverging_run_stops_naming_the_step_and_the_loss(tmp_path, monkeypatch):

@@ -492,6 +492,33 @@ def test_resume_of_a_finished_run_reads_it_and_writes_nothing(tiny, tmp_path):
     }  # summary.json and checkpoint.pt untouched (TensorBoard opens a new events file)
 
 
+def test_resume_refuses_a_corrupt_but_readable_checkpoint(tiny, tmp_path):
+    """64 bytes zeroed inside checkpoint.pt: torch.load reads it, its content hash refuses it."""
+    args = tiny_args(tiny, tmp_path, steps=20, eval_every=20)
+    iql.main(args)
+    ckpt = run_dir(tmp_path, "oracle") / "checkpoint.pt"
+    data = bytearray(ckpt.read_bytes())
+    data[len(data) // 2 : len(data) // 2 + 64] = bytes(64)
+    ckpt.write_bytes(bytes(data))
+    torch.load(ckpt, weights_only=True)  # readable
+    with pytest.raises(bk.UsageError, match=r"not a readable checkpoint \(corrupt"):
+        iql.main(dataclasses.replace(args, resume=True))
+
+
+def test_a_corrupt_previous_checkpoint_does_not_block_a_stacked_resume(tiny, tmp_path, capsys):
+    """Every seed's checkpoint.pt is at step 40: seed 0's unreadable checkpoint.prev.pt (step 20)
+    is not needed, only named."""
+    args = tiny_args(tiny, tmp_path, seeds=(0, 1))
+    full = iql.main(args)
+    prev = run_dir(tmp_path, "oracle", 0) / "checkpoint.prev.pt"
+    prev.write_bytes(prev.read_bytes()[:1000])
+    capsys.readouterr()
+    again = iql.main(dataclasses.replace(args, resume=True))
+    assert [s["normalized_scores"] for s in again] == [s["normalized_scores"] for s in full]
+    err = capsys.readouterr().err
+    assert f"iql.py: note: {prev} is not a readable checkpoint" in err and "delete" not in err
+
+
 def test_a_run_folder_holds_one_configuration(tiny, tmp_path):
     iql.main(tiny_args(tiny, tmp_path, steps=20))
     with pytest.raises(bk.UsageError, match="already holds a run.*--resume.*--out.*--overwrite"):

@@ -539,6 +539,29 @@ def test_a_run_folder_holds_one_configuration(tiny, tmp_path, monkeypatch, capsy
     assert len(list(d.glob("events.out.tfevents.*"))) == 1  # the old run's events went with it
 
 
+def test_overwrite_removes_only_the_runs_files_and_refuses_a_linked_run_folder(tiny, tmp_path,
+                                                                              capsys):  # fmt: skip
+    """--overwrite followed links: it emptied a user's folder a run folder linked to, and crashed
+    half-way on a link to a folder inside a run folder."""
+    rebrac.main(small_args(tiny, tmp_path, steps=20, eval_every=10))
+    d = tmp_path / f"{ENV}__rebrac__oracle__0"
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "thesis.tex").write_text("mine")
+    (d / "figures").symlink_to(mine)  # a link to a folder, inside the run folder
+    capsys.readouterr()
+    rebrac.main(small_args(tiny, tmp_path, steps=20, eval_every=10, gamma=0.5, overwrite=True))
+    assert (d / "figures").is_symlink() and (mine / "thesis.tex").read_text() == "mine"
+    assert "--overwrite kept figures in" in capsys.readouterr().err
+    assert len(list(d.glob("events.out.tfevents.*"))) == 1
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / d.name).symlink_to(mine)  # the run folder itself is a link to the user's folder
+    with pytest.raises(bk.UsageError, match="is a symbolic link .* remove the link") as e:
+        rebrac.main(small_args(tiny, other, steps=20, eval_every=10, overwrite=True))
+    assert "\n" not in str(e.value) and sorted(p.name for p in mine.iterdir()) == ["thesis.tex"]
+
+
 def strict_json(path: Path):
     def refuse(constant):
         raise ValueError(f"{path}: bare {constant}")
