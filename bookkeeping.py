@@ -646,31 +646,54 @@ def jsonable(x):
 
 
 # ===== TensorBoard, W&B and the progress bar =====
-def open_writer(run_dir: Path, args, step: int) -> SummaryWriter:
-    """The run's TensorBoard writer (events after `step` are dropped on resume); with --track,
-    first a W&B run that mirrors its scalars (CleanRL: wandb.init(sync_tensorboard=True))."""
-    config = config_of(args)
-    if args.track:
-        import wandb  # optional extra: pip install -e '.[wandb]'
+class RunWriter:
+    """The run's TensorBoard writer, opened at its first use (a SummaryWriter's methods): a run
+    that logs nothing (--resume of a finished run) writes nothing in its folder, no events file
+    and no W&B run."""
 
-        wandb.init(project=args.wandb_project, entity=args.wandb_entity, config=config,
-                   name=run_dir.name, dir=str(run_dir), sync_tensorboard=True)  # fmt: skip
-    writer = SummaryWriter(str(run_dir), purge_step=step)
-    if step == 0:
-        table = "\n".join(f"|{k}|{v}|" for k, v in config.items())
-        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + table)
-    return writer
+    def __init__(self, run_dir: Path, args, step: int):
+        self.run_dir, self.args, self.step, self.writer = run_dir, args, step, None
+
+    def __getattr__(self, name: str):  # add_scalar, add_text, flush, ...
+        if self.writer is None:
+            self.writer = self._open()
+        return getattr(self.writer, name)
+
+    def _open(self) -> SummaryWriter:
+        config = config_of(self.args)
+        if self.args.track:
+            import wandb  # optional extra: pip install -e '.[wandb]'
+
+            wandb.init(project=self.args.wandb_project, entity=self.args.wandb_entity,
+                       config=config, name=self.run_dir.name, dir=str(self.run_dir),
+                       sync_tensorboard=True)  # fmt: skip
+        writer = SummaryWriter(str(self.run_dir), purge_step=self.step)
+        if self.step == 0:
+            table = "\n".join(f"|{k}|{v}|" for k, v in config.items())
+            writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + table)
+        return writer
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+            if self.args.track:
+                import wandb
+
+                wandb.finish()
 
 
-def close_writer(writer: SummaryWriter, args) -> None:
+def open_writer(run_dir: Path, args, step: int) -> RunWriter:
+    """The run's TensorBoard writer (events after `step` are dropped on resume), opened at its
+    first use; with --track, first a W&B run that mirrors its scalars (CleanRL:
+    wandb.init(sync_tensorboard=True))."""
+    return RunWriter(run_dir, args, step)
+
+
+def close_writer(writer: RunWriter, args) -> None:
     writer.close()
-    if args.track:
-        import wandb
-
-        wandb.finish()
 
 
-def log_scalars(writer: SummaryWriter, step: int, losses: dict, **charts) -> None:
+def log_scalars(writer: RunWriter, step: int, losses: dict, **charts) -> None:
     """TensorBoard: losses/<name> (host values of 0-d tensors) and charts/<name>."""
     for name, value in losses.items():
         writer.add_scalar(f"losses/{name}", float(value), step)

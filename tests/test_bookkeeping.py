@@ -433,3 +433,13 @@ def test_a_corrupt_checkpoint_the_seeds_need_is_named(tmp_path):
     assert "different steps [100, 200]" in message and "on its own" in message
     assert "delete it" not in message and "\n" not in message
     release_run_dirs()
+
+
+def test_a_writer_that_logs_nothing_writes_nothing(tmp_path):
+    writer = bk.open_writer(tmp_path, Args(), 20)  # --resume of a finished run
+    bk.close_writer(writer, Args())
+    assert list(tmp_path.iterdir()) == []
+    writer = bk.open_writer(tmp_path, Args(), 0)
+    writer.add_scalar("losses/x", 1.0, 1)
+    bk.close_writer(writer, Args())
+    assert [p.name.startswith("events.out.tfevents.") for p in tmp_path.iterdir()] == [True]

@@ -331,6 +331,14 @@ def copy_of(finished: Path, tmp_path: Path) -> tuple[drqv2.Args, Path]:
     return tiny_args(tmp_path, "run", steps=500, resume=True), tmp_path / "run" / RUN
 
 
+def test_resume_of_a_finished_run_writes_nothing(finished, tmp_path):
+    args, folder = copy_of(finished, tmp_path)
+    before = {p.name: (p.stat().st_mtime_ns, p.read_bytes()) for p in folder.iterdir()}
+    again = drqv2.main(args)
+    assert again["steps"] == 500 and len(again["evaluations"]) == 1
+    assert {p.name: (p.stat().st_mtime_ns, p.read_bytes()) for p in folder.iterdir()} == before
+
+
 def test_resume_refuses_a_replay_file_of_other_content(finished, tmp_path):
     """Actions set to 5.0, shapes kept: a replay file the checkpoint's content hash refuses."""
     args, folder = copy_of(finished, tmp_path)

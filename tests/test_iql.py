@@ -480,16 +480,18 @@ def test_run_records_hold_no_machine_path(tiny, tmp_path, monkeypatch):
     assert resumed["config"]["dataset"] == "data/tiny.hdf5"  # the same file, named either way
 
 
+def listing(folder: Path) -> dict:
+    """Each file of a folder: its modification time and content."""
+    return {p.name: (p.stat().st_mtime_ns, p.read_bytes()) for p in folder.iterdir()}
+
+
 def test_resume_of_a_finished_run_reads_it_and_writes_nothing(tiny, tmp_path):
     first = iql.main(tiny_args(tiny, tmp_path, steps=20, eval_every=20))
     folder = run_dir(tmp_path, "oracle")
-    before = {p.name: p.read_bytes() for p in folder.iterdir() if p.is_file()}
+    before = listing(folder)
     again = iql.main(tiny_args(tiny, tmp_path, steps=20, eval_every=20, resume=True))
     assert again["wall_seconds"] == first["wall_seconds"] and again["steps"] == 20
-    after = {p.name: p.read_bytes() for p in folder.iterdir() if p.is_file()}
-    assert {k: v for k, v in after.items() if "tfevents" not in k} == {
-        k: v for k, v in before.items() if "tfevents" not in k
-    }  # summary.json and checkpoint.pt untouched (TensorBoard opens a new events file)
+    assert listing(folder) == before  # no file added or touched: no new TensorBoard events file
 
 
 def test_resume_refuses_a_corrupt_but_readable_checkpoint(tiny, tmp_path):

@@ -562,6 +562,15 @@ def test_overwrite_removes_only_the_runs_files_and_refuses_a_linked_run_folder(t
     assert "\n" not in str(e.value) and sorted(p.name for p in mine.iterdir()) == ["thesis.tex"]
 
 
+def test_resume_of_a_finished_run_writes_nothing(tiny, tmp_path):
+    first = rebrac.main(small_args(tiny, tmp_path, steps=20, eval_every=10))
+    d = tmp_path / f"{ENV}__rebrac__oracle__0"
+    before = {p.name: (p.stat().st_mtime_ns, p.read_bytes()) for p in d.iterdir()}
+    again = rebrac.main(small_args(tiny, tmp_path, steps=20, eval_every=10, resume=True))
+    assert again["normalized_scores"] == first["normalized_scores"]
+    assert {p.name: (p.stat().st_mtime_ns, p.read_bytes()) for p in d.iterdir()} == before
+
+
 def strict_json(path: Path):
     def refuse(constant):
         raise ValueError(f"{path}: bare {constant}")
