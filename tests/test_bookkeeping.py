@@ -308,11 +308,10 @@ def test_overwrite_refuses_a_run_folder_that_is_a_link(tmp_path):
 def test_overwrite_removes_only_the_learners_files_and_follows_no_link(tmp_path, capsys):
     run, user = tmp_path / "env__algo__ot__0", tmp_path / "mine"
     learner_and_user_files(run, user)
-    bk.claim_run_dir(run, Args(overwrite=True), "x.py")
+    bk.claim_run_dir(run, Args(overwrite=True))
     assert sorted(p.name for p in run.iterdir()) == [bk.LOCK, "data", "notes.txt"]
     assert (run / "data").is_symlink() and (user / "thesis.tex").read_text() == "mine"
-    err = capsys.readouterr().err
-    assert "x.py: note: --overwrite kept data, notes.txt in" in err
+    assert "note: --overwrite kept data, notes.txt in" in capsys.readouterr().err
     release_run_dirs()
 
 
@@ -322,12 +321,12 @@ def test_a_killed_writes_temporary_is_removed_and_named(tmp_path, capsys):
     bk.save_checkpoint(run, {"w": torch.ones(2)}, Args())
     for name in ("checkpoint.pt.4242.tmp", "summary.json.4242.tmp", "mine.1.tmp"):
         (run / name).write_text("")
-    bk.claim_run_dir(run, Args(resume=True), "x.py")
-    names = sorted(p.name for p in run.iterdir())
-    assert names == [bk.LOCK, "checkpoint.pt", "checkpoint.pt.sha256", "mine.1.tmp"]
+    bk.claim_run_dir(run, Args(resume=True))
+    names = sorted(p.name for p in run.iterdir() if not p.name.endswith(".sha256"))
+    assert names == [bk.LOCK, "checkpoint.pt", "mine.1.tmp"]
     err = capsys.readouterr().err.strip()
-    assert err == (f"x.py: note: removed checkpoint.pt.4242.tmp, summary.json.4242.tmp from {run} "
-                   "(left by a killed write)")  # fmt: skip
+    removed = "checkpoint.pt.4242.tmp, summary.json.4242.tmp"
+    assert err == f"bookkeeping: note: removed {removed} from {run} (left by a killed write)"
     release_run_dirs()
 
 
@@ -341,13 +340,13 @@ def zero_64_bytes_inside(path: Path) -> None:
 def test_a_corrupt_but_readable_checkpoint_is_refused(tmp_path):
     path, args = tmp_path / "checkpoint.pt", Args()
     bk.save_checkpoint(tmp_path, {"w": torch.arange(4096.0)}, args)
-    assert (tmp_path / "checkpoint.pt.sha256").read_text().endswith("  checkpoint.pt\n")
     zero_64_bytes_inside(path)
     assert not torch.equal(torch.load(path, weights_only=True)["w"], torch.arange(4096.0))
     with pytest.raises(bk.UsageError, match="checkpoint.pt is not a readable checkpoint .corrupt: "
                        "its sha256 is not the one recorded.*--overwrite") as e:  # fmt: skip
         bk.load_checkpoint(path, args)
     assert "\n" not in str(e.value)
+    assert (tmp_path / "checkpoint.pt.sha256").read_text().endswith("  checkpoint.pt\n")
 
 
 def test_a_kill_between_the_hash_and_the_rename_leaves_a_good_checkpoint(tmp_path, monkeypatch):
