@@ -377,12 +377,15 @@ def atomic_write(path: Path, write, hashed: bool = False, hash_file: bool = Fals
             atomic_write(hash_path(path), lambda t: t.write_text(text))
         os.replace(tmp, path)
     except (OSError, RuntimeError) as e:
+        if isinstance(e, OSError) and e.errno == errno.EROFS:  # before no_space: 0 free there too
+            raise UsageError(f"cannot write {path}: its file system is read-only") from e
         if no_space(e, path.parent):
             raise DiskFull(f"cannot write {path}: no space left on its device; free some and "
                            "rerun (a learner: with --resume)") from e  # fmt: skip
         raise
     finally:
-        tmp.unlink(missing_ok=True)
+        with contextlib.suppress(OSError):  # (unlink fails on a read-only file system)
+            tmp.unlink(missing_ok=True)
     if digest is not None:
         _HASHES[os.path.abspath(path)] = digest
     return digest

@@ -249,6 +249,19 @@ def test_a_full_disk_is_one_line_naming_the_file(tmp_path, monkeypatch):
         bk.atomic_write(path, short_write)
 
 
+def test_a_read_only_file_system_is_one_line_not_a_full_disk(tmp_path, monkeypatch):
+    """atomic_write on a read-only file system (EROFS, where disk_usage says 0 free): a one-line
+    UsageError saying read-only, not DiskFull, and its cleanup's unlink (which EROFS fails too)
+    raises nothing."""
+    from tests import read_only
+
+    path = tmp_path / "ro" / "checkpoint.pt"
+    path.parent.mkdir()
+    read_only.simulate(monkeypatch, path.parent)
+    with pytest.raises(bk.UsageError, match=f"cannot write {path}: its file system is read-only"):
+        bk.atomic_write(path, lambda tmp: torch.save({}, tmp))
+
+
 @pytest.mark.slow
 def test_a_full_disk_on_a_real_tmpfs(tmp_path):
     """iql.py's first checkpoint on a 2 MB tmpfs (needs root to mount; skipped otherwise)."""
