@@ -598,6 +598,9 @@ def build(args: BuildArgs) -> Path:
     bk.check_mujoco_gl()
     out = output_path(args)
     env_name, t0 = ENVS[short], time.monotonic()
+    # One thread, as train(): the policy's batch is num_envs rows, so a second thread only waits
+    # (with both cores busy, a 2-thread build of halfcheetah-medium-local ran over 20 min here).
+    torch.set_num_threads(1)
     size = args.size or 1_000_000  # PAPER: D4RL MuJoCo sets hold 1M transitions
     meta = dict(
         env_id=args.env, gym_env=env_name, recipe=recipe, seed=args.seed, num_envs=args.num_envs
