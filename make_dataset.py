@@ -559,10 +559,9 @@ def write_hdf5(path: Path, data: dict, metadata: dict) -> None:
 
     try:
         bk.atomic_write(path, write)
-    except (OSError, bk.DiskFull) as e:
+    except (OSError, bk.UsageError) as e:
         # A file system made read-only since the start (remounted so after errors, say): h5py's
-        # EROFS, which atomic_write reads as a full disk where next to nothing is free, and then
-        # its cleanup's unlink fails with EROFS too.
+        # EROFS, which atomic_write names in one line; here with the flag that fixes it.
         if not read_only(e):
             raise
         raise ValueError(f"cannot write {path}: its file system is read-only; write to another "
