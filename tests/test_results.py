@@ -596,7 +596,8 @@ def test_the_committed_tables_rebuild_from_the_committed_summaries(tmp_path, mon
     """results/cpu-repro/tables/ are what results.py makes of the summaries beside them."""
     monkeypatch.setattr(results, "REPS", 2000)  # the committed tables' replications
     committed = ROOT / "results" / "cpu-repro"
-    for summary in committed.rglob("summary.json"):
+    inputs = [*committed.rglob("summary.json"), committed / results.REFERENCES]
+    for summary in inputs:  # the summaries and the older online runs' progress scales
         copy = tmp_path / summary.relative_to(committed)
         copy.parent.mkdir(parents=True, exist_ok=True)
         copy.write_bytes(summary.read_bytes())
