@@ -31,7 +31,7 @@ from tqdm import tqdm
 UNCHECKED = {"out", "resume", "overwrite", "device", "threads", "log_every"}
 UNCHECKED |= {"track", "wandb_project", "wandb_entity"}
 CHECKPOINT, SUMMARY, LOCK = "checkpoint.pt", "summary.json", ".lock"
-PREVIOUS = "checkpoint.prev.pt"  # a stacked seed's checkpoint before its latest save
+PREVIOUS = "checkpoint.prev.pt"  # iql_stacked.py: a seed's checkpoint before its latest save
 HASH = ".sha256"  # <checkpoint>.sha256: its content hash (see atomic_write)
 # Every name a learner writes in its run folder (--overwrite removes these and nothing else):
 # bookkeeping's files (all learners), TensorBoard's events, drqv2.py's replay buffers and
@@ -479,22 +479,22 @@ def changed_settings(recorded: dict, now: dict, unchecked: set, defaults: dict |
 
 
 # ===== Checkpoints and exact resume =====
-def save_checkpoint(folder: Path, state: dict, args, keep_previous: bool = False) -> None:
+def save_checkpoint(folder: Path, state: dict, args) -> None:
     """`state` (state_dicts, RNG states, progress, ...) plus the run's config, atomically, as
-    <folder>/checkpoint.pt, with its content hash (atomic_write). With keep_previous (stacked
-    seeds, saved one after another) the one it replaces stays as PREVIOUS, so that a kill between
-    two seeds' saves leaves every seed a checkpoint at one common step."""
+    <folder>/checkpoint.pt, with its content hash (atomic_write)."""
     path, state = folder / CHECKPOINT, {**state, "config": config_of(args)}
-    if keep_previous and path.exists():
-        prev = path.with_name(PREVIOUS)
-        # PREVIOUS's hash file first, listing the file that becomes PREVIOUS and the one there now
-        # (the rule of atomic_write): a kill between the two renames leaves both accepted.
-        lines = [known_hash(path), known_hash(prev) if prev.exists() else None]
-        text = "".join(f"{h}  {PREVIOUS}\n" for h in dict.fromkeys(lines) if h)
-        atomic_write(hash_path(prev), lambda tmp: tmp.write_text(text))
-        os.replace(path, prev)
-        _HASHES[os.path.abspath(prev)] = _HASHES.pop(os.path.abspath(path))
     atomic_write(path, lambda tmp: torch.save(state, tmp), hash_file=True)
+
+
+def rename_hashed(path: Path, dst: Path) -> None:
+    """Rename a file with a content hash (atomic_write's hash_file) onto `dst`, its hash with it.
+    dst's hash file is written first, listing the file's hash and the one of the file at dst now
+    (the rule of atomic_write): a kill between the two steps leaves both accepted."""
+    lines = [known_hash(path), known_hash(dst) if dst.exists() else None]
+    text = "".join(f"{h}  {dst.name}\n" for h in dict.fromkeys(lines) if h)
+    atomic_write(hash_path(dst), lambda tmp: tmp.write_text(text))
+    os.replace(path, dst)
+    _HASHES[os.path.abspath(dst)] = _HASHES.pop(os.path.abspath(path))
 
 
 CORRUPT_FIX = "start the run again with --overwrite, or write to another --out"
@@ -529,55 +529,15 @@ def load_checkpoint(path: Path, args, unchecked: set = frozenset()) -> dict:
 
 
 def claim_and_resume(folder: Path, args, unchecked: set, prog: str) -> dict | None:
-    """Claim the run folder (claim_run_dir), then with --resume its checkpoint; None for a fresh
-    start."""
-    ckpts = claim_and_resume_seeds([folder], [args], unchecked, prog)
-    return None if ckpts is None else ckpts[0]
-
-
-def claim_and_resume_seeds(folders: list[Path], args: list, unchecked: set, prog: str):
-    """claim_and_resume for S stacked seeds (one run folder each, with that seed's `args`): their
-    checkpoints, all at one step, or None for a fresh start. A corrupt checkpoint is left out,
-    named in a note, when the others still give every seed one common step; else it is refused."""
-    for d, a in zip(folders, args, strict=True):
-        claim_run_dir(d, a, prog)
-    saved = [[d / n for n in (CHECKPOINT, PREVIOUS) if (d / n).exists()] for d in folders]
-    if not args[0].resume or not any(saved):
-        if args[0].resume:
-            shown = ", ".join(map(str, folders))
-            print(f"{prog}: no checkpoint in {shown}: starting afresh", file=sys.stderr)
+    """Claim the run folder (claim_run_dir), then with --resume its checkpoint (load_checkpoint);
+    None for a fresh start. (iql_stacked.py's seeds: its claim_and_resume_seeds.)"""
+    claim_run_dir(folder, args, prog)
+    path = folder / CHECKPOINT
+    if not args.resume or not path.exists():
+        if args.resume:
+            print(f"{prog}: no checkpoint in {folder}: starting afresh", file=sys.stderr)
         return None
-    if not all(saved):
-        missing = [str(d) for d, s in zip(folders, saved, strict=True) if not s]
-        raise UsageError(f"--resume: no checkpoint in {missing}; resume those seeds on their own")
-    loaded, bad = [], []  # each seed's good checkpoints; the corrupt ones
-    for paths, a in zip(saved, args, strict=True):
-        good = []
-        for p in paths:
-            try:
-                good.append(check_settings(read_checkpoint(p, a.device, prog), a, unchecked))
-            except Corrupt as e:
-                bad.append(e)
-        if not good:  # this seed has no checkpoint left: its (latest) one's error
-            raise bad[-len(paths)]
-        loaded.append(good)
-    for e in bad:
-        print(f"{prog}: note: {e.problem}; resuming from the other checkpoints", file=sys.stderr)
-    if len(loaded) == 1:  # one run: its latest good checkpoint
-        return [loaded[0][0]]
-    # Each seed's checkpoints by step (the latest, and a stacked seed's previous one): resume at
-    # the latest step every seed has (a kill between two seeds' saves leaves them one save apart).
-    by_step = [{c["progress"]["step"]: c for c in cs} for cs in loaded]
-    common = set.intersection(*(set(b) for b in by_step))
-    if not common:
-        steps = sorted({max(b) for b in by_step})
-        if bad:  # the one that would have matched them
-            problems = "; ".join(e.problem for e in bad)
-            raise UsageError(f"--resume: {problems}, and the seeds' other checkpoints are at "
-                             f"different steps {steps}: resume each seed on its own (--seed), "
-                             "or start again with --overwrite")  # fmt: skip
-        raise UsageError(f"--resume: the seeds' checkpoints are at different steps {steps}")
-    return [b[max(common)] for b in by_step]
+    return check_settings(read_checkpoint(path, args.device, prog), args, unchecked)
 
 
 def check_data_hash(ckpt: dict, data_hash: str, path: Path, data: str = "dataset") -> None:

@@ -29,9 +29,10 @@ Flags: --suite {offline,online,experts,all,cpu-repro}
   --envs LIST (ids or mujoco, adroit, antmaze, metaworld, local) --rewards LIST --seeds N
   --steps N --experts 1,5,10,20 (each K 1 to 20) --metric {cosine,euclidean} (offline)
   --obs {state,pixels} (online) --out DIR --jobs N --dry-run --launcher {local,slurm}
-  --stack-seeds (IQL: all seeds of a cell in one process, iql.py --seeds)
+  --stack-seeds (IQL: all seeds of a cell in one process, iql_stacked.py --seeds)
   --overwrite (replace runs of other settings in the asked folders; default: left alone, exit 1)
-  --compile (IQL: torch.compile the losses, ~10% faster after ~1 min; needs a C++ compiler)
+  --compile (IQL, by iql_stacked.py: torch.compile the losses, ~10% faster after ~1 min; needs
+    a C++ compiler)
   --partition P --time T --cpus-per-task C --mem M --gres G (SLURM) --eval-every N
   --eval-episodes N --quick
 EOF
@@ -244,7 +245,8 @@ job_line() {  # algo env reward seed experts -> the command line
   local algo=$1 env=$2 reward=$3 seed=$4 k=$5 out script flags=""
   out=$(out_dir "$k")
   case "$algo" in
-    iql) script=iql.py ;;
+    iql) script=iql.py  # its speed variant (stacked seeds, --compile): iql_stacked.py
+      [ "$STACK$COMPILE" = 00 ] || script=iql_stacked.py ;;
     rebrac) script=rebrac.py ;;
     rebrac-tuned) script=rebrac.py flags=" --preset tuned" ;;
     td3bc) script=rebrac.py flags=" --td3bc" ;;
@@ -263,7 +265,7 @@ job_line() {  # algo env reward seed experts -> the command line
   echo "$cmd"
 }
 
-stacked_job() {  # env reward n_seeds experts -> one iql.py --seeds 0 .. N-1 line
+stacked_job() {  # env reward n_seeds experts -> one iql_stacked.py --seeds 0 .. N-1 line
   local line seeds="" s
   for ((s = 0; s < $3; s++)); do seeds+=" $s"; done
   line=$(job_line iql "$1" "$2" 0 "$4")

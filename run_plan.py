@@ -27,7 +27,7 @@ from pathlib import Path
 
 import bookkeeping as bk
 
-LEARNERS = ("iql", "rebrac", "drqv2")
+LEARNERS = ("iql", "iql_stacked", "rebrac", "drqv2")
 
 
 class PlanError(Exception):
@@ -116,7 +116,7 @@ def _ids(args) -> dict:
 
 
 def with_seeds(tokens: list[str], seeds: list[int]) -> list[str]:
-    """A stacked `iql.py --seeds a b c` line's tokens with only `seeds` left."""
+    """A stacked `iql_stacked.py --seeds a b c` line's tokens with only `seeds` left."""
     i = tokens.index("--seeds")
     end = next((j for j in range(i + 1, len(tokens)) if tokens[j].startswith("--")), len(tokens))
     return tokens[: i + 1] + [str(s) for s in seeds] + tokens[end:]
@@ -139,7 +139,7 @@ def plan(line: str, modules: dict, overwrite: bool = False) -> tuple[list[str], 
         modules[script] = importlib.import_module(script)
     module = modules[script]
     args = parse_flags(module, tokens[2:])
-    seeds = getattr(args, "seeds", None) or (args.seed,)  # iql.py --seeds: one folder per seed
+    seeds = getattr(args, "seeds", None) or (args.seed,)  # iql_stacked.py --seeds: a folder each
     groups, notes, left = {"started": [], "new": [], "other": []}, [], 0
     for seed in seeds:
         one = resolve(module, dataclasses.replace(args, seed=seed, resume=False))

@@ -1,8 +1,9 @@
-"""Time one IQL update: iql.py's (one seed and S stacked seeds), a CORL-style one, the GEMM limit.
+"""Time one IQL update: iql.py's (one seed), iql_stacked.py's (S stacked seeds), a CORL-style one
+and the GEMM limit.
 
 All variants run in one process on the same batch indices and at the same shapes, interleaved in
 rounds (the machine is shared, so the median over rounds is reported, and the minimum too):
-  (a) ours: iql.update on iql.make_agent (batched twin critics, fused Adam, one backward for the
+  (a) ours: iql.update on iql.make_agent (nn.Sequential MLPs, fused Adam, one backward for the
       actor and Q, losses left on device), batches gathered from one packed tensor;
   (b) CORL-style: the same networks (same initial weights) written as CORL's
       algorithms/offline/iql.py does: separate Q1/Q2 modules, torch.distributions.Normal,
@@ -13,12 +14,14 @@ rounds (the machine is shared, so the median over rounds is reported, and the mi
   (d) manual: the same update with hand-written backward passes (no autograd, gradients written
       into preallocated buffers, same fused Adam), checked to give the same weights as (a).
       It shows how much of the gap between (a) and (c) is framework overhead.
-  (e) stacked: iql.update on `--seeds 0 .. S-1` (S seeds on the member axis, each with its own
-      batch), per seed-update, in fp32 eager, with --compile and with --precision bf16.
+  (e) stacked: iql.update on iql_stacked.make_agent, `--seeds 0 .. S-1` (S seeds on the member
+      axis, each with its own batch), per seed-update, in fp32 eager, with --compile and with
+      --precision bf16.
 
   (f) --func alone: the same update with torch.func (stack_module_state + functional_call + vmap
-      over plain nn.Sequential MLPs), against iql.update, at S = 1 and S = --seeds, eager and
-      compiled (the same maths: tests/test_benchmarks.py checks the losses agree).
+      over plain nn.Sequential MLPs), against iql_stacked.py's EnsembleMLP, at S = 1 and S =
+      --seeds, eager and compiled (the same maths: tests/test_benchmarks.py checks the losses
+      agree).
 
 Example: OMP_NUM_THREADS=1 python benchmarks/iql_update.py --rounds 12
 
@@ -26,7 +29,9 @@ Measured 2026-12-16, --func --rounds 10 --updates-per-round 30 --seeds 5 (1 thre
 busy with other training runs, so absolute times are ~2x an idle core's; variants interleaved in
 rounds, median ms per seed-update): EnsembleMLP / torch.func S = 1 eager 14.2 / 18.9 (1.33x),
 compiled 10.7 / 30.5 (2.87x); S = 5 eager 11.9 / 16.1 (1.35x), compiled 11.1 / 27.0 (2.43x).
-torch.func is far outside 5% of the EnsembleMLP, so iql.py keeps the EnsembleMLP.
+torch.func is far outside 5% of the EnsembleMLP, so iql_stacked.py keeps the EnsembleMLP.
+(Measured before iql.py became plain IQL on nn.Sequential MLPs: "ours" was then an S = 1 ensemble;
+the stacked code did not change.)
 
 Measured 2026-12-15 (Xeon, Sapphire Rapids, 1 thread, the other core idle; median over 12 rounds
 of 50 updates, ms per seed-update, three runs; hopper dims, S = 5):
@@ -59,6 +64,7 @@ from torch.distributions import Normal
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import bookkeeping as bk  # noqa: E402
 import iql  # noqa: E402
+import iql_stacked  # noqa: E402
 import offline_data  # noqa: E402
 
 
@@ -73,13 +79,13 @@ class Config:
     """synthetic buffer size"""
     rounds: int = 10
     seeds: int = 5
-    """S of the stacked-seeds measurement (iql.py --seeds)"""
+    """S of the stacked-seeds measurement (iql_stacked.py --seeds)"""
     updates_per_round: int = 50
     threads: int = 1
     compile: bool = True
     """also time stacked S with --compile (needs a C++ compiler, ~1 min to compile)"""
     func: bool = False
-    """only compare iql.py's EnsembleMLP with torch.func over nn.Sequential (S = 1 and --seeds)"""
+    """only compare iql_stacked.py's EnsembleMLP with torch.func on nn.Sequential (S = 1, S)"""
 
 
 # ----- (b) CORL-style update (structure of CORL's algorithms/offline/iql.py) -----
@@ -106,24 +112,13 @@ class CorlPolicy(nn.Module):
         return Normal(mean, torch.exp(self.log_std.clamp(iql.LOG_STD_MIN, iql.LOG_STD_MAX)))
 
 
-def member(ens: iql.EnsembleMLP, k: int) -> nn.Sequential:
-    """Member k of an ensemble rebuilt as a plain nn.Sequential MLP (same weights)."""
-    sizes = [w.shape[1] for w in ens.weights]
-    net = iql.mlp(sizes[0], ens.weights[-1].shape[2], tuple(sizes[1:]))
-    lin = [m for m in net if isinstance(m, nn.Linear)]
-    for layer, w, b in zip(lin, ens.weights, ens.biases, strict=True):
-        layer.weight.data.copy_(w[k].T)
-        layer.bias.data.copy_(b[k, 0])
-    return net
-
-
 class CorlIQL:
     def __init__(self, agent: iql.Agent, steps: int):
         # the same networks and initial weights as ours, as separate modules
-        self.qf = CorlTwinQ(member(agent.qf.net, 0), member(agent.qf.net, 1))
+        self.qf = CorlTwinQ(copy.deepcopy(agent.qf.q1), copy.deepcopy(agent.qf.q2))
         self.q_target = copy.deepcopy(self.qf).requires_grad_(False)
-        self.vf = member(agent.vf, 0)
-        self.actor = CorlPolicy(member(agent.actor.net, 0), agent.actor.log_std.data[0, 0])
+        self.vf = copy.deepcopy(agent.vf)
+        self.actor = CorlPolicy(copy.deepcopy(agent.actor.net), agent.actor.log_std.data)
         self.v_opt = torch.optim.Adam(self.vf.parameters(), lr=3e-4)
         self.q_opt = torch.optim.Adam(self.qf.parameters(), lr=3e-4)
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=3e-4)
@@ -164,21 +159,29 @@ class CorlIQL:
 
 
 # ----- (d) hand-written backward passes (no autograd) -----
+def mlp_params(seq: nn.Sequential) -> tuple[list, list]:
+    """An MLP's weights as (in, out) copies (forward x @ W + b) and its biases."""
+    lin = [m for m in seq if isinstance(m, nn.Linear)]
+    ws = [m.weight.detach().T.clone(memory_format=torch.contiguous_format) for m in lin]
+    return ws, [m.bias.detach().clone() for m in lin]
+
+
+def twin_params(qf: iql.TwinQ) -> tuple[list, list]:
+    """The twin critics' weights stacked (2, in, out) and biases (2, 1, out): one bmm per layer."""
+    (w1, b1), (w2, b2) = mlp_params(qf.q1), mlp_params(qf.q2)
+    ws = [torch.stack(pair) for pair in zip(w1, w2, strict=True)]
+    return ws, [torch.stack(pair)[:, None] for pair in zip(b1, b2, strict=True)]
+
+
 class ManualIQL:
     """Same math as iql.update; weights stored (in, out) so forward is x @ W + b."""
 
     def __init__(self, agent: iql.Agent):
-        def mlp_params(seq):
-            lin = [m for m in seq if isinstance(m, nn.Linear)]
-            ws = [m.weight.detach().T.clone(memory_format=torch.contiguous_format) for m in lin]
-            return ws, [m.bias.detach().clone() for m in lin]
-
         self.d, self.a = agent.obs_dim, agent.act_dim
-        self.v = mlp_params(member(agent.vf, 0))
-        self.pi = mlp_params(member(agent.actor.net, 0))
-        self.log_std = agent.actor.log_std.detach()[0, 0].clone()
-        self.q = ([w.detach().clone() for w in agent.qf.net.weights],
-                  [b.detach().clone() for b in agent.qf.net.biases])  # fmt: skip
+        self.v = mlp_params(agent.vf)
+        self.pi = mlp_params(agent.actor.net)
+        self.log_std = agent.actor.log_std.detach().clone()
+        self.q = twin_params(agent.qf)
         self.qt = ([w.clone() for w in self.q[0]], [b.clone() for b in self.q[1]])
         params = [*self.v[0], *self.v[1], *self.pi[0], *self.pi[1], self.log_std, *self.q[0],
                   *self.q[1]]  # fmt: skip
@@ -243,15 +246,11 @@ def check_manual(args: iql.Args, d: int, a: int, packed: torch.Tensor, indices) 
     agent = iql.make_agent(d, a, args)
     manual = ManualIQL(agent)
     for idx in indices[:5]:
-        iql.update(agent, packed[idx][None], args)
+        iql.update(agent, packed[idx], args)
         manual.train(packed.index_select(0, idx))
-
-    def linear(ens):  # member 0 of a single-seed ensemble, as (in, out) weights and biases
-        return [w[0] for w in ens.weights], [b[0, 0] for b in ens.biases]
-
-    (vw, vb), (pw, pb) = linear(agent.vf), linear(agent.actor.net)
-    log_std = agent.actor.log_std[0, 0]
-    ours = [*vw, *vb, *pw, *pb, log_std, *agent.qf.net.weights, *agent.qf.net.biases]
+    (vw, vb), (pw, pb), (qw, qb) = (mlp_params(agent.vf), mlp_params(agent.actor.net),
+                                    twin_params(agent.qf))  # fmt: skip
+    ours = [*vw, *vb, *pw, *pb, agent.actor.log_std.detach(), *qw, *qb]
     theirs = [*manual.v[0], *manual.v[1], *manual.pi[0], *manual.pi[1], manual.log_std]
     theirs += [*manual.q[0], *manual.q[1]]
     assert len(ours) == len(theirs)
@@ -301,16 +300,19 @@ def main(cfg: Config) -> dict:
 
     def ours():
         for idx in indices:
-            iql.update(agent, packed[idx][None], args)
+            iql.update(agent, packed[idx], args)
 
-    stacked = iql.make_agent(d, a, args, tuple(range(cfg.seeds)))
+    stacked_args = iql_stacked.Args(**dataclasses.asdict(args))
+    stacked = iql_stacked.make_agent(d, a, stacked_args, tuple(range(cfg.seeds)))
     bf16 = dataclasses.replace(args, precision="bf16")
     seed_indices = [torch.stack([idx.roll(k) for k in range(cfg.seeds)]) for idx in indices]
 
     def ours_stacked(run_args):
+        losses = iql_stacked.loss_functions(getattr(run_args, "compile", False))
+
         def run():
             for idx in seed_indices:
-                iql.update(stacked, packed[idx], run_args)
+                iql.update(stacked, packed[idx], run_args, losses)
 
         return run
 
@@ -334,7 +336,7 @@ def main(cfg: Config) -> dict:
         f"stacked_S{cfg.seeds}_bf16": ours_stacked(bf16),
     }
     if cfg.compile:
-        compiled = dataclasses.replace(args, compile=True)
+        compiled = dataclasses.replace(stacked_args, compile=True)
         fns[f"stacked_S{cfg.seeds}_compiled"] = ours_stacked(compiled)
     per = {k: cfg.seeds if k.startswith("stacked") else 1 for k in fns}  # seed-updates per call
     times = {k: [] for k in fns}
@@ -432,7 +434,7 @@ class FuncIQL:
 
 
 def func_comparison(cfg: Config) -> dict:
-    """Median ms per seed-update of iql.update (EnsembleMLP) and FuncIQL at S = 1 and S =
+    """Median ms per seed-update of iql_stacked.py's update (EnsembleMLP) and FuncIQL at S = 1, S =
     cfg.seeds, eager and (cfg.compile) compiled, interleaved in rounds on the same batches."""
     torch.set_num_threads(cfg.threads)
     d, a, b, h = cfg.obs_dim, cfg.act_dim, cfg.batch_size, (cfg.hidden, cfg.hidden)
@@ -446,12 +448,13 @@ def func_comparison(cfg: Config) -> dict:
                for _ in range(cfg.updates_per_round)]  # fmt: skip
         for compiled in (False, True) if cfg.compile else (False,):
             tag = f"S{S}{'_compiled' if compiled else ''}"
-            ours = iql.make_agent(d, a, args, tuple(range(S)))
-            run_args = dataclasses.replace(args, compile=compiled)
+            ours = iql_stacked.make_agent(d, a, iql_stacked.Args(**dataclasses.asdict(args)),
+                                          tuple(range(S)))  # fmt: skip
+            losses = iql_stacked.loss_functions(compiled)
             func = FuncIQL(d, a, h, S, args)
             func = func.compile() if compiled else func
-            fns[f"ensemble_{tag}"] = lambda o=ours, r=run_args, ix=idx: [
-                iql.update(o, packed[i], r) for i in ix]  # fmt: skip
+            fns[f"ensemble_{tag}"] = lambda o=ours, lf=losses, ix=idx: [
+                iql.update(o, packed[i], args, lf) for i in ix]  # fmt: skip
             fns[f"func_{tag}"] = lambda f=func, ix=idx: [f.update(packed[i]) for i in ix]
             per[f"ensemble_{tag}"] = per[f"func_{tag}"] = S * cfg.updates_per_round
     times = {k: [] for k in fns}

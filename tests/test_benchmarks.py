@@ -35,16 +35,18 @@ def test_iql_update_benchmark_runs_and_its_hand_written_backward_matches_autogra
 
 
 def test_iql_torch_func_variant_runs_the_same_maths():
-    """benchmarks/iql_update.py --func: torch.func over nn.Sequential vs iql.py's EnsembleMLP."""
+    """benchmarks/iql_update.py --func: torch.func on nn.Sequential vs iql_stacked's EnsembleMLP."""
     bench = load("iql_update")
     cfg = bench.Config(hidden=16, n_transitions=300, rounds=1, seeds=2, updates_per_round=2,
                        compile=False, func=True)  # fmt: skip
     result = bench.func_comparison(cfg)
     assert set(result["median_ms"]) == {"ensemble_S1", "func_S1", "ensemble_S2", "func_S2"}
     import iql
+    import iql_stacked
 
-    args = iql.resolve(iql.Args(hidden_dims=(16, 16), steps=4))
-    ours, func = iql.make_agent(11, 3, args, (0, 1)), bench.FuncIQL(11, 3, (16, 16), 2, args)
+    args = iql_stacked.resolve(iql_stacked.Args(hidden_dims=(16, 16), steps=4))
+    ours = iql_stacked.make_agent(11, 3, args, (0, 1))
+    func = bench.FuncIQL(11, 3, (16, 16), 2, args)
     with torch.no_grad():  # the same initial weights
         for params, ens in ((func.v, ours.vf), (func.pi, ours.actor.net), (func.q, ours.qf.net)):
             names = [k for k in params if k.endswith("weight")]

@@ -362,89 +362,11 @@ def test_a_corrupt_but_readable_checkpoint_is_refused(tmp_path):
     assert (tmp_path / "checkpoint.pt.sha256").read_text().endswith("  checkpoint.pt\n")
 
 
-def test_a_kill_between_the_hash_and_the_rename_leaves_a_good_checkpoint(tmp_path, monkeypatch):
-    """The hash file lists the new file's hash and the one it replaces: a kill after the hash
-    file, before the checkpoint's rename (alone, with keep_previous, or twice) resumes."""
-    args, real = Args(), os.replace
-    bk.save_checkpoint(tmp_path, {"step": 1}, args, keep_previous=True)
-    bk.save_checkpoint(tmp_path, {"step": 2}, args, keep_previous=True)
-
-    def killed_before(name):
-        def replace(src, dst):
-            if Path(dst).name == name:
-                raise KeyboardInterrupt
-            real(src, dst)
-
-        return replace
-
-    def steps() -> list[int | None]:
-        bk._HASHES.clear()  # as a new process sees them
-        paths = [tmp_path / bk.CHECKPOINT, tmp_path / bk.PREVIOUS]
-        return [bk.load_checkpoint(p, args)["step"] if p.exists() else None for p in paths]
-
-    for name, keep, saved, after in (("checkpoint.prev.pt", True, 3, [2, 1]),
-                                     ("checkpoint.pt", False, 4, [2, 1]),
-                                     ("checkpoint.pt", False, 5, [2, 1]),  # killed twice
-                                     ("checkpoint.pt", True, 6, [None, 2])):  # fmt: skip
-        monkeypatch.setattr(os, "replace", killed_before(name))
-        with pytest.raises(KeyboardInterrupt):
-            bk.save_checkpoint(tmp_path, {"step": saved}, args, keep_previous=keep)
-        monkeypatch.setattr(os, "replace", real)
-        assert steps() == after, name
-    bk.save_checkpoint(tmp_path, {"step": 7}, args, keep_previous=True)
-    assert steps() == [7, 2]
-
-
 def test_a_checkpoint_without_a_hash_file_is_used_with_a_note(tmp_path, capsys):
     bk.save_checkpoint(tmp_path, {"w": 1}, Args())
     (tmp_path / "checkpoint.pt.sha256").unlink()  # as written before hashes were kept
     assert bk.load_checkpoint(tmp_path / bk.CHECKPOINT, Args())["w"] == 1
     assert "has no recorded content hash" in capsys.readouterr().err
-
-
-def stacked_run(tmp_path: Path, steps: list[list[int]]) -> tuple[list[Path], list[Args]]:
-    """Two stacked seeds' folders with checkpoints saved at `steps` (per seed, in order)."""
-    folders = [tmp_path / f"env__algo__ot__{seed}" for seed in (0, 1)]
-    for folder, saves in zip(folders, steps, strict=True):
-        folder.mkdir()
-        for step in saves:
-            bk.save_checkpoint(folder, {"progress": {"step": step}}, Args(), keep_previous=True)
-    return folders, [Args(resume=True), Args(resume=True)]
-
-
-def test_a_corrupt_previous_checkpoint_leaves_a_stacked_resume_the_good_ones(tmp_path, capsys):
-    folders, args = stacked_run(tmp_path, [[100, 200], [100, 200]])
-    prev = folders[0] / bk.PREVIOUS
-    prev.write_bytes(prev.read_bytes()[:100])  # unreadable
-    ckpts = bk.claim_and_resume_seeds(folders, args, set(), "x.py")
-    assert [c["progress"]["step"] for c in ckpts] == [200, 200]
-    err = capsys.readouterr().err.strip()
-    assert err.startswith(f"x.py: note: {prev} is not a readable checkpoint") and "\n" not in err
-    assert "delete it" not in err
-    release_run_dirs()
-    # a corrupt latest checkpoint: the seeds' previous ones still meet at step 100
-    (tmp_path / "b").mkdir()
-    folders2, args2 = stacked_run(tmp_path / "b", [[100, 200], [100, 200]])
-    zero_64_bytes_inside(folders2[1] / bk.CHECKPOINT)
-    ckpts = bk.claim_and_resume_seeds(folders2, args2, set(), "x.py")
-    assert [c["progress"]["step"] for c in ckpts] == [100, 100]
-    assert "checkpoint.pt is not a readable checkpoint (corrupt" in capsys.readouterr().err
-    release_run_dirs()
-
-
-def test_a_corrupt_checkpoint_the_seeds_need_is_named(tmp_path):
-    """Killed between two seeds' saves (seed 0 at 200, seed 1 at 100): seed 0's checkpoint at 100
-    is the one they share; corrupt, it is named, and the seeds resume on their own."""
-    folders, args = stacked_run(tmp_path, [[100, 200], [100]])
-    prev = folders[0] / bk.PREVIOUS
-    zero_64_bytes_inside(prev)
-    with pytest.raises(bk.UsageError) as e:
-        bk.claim_and_resume_seeds(folders, args, set(), "x.py")
-    message = str(e.value)
-    assert message.startswith(f"--resume: {prev} is not a readable checkpoint (corrupt")
-    assert "different steps [100, 200]" in message and "on its own" in message
-    assert "delete it" not in message and "\n" not in message
-    release_run_dirs()
 
 
 def test_a_writer_that_logs_nothing_writes_nothing(tmp_path):

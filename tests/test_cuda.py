@@ -1,5 +1,5 @@
 """The GPU path, tested where a GPU exists (marked `cuda`, skipped without one): each learner
-(iql, iql with stacked --seeds, rebrac, rebrac --td3bc, drqv2 in state mode) runs a few hundred
+(iql, iql_stacked with --seeds, rebrac, rebrac --td3bc, drqv2 in state mode) runs a few hundred
 updates on --device cuda, and its first losses equal those of the same run on the CPU to
 float32 rounding."""
 
@@ -13,6 +13,7 @@ import torch
 
 import drqv2
 import iql
+import iql_stacked
 import rebrac
 from tests.d4rl_fixtures import write_tiny_d4rl
 
@@ -94,9 +95,10 @@ def test_iql_on_cuda_starts_as_on_the_cpu(kw, tiny, tmp_path, cpu_drawn):
     """summary.json's first_losses (update 1's), per seed; 300 updates on the GPU."""
     runs = {}
     for device in ("cpu", "cuda"):
-        args = iql.Args(**OFFLINE, dataset=str(tiny), out=str(tmp_path / device), device=device,
-                        hidden_dims=(32, 32), **kw)  # fmt: skip
-        result = iql.main(args)
+        learner = iql_stacked if kw else iql
+        args = learner.Args(**OFFLINE, dataset=str(tiny), out=str(tmp_path / device),
+                            device=device, hidden_dims=(32, 32), **kw)  # fmt: skip
+        result = learner.main(args)
         runs[device] = result if isinstance(result, list) else [result]
     assert len(runs["cuda"]) == len(kw.get("seeds", (0,)))
     for cpu, cuda in zip(runs["cpu"], runs["cuda"], strict=True):

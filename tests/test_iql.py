@@ -65,15 +65,6 @@ def test_gaussian_log_prob_and_losses():
 
 
 # ----- networks, presets, schedule -----
-def test_ensemble_members_match_separate_mlps():
-    torch.manual_seed(0)
-    ens = iql.EnsembleMLP(5, 1, (8, 8), n=2)
-    torch.manual_seed(0)
-    nets = [iql.mlp(5, 1, (8, 8)) for _ in range(2)]
-    x = torch.randn(4, 5)
-    torch.testing.assert_close(ens(x), torch.stack([n(x) for n in nets]))
-
-
 def test_presets_and_overrides():
     mujoco = iql.resolve(iql.Args(env="hopper-medium-replay-v2"))
     assert (mujoco.temperature, mujoco.expectile, mujoco.normalize_states) == (3.0, 0.7, True)
@@ -108,12 +99,12 @@ def test_update_equals_sequential_otr_steps():
     ours, ref = iql.make_agent(11, 3, args), iql.make_agent(11, 3, args)  # both seed 0
     opt = {k: torch.optim.Adam(m.parameters(), lr=3e-4, foreach=False)
            for k, m in (("v", ref.vf), ("pi", ref.actor), ("q", ref.qf))}  # fmt: skip
-    batches = torch.randn(4, 1, 64, 2 * 11 + 3 + 2)  # (steps, seeds, batch, row)
+    batches = torch.randn(4, 64, 2 * 11 + 3 + 2)  # (steps, batch, row)
     batches[..., 11 + 3 + 1] = (batches[..., 11 + 3 + 1] > -1).float()  # mask in {0, 1}
     for t, batch in enumerate(batches):
         iql.update(ours, batch, args)
         obs, act, rew, mask, nxt = offline_data.split_batch(batch, 11, 3)
-        q = ref.q_target(obs, act).min(1).values.detach()
+        q = ref.q_target(obs, act).min(0).values.detach()
         iql.optimizer_step(opt["v"], iql.expectile_loss(q - ref.vf(obs).squeeze(-1), 0.7).sum())
         w = iql.awr_weights(q - ref.vf(obs).squeeze(-1).detach(), 3.0)
         opt["pi"].param_groups[0]["lr"] = 3e-4 * 0.5 * (1 + math.cos(math.pi * t / 4))
@@ -127,38 +118,6 @@ def test_update_equals_sequential_otr_steps():
         for (k, a), b in zip(getattr(ours, name).state_dict().items(),
                              getattr(ref, name).state_dict().values(), strict=True):  # fmt: skip
             torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6, msg=f"{name}.{k}")
-
-
-def test_stacked_seeds_start_and_update_as_their_single_seed_runs():
-    """Seeds stacked on the member axis: seed k starts with the weights of its own single-seed
-    run and, on the same batches, takes the same first updates (to rounding)."""
-    args = iql.resolve(iql.Args(steps=10, hidden_dims=(32, 32)))
-    seeds = (3, 1, 4)
-    stacked = iql.make_agent(11, 3, args, seeds)
-    singles = [iql.make_agent(11, 3, args, (s,)) for s in seeds]
-    for name in ("vf", "actor", "qf", "q_target"):
-        for k, single in enumerate(singles):
-            part = iql.seed_slice(getattr(stacked, name).state_dict(), k, 3)
-            for key, v in getattr(single, name).state_dict().items():
-                assert torch.equal(part[key], v), (name, key, k)
-    batches = torch.randn(5, 3, 64, 2 * 11 + 3 + 2)
-    batches[..., 11 + 3 + 1] = (batches[..., 11 + 3 + 1] > -1).float()
-    for batch in batches:
-        losses = iql.update(stacked, batch, args)
-        for k, single in enumerate(singles):
-            single_losses = iql.update(single, batch[k : k + 1], args)
-            for name, v in single_losses.items():
-                torch.testing.assert_close(losses[name][k : k + 1], v, rtol=1e-4, atol=1e-6)
-    for k, single in enumerate(singles):
-        part = iql.seed_slice(stacked.actor.state_dict(), k, 3)
-        for key, v in single.actor.state_dict().items():
-            torch.testing.assert_close(part[key], v, rtol=1e-4, atol=1e-6)
-    opt_part = iql.seed_slice(stacked.q_opt.state_dict(), 1, 3)
-    restacked = iql.seed_stack([iql.seed_slice(stacked.q_opt.state_dict(), k, 3) for k in range(3)])
-    assert torch.equal(
-        restacked["state"][0]["exp_avg"], stacked.q_opt.state_dict()["state"][0]["exp_avg"]
-    )
-    assert opt_part["state"][0]["step"] == 5
 
 
 # ----- end to end -----
@@ -350,118 +309,11 @@ def test_polyak_update_moves_targets_by_tau():
         torch.testing.assert_close(t, 0.75 * b + 0.25 * p.detach())
 
 
-@pytest.mark.slow
-def test_stacked_seeds_write_single_seed_folders_and_resume_exactly(tiny, tmp_path, monkeypatch):
-    args = iql.Args(env=ENV, dataset=str(tiny), out=str(tmp_path / "full"), seeds=(0, 1),
-                    steps=200, eval_every=100, eval_episodes=1, eval_max_steps=20,
-                    hidden_dims=(32, 32), batch_size=32, log_every=50)  # fmt: skip
-    full = iql.main(args)
-    assert [s["seed"] for s in full] == [0, 1] and full[0]["first_losses"] != full[1][
-        "first_losses"
-    ]
-    for seed in (0, 1):
-        summary = check_summary(run_dir(tmp_path / "full", "oracle", seed), "oracle", 200, 100)
-        assert summary["config"]["seed"] == seed
-    real = iql.evaluate_and_save
-
-    def stop_after_first_evaluation(run, step, train_seconds):
-        real(run, step, train_seconds)
-        raise KeyboardInterrupt
-
-    monkeypatch.setattr(iql, "evaluate_and_save", stop_after_first_evaluation)
-    with pytest.raises(KeyboardInterrupt):
-        iql.main(dataclasses.replace(args, out=str(tmp_path / "cut")))
-    monkeypatch.setattr(iql, "evaluate_and_save", real)
-    iql.main(dataclasses.replace(args, out=str(tmp_path / "cut"), resume=True))
-    for seed in (0, 1):
-        c_full, c_cut = (torch.load(run_dir(tmp_path / n, "oracle", seed) / "checkpoint.pt",
-                                    weights_only=True) for n in ("full", "cut"))  # fmt: skip
-        assert_same_state(c_full, c_cut)
-        assert c_cut["progress"]["history"] == c_full["progress"]["history"]
-    # a stacked seed's folder is a single-seed run's: it resumes (here: is done) on its own
-    alone = iql.main(dataclasses.replace(args, out=str(tmp_path / "cut"), seeds=None, seed=1,
-                                         resume=True))  # fmt: skip
-    assert alone["normalized_scores"] == full[1]["normalized_scores"]
-    with pytest.raises(bk.UsageError, match="distinct"):
-        iql.main(dataclasses.replace(args, seeds=(2, 2)))
-
-
-@pytest.mark.slow
-@pytest.mark.slow
-def test_a_kill_between_two_stacked_seeds_saves_resumes_exactly(tiny, tmp_path, monkeypatch):
-    """Killed after seed 0's save at step 200, before seed 1's: seed 0 keeps its step-100
-    checkpoint as checkpoint.prev.pt, and the resume goes on from step 100 for both seeds."""
-    args = iql.Args(env=ENV, dataset=str(tiny), out=str(tmp_path / "full"), seeds=(0, 1),
-                    steps=300, eval_every=100, eval_episodes=1, eval_max_steps=20,
-                    hidden_dims=(32, 32), batch_size=32, log_every=50)  # fmt: skip
-    full = iql.main(args)
-    real, saves = bk.save_checkpoint, []
-
-    def killed_at_the_second_seed_of_step_200(path, state, a, *rest, **kw):
-        if state["progress"]["step"] == 200 and len(saves) == 3:  # seeds 0, 1 at 100; 0 at 200
-            raise KeyboardInterrupt
-        saves.append(path)
-        real(path, state, a, *rest, **kw)
-
-    monkeypatch.setattr(bk, "save_checkpoint", killed_at_the_second_seed_of_step_200)
-    cut = dataclasses.replace(args, out=str(tmp_path / "cut"))
-    with pytest.raises(KeyboardInterrupt):
-        iql.main(cut)
-    monkeypatch.setattr(bk, "save_checkpoint", real)
-    steps = [torch.load(run_dir(tmp_path / "cut", "oracle", s) / "checkpoint.pt",
-                        weights_only=True)["progress"]["step"] for s in (0, 1)]  # fmt: skip
-    assert steps == [200, 100]
-    resumed = iql.main(dataclasses.replace(cut, resume=True))
-    for seed in (0, 1):
-        assert resumed[seed]["normalized_scores"] == full[seed]["normalized_scores"]
-        c_full, c_cut = (torch.load(run_dir(tmp_path / n, "oracle", seed) / "checkpoint.pt",
-                                    weights_only=True) for n in ("full", "cut"))  # fmt: skip
-        assert_same_state(c_full, c_cut)
-
-
-def test_compiled_losses_equal_eager_ones():
-    """--compile runs the same maths (torch.compile of the two loss computations)."""
-    args = iql.resolve(iql.Args(steps=10, hidden_dims=(16, 16)))
-    eager, compiled = iql.make_agent(11, 3, args, (0, 1)), iql.make_agent(11, 3, args, (0, 1))
-    for batch in torch.randn(3, 2, 32, 2 * 11 + 3 + 2):
-        expected = iql.update(eager, batch, args)
-        got = iql.update(compiled, batch, dataclasses.replace(args, compile=True))
-        for name, v in expected.items():
-            torch.testing.assert_close(got[name], v, rtol=1e-5, atol=1e-6)
-
-
 # ----- the numbers and the run folder's rules (issue 21: the bookkeeping moved, no number moved)
-# A tiny stacked run's first losses and scores, recorded from iql.py before it moved onto
-# bookkeeping.py (commit 217688c) on an Intel Xeon (AVX-512). Another CPU or kernel path rounds
-# differently: ATEN_CPU_CAPABILITY=default moves them by up to 4.1e-6 (relative), an AMD EPYC
-# (AVX2) by 3.5e-6, while a one-term change of a loss moves them by 1e-4 or more (td_target
-# without the mask: 9.9e-5 on seed 1's critic loss; the mean instead of the sum of the two
-# critics' MSEs: 0.5). RECORDED_REL lies between the two. Exactness that is a property of the
-# code (resume, the same seed twice) is tested where both sides run in one test.
-RECORDED_REL = 2e-5
-OLD_CODE_NUMBERS = [
-    ({"value_loss": 0.051752179861068726, "actor_loss": 2.0756123065948486,
-      "critic_loss": 71287.6484375, "advantage": -0.3179381489753723},
-     [0.7506498443876665, 0.7519853909636711]),
-    ({"value_loss": 1.140984296798706, "actor_loss": 2.2000811100006104,
-      "critic_loss": 70310.265625, "advantage": -1.354037880897522},
-     [0.7315679507265873, 0.7339573118018001]),
-]  # fmt: skip
-
-
-def tiny_args(tiny: Path, out: Path, **kw) -> iql.Args:
+def tiny_args(tiny: Path, out: Path, learner=iql, **kw) -> iql.Args:
     base = dict(env=ENV, dataset=str(tiny), out=str(out), steps=40, eval_every=20, eval_episodes=1,
                 eval_max_steps=20, hidden_dims=(32, 32), batch_size=32, log_every=20)  # fmt: skip
-    return iql.Args(**{**base, **kw})
-
-
-@pytest.mark.recorded
-def test_numbers_equal_the_old_codes(tiny, tmp_path):
-    result = iql.main(tiny_args(tiny, tmp_path, reward="segMatch", seeds=(0, 1)))
-    for r, (losses, scores) in zip(result, OLD_CODE_NUMBERS, strict=True):
-        assert r["first_losses"] == pytest.approx(losses, rel=RECORDED_REL, abs=0)
-        got = [s["normalized_score"] for s in r["normalized_scores"]]
-        assert got == pytest.approx(scores, rel=RECORDED_REL, abs=0)
+    return learner.Args(**{**base, **kw})
 
 
 def test_run_records_hold_no_machine_path(tiny, tmp_path, monkeypatch):
@@ -507,20 +359,6 @@ def test_resume_refuses_a_corrupt_but_readable_checkpoint(tiny, tmp_path):
         iql.main(dataclasses.replace(args, resume=True))
 
 
-def test_a_corrupt_previous_checkpoint_does_not_block_a_stacked_resume(tiny, tmp_path, capsys):
-    """Every seed's checkpoint.pt is at step 40: seed 0's unreadable checkpoint.prev.pt (step 20)
-    is not needed, only named."""
-    args = tiny_args(tiny, tmp_path, seeds=(0, 1))
-    full = iql.main(args)
-    prev = run_dir(tmp_path, "oracle", 0) / "checkpoint.prev.pt"
-    prev.write_bytes(prev.read_bytes()[:1000])
-    capsys.readouterr()
-    again = iql.main(dataclasses.replace(args, resume=True))
-    assert [s["normalized_scores"] for s in again] == [s["normalized_scores"] for s in full]
-    err = capsys.readouterr().err
-    assert f"iql.py: note: {prev} is not a readable checkpoint" in err and "delete" not in err
-
-
 def test_a_run_folder_holds_one_configuration(tiny, tmp_path):
     iql.main(tiny_args(tiny, tmp_path, steps=20))
     with pytest.raises(bk.UsageError, match="already holds a run.*--resume.*--out.*--overwrite"):
@@ -564,11 +402,10 @@ def test_a_diverging_run_stops_with_one_line(tiny, tmp_path, monkeypatch, capsys
 
 @pytest.mark.parametrize(
     "flags, message",
-    [(["--seeds"], "--seeds must be one or more distinct seeds"),
-     (["--device", "tpu"], "--device tpu is not usable"),
+    [(["--device", "tpu"], "--device tpu is not usable"),
      (["--device", "nonsense"], "--device nonsense is not usable")],
 )  # fmt: skip
-def test_seeds_without_values_and_unusable_devices(flags, message, tmp_path, monkeypatch, capsys):
+def test_unusable_devices(flags, message, tmp_path, monkeypatch, capsys):
     argv = ["iql.py", "--env", ENV, "--dataset", "/nonexistent.hdf5", "--out", str(tmp_path)]
     monkeypatch.setattr(sys, "argv", [*argv, *flags])
     with pytest.raises(SystemExit) as exit_info:
@@ -584,14 +421,13 @@ def test_track_mirrors_the_run_to_wandb_offline(tiny, tmp_path, monkeypatch):
     monkeypatch.setenv("WANDB_SILENT", "true")
     iql.main(tiny_args(tiny, tmp_path, steps=20, track=True))
     assert list((run_dir(tmp_path, "oracle") / "wandb").glob("offline-run-*/*.wandb"))
-    with pytest.raises(bk.UsageError, match="--track"):
-        iql.resolve(tiny_args(tiny, tmp_path, track=True, seeds=(0, 1)))
 
 
 @pytest.mark.parametrize(
     "learner, flags",
-    [("iql", ["--seed", "-1"]), ("iql", ["--seeds", "-1"]), ("iql", ["--seed", "4294967296"]),
-     ("iql", ["--seeds", "0", "4294967296"]), ("rebrac", ["--seed", "-5"]),
+    [("iql", ["--seed", "-1"]), ("iql_stacked", ["--seeds", "-1"]),
+     ("iql", ["--seed", "4294967296"]), ("iql_stacked", ["--seeds", "0", "4294967296"]),
+     ("rebrac", ["--seed", "-5"]),
      ("drqv2", ["--seed", "4294967296"]), ("drqv2", ["--demo-seed", "-1"])],
 )  # fmt: skip
 def test_a_seed_out_of_range_is_one_line_and_creates_nothing(learner, flags, tmp_path, monkeypatch,
@@ -610,7 +446,7 @@ def test_a_seed_out_of_range_is_one_line_and_creates_nothing(learner, flags, tmp
     assert not (tmp_path / "r").exists()
 
 
-@pytest.mark.parametrize("learner", ["iql", "rebrac", "drqv2"])
+@pytest.mark.parametrize("learner", ["iql", "iql_stacked", "rebrac", "drqv2"])
 def test_a_bad_mujoco_gl_is_one_line(learner, tiny, tmp_path, monkeypatch, capsys):
     module = __import__(learner)
     target = ["--task", "button-press-topdown-v3"] if learner == "drqv2" else ["--env", ENV]
@@ -621,16 +457,3 @@ def test_a_bad_mujoco_gl_is_one_line(learner, tiny, tmp_path, monkeypatch, capsy
     err = capsys.readouterr().err
     assert exit_info.value.code == 2 and len(err.strip().splitlines()) == 1
     assert "MUJOCO_GL=bogus" in err and "egl or osmesa" in err
-
-
-def test_stacked_seed_state_slices_and_stacks_back():
-    """seed_slice / seed_stack: seed k's rows of every member-axis tensor; scalars stay."""
-    net = torch.nn.Linear(2, 3)
-    stacked = {"w": torch.arange(12.0).reshape(4, 3), "step": torch.tensor(7.0), "lr": 0.1}
-    parts = [iql.seed_slice(stacked, k, 2) for k in range(2)]
-    assert parts[1]["w"].tolist() == [[6.0, 7.0, 8.0], [9.0, 10.0, 11.0]]
-    assert parts[0]["step"].item() == 7.0 and parts[0]["lr"] == 0.1
-    back = iql.seed_stack(parts)
-    assert torch.equal(back["w"], stacked["w"]) and back["lr"] == 0.1
-    state = net.state_dict()
-    assert all(torch.equal(v, state[k]) for k, v in iql.seed_stack([state]).items())

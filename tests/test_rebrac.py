@@ -329,7 +329,8 @@ def test_smoke_runs_in_process(tiny, tmp_path, kw, algo, source):
     iql_run = iql.Args(env=ENV, dataset=str(tiny), out=str(tmp_path / "iql"), steps=2,
                        eval_every=2, eval_episodes=1, eval_max_steps=5, hidden_dims=(8,),
                        batch_size=8)  # fmt: skip
-    assert set(summary) == set(iql.main(iql_run)) | extra  # the offline learners' summary keys
+    iql_keys = set(iql.main(iql_run)) - {"script"}  # iql's names the file (or iql_stacked.py)
+    assert set(summary) == iql_keys | extra  # the offline learners' summary keys
     assert summary["coefficients_source"] == source
     assert summary["coefficients_dataset"] == "hopper-medium"  # the config of hopper-medium-v2
 

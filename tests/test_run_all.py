@@ -274,10 +274,13 @@ def test_suites_keep_their_own_flags(tmp_path):
 
 
 def iql_summary(folder: Path, env: str, reward: str, seed: int, steps: int, done: int, **flags):
-    """A summary.json as iql.py writes it for these flags (its resolved config)."""
+    """A summary.json as iql.py (with --seeds or --compile: iql_stacked.py) writes it for these
+    flags (its resolved config)."""
     import iql
+    import iql_stacked
 
-    args = iql.resolve(iql.Args(env=env, reward=reward, seed=seed, steps=steps, **flags))
+    learner = iql_stacked if {"seeds", "compile"} & set(flags) else iql
+    args = learner.resolve(learner.Args(env=env, reward=reward, seed=seed, steps=steps, **flags))
     d = folder / f"{env}__iql__{reward}__{seed}"
     d.mkdir(parents=True)
     config = json.loads(json.dumps(dataclasses.asdict(args)))
@@ -762,7 +765,8 @@ def test_stack_seeds_puts_a_cells_seeds_in_one_iql_process(tmp_path):
     )
     lines = res.stdout.splitlines()
     assert lines[0].endswith(
-        f"iql.py --env hopper-medium-v2 --reward ot --seeds 0 1 2 --out {out} --threads 1 --compile"
+        f"iql_stacked.py --env hopper-medium-v2 --reward ot --seeds 0 1 2 --out {out} --threads 1 "
+        "--compile"
     )
     assert len(lines) == 1 + 3  # TD3+BC keeps one process per seed, and has no --compile
     assert not any("--compile" in line for line in lines[1:])
