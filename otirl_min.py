@@ -55,6 +55,10 @@ def cost_matrix(x, y, metric: str = "cosine") -> np.ndarray:
 # ===== 2. Entropic optimal transport: Sinkhorn in the log domain =====
 _TINY = 1e-250  # a kernel sum below this has underflowed (float64 subnormals start at 2e-308)
 _LOG_BOUND = 30.0  # scalings outside [e^-30, e^30] are folded back into the potentials
+# Scalings within [e^-100, e^100] are folded into K by multiplying (u_i K_ij v_j = the recomputed
+# exp up to rounding): an entry K lost below 1e-308 stays below e^-509, no mass. Beyond, K is
+# recomputed by exp from the potentials (one exp per entry, the costliest step on AVX2 CPUs).
+_FOLD_BOUND = 100.0
 # Column-marginal L1 error (column_error) above which `relabel` warns that Sinkhorn has not
 # converged. On hopper-medium-replay-local vs its 952-step expert, the paper's eps = 0.01 and 100
 # iterations (OTR's) leave a median 0.02, at most 0.15 (OT) / 0.17 (TemporalOT), rewards 1.5%
@@ -77,18 +81,19 @@ def sinkhorn_log(cost, epsilon=0.01, n_iters=100, a=None, b=None, mask=None) -> 
     return np.exp(logits + (f[..., :, None] + g[..., None, :]) / epsilon)
 
 
-def sinkhorn(cost, epsilon=0.01, n_iters=100, a=None, b=None, mask=None, tol=None) -> np.ndarray:
+def sinkhorn(cost, epsilon=0.01, n_iters=100, a=None, b=None, mask=None, tol=None,
+             return_iters=False) -> np.ndarray:  # fmt: skip
     """The plan of `sinkhorn_log`, the same iterates run as kernel scalings: 5-53x faster at 100
     iterations (300-1000 x 1000 costs, eps 0.01 and 1e-3; measured in benchmarks/README.md).
 
     `cost`: (n, m), or (B, n, m) for B problems at once; `mask` (bool, same shape): False pairs get
     no mass; a, b: the marginals (uniform by default). Each iteration updates the expert side g,
     then the agent side f, so P's rows sum exactly to a. `tol`: stop once the column-marginal L1
-    error is below it (checked every 10).
+    error is below it (checked every 10); return_iters: return (P, the iterations run).
 
     Log-stabilised Sinkhorn (Schmitzer 2019): P = diag(u) K diag(v), K_ij = exp((f_i + g_j -
     C_ij)/eps), so a half step is one matrix-vector product, v = b / K^T u, u = a / K v. A scaling
-    outside [e^-30, e^30] is absorbed into f, g (u = v = 1, K recomputed); a half step whose kernel
+    outside [e^-30, e^30] is absorbed into f, g (u = v = 1, K rescaled); a half step whose kernel
     sums underflow is taken as the log-domain line. This is stable at eps = 1e-3 with costs up to
     2, where exp(-2000) underflows.
     """
@@ -110,14 +115,20 @@ def sinkhorn(cost, epsilon=0.01, n_iters=100, a=None, b=None, mask=None, tol=Non
             lse = logsumexp(logits + other / epsilon, axis=-2 if side == 1 else -1)
             pots[side] = epsilon * (np.log(marg[side]) - lse)
             scales, K = _restart(logits, pots, epsilon)
-        if max(np.abs(np.log(s)).max() for s in scales) > _LOG_BOUND:
+        largest = max(np.abs(np.log(s)).max() for s in scales)
+        if largest > _LOG_BOUND:
             pots = _absorb(pots, scales, epsilon)
-            scales, K = _restart(logits, pots, epsilon)
+            if largest < _FOLD_BOUND:  # K's new exponents in one multiply (measured: README)
+                K = scales[0][..., :, None] * K * scales[1][..., None, :]
+                scales = [np.ones_like(s) for s in scales]
+            else:
+                scales, K = _restart(logits, pots, epsilon)
         if tol is not None and (it + 1) % 10 == 0:
             P = scales[0][..., :, None] * K * scales[1][..., None, :]
             if column_error(P, marg[1]) < tol:
                 break
-    return scales[0][..., :, None] * K * scales[1][..., None, :]  # P = diag(u) K diag(v)
+    P = scales[0][..., :, None] * K * scales[1][..., None, :]  # P = diag(u) K diag(v)
+    return (P, it + 1) if return_iters else P
 
 
 def _sinkhorn_logits(cost, epsilon, mask) -> np.ndarray:
@@ -148,16 +159,17 @@ def column_error(P: np.ndarray, b=None) -> float:
 
 # ===== 3. OT-based labelers: OTR and TemporalOT =====
 def _transport_reward(C, mask, epsilon, n_iters, tol, return_error):
-    P = sinkhorn(C, epsilon, n_iters, mask=mask, tol=tol)
+    P, iters = sinkhorn(C, epsilon, n_iters, mask=mask, tol=tol, return_iters=True)
     r = -(P * C).sum(axis=1)
-    return (r, column_error(P)) if return_error else r
+    return (r, column_error(P), iters) if return_error else r
 
 
 def ot_reward(
     states, expert, metric="cosine", epsilon=0.01, n_iters=100, tol=None, return_error=False
 ):
     """OTR (paper §3.1): r_i = -sum_j C_ij mu*_ij with uniform marginals 1/T and 1/T_e. tol: stop
-    Sinkhorn at this column-marginal error; return_error: return (r, the plan's `column_error`)."""
+    Sinkhorn at this column-marginal error; return_error: return (r, the plan's `column_error`,
+    the Sinkhorn iterations run)."""
     C = cost_matrix(states, expert, metric)
     # PAPER: §3.1's equation, solved as OTR's code does (OTT: eps = 0.01 absolute, 100 iterations,
     # log domain).
@@ -368,7 +380,8 @@ DOMAINS = ("mujoco", "adroit", "antmaze")
 
 def relabel(dataset: dict, reward: str, domain: str = "mujoco", n_experts: int = 1,
             metric: str = "cosine", name: str = "dataset", verbose: bool = True,
-            start_xy=None) -> tuple[np.ndarray, dict]:  # fmt: skip
+            start_xy=None, sinkhorn_tol=None,
+            workers: int = 1) -> tuple[np.ndarray, dict]:  # fmt: skip
     """Per-transition rewards (N,) float32 for `dataset` after squash, scale and bias, and the
     stats of `label_report` (printed when verbose).
 
@@ -376,22 +389,30 @@ def relabel(dataset: dict, reward: str, domain: str = "mujoco", n_experts: int =
     from offline_data.load_dataset. reward: "oracle" (true rewards, OTR's use_dataset_reward
     scaling) or a LABELERS name. domain: "mujoco", "adroit" or "antmaze" (sets squashing, expert
     rule, bias). name: for the report; start_xy: AntMaze's evaluation start in the dataset's frame
-    (None: (0, 0), D4RL's). A missing key, rewards of another length than the observations or
-    bad bounds are a ValueError naming them.
+    (None: (0, 0), D4RL's). sinkhorn_tol (OT, TemporalOT): stop each Sinkhorn once its column
+    error is below it (None: the paper's 100 iterations; the iterations run are in the stats).
+    workers: processes that label contiguous shares of the trajectories (the same rewards for
+    any number). A missing key, rewards of another length than the observations or bad bounds
+    are a ValueError naming them.
     """
     obs, true_r, bounds = _checked_dataset(dataset, reward, domain)
+    workers = _as_int(workers, "workers", 1)
     antmaze, t0 = domain == "antmaze", time.perf_counter()
-    experts, r, errors = np.zeros(0, dtype=np.int64), true_r, []
+    experts, r, errors, iters = np.zeros(0, dtype=np.int64), true_r, [], []
     if reward != "oracle":
         experts = select_experts(dataset, domain, n_experts, start_xy)
         expert_states = [obs[bounds[k] : bounds[k + 1]] for k in experts]
-        r, errors = _label_all(obs, bounds, expert_states, reward, metric, antmaze, verbose)
+        args = (expert_states, reward, metric, antmaze, sinkhorn_tol)
+        if workers == 1:
+            r, errors, iters = _label_all(obs, bounds, *args, verbose)
+        else:
+            r, errors, iters = _label_in_processes(obs, bounds, args, workers)
     seconds = time.perf_counter() - t0
     scale, bias = _scale_bias(_traj_returns(r, bounds), reward, antmaze)
     final = r * scale + bias
     stats = label_report(r, final, true_r, bounds, experts, scale=scale, bias=bias, errors=errors,
                          seconds=seconds, reward=reward, metric=metric, antmaze=antmaze,
-                         name=name, verbose=verbose)  # fmt: skip
+                         name=name, verbose=verbose, iterations=iters)  # fmt: skip
     if stats["sinkhorn_error"] > SINKHORN_WARN_ERROR:
         warnings.warn(_unconverged_message(stats["sinkhorn_error"]), RuntimeWarning, stacklevel=2)
     return final.astype(np.float32), stats
@@ -419,31 +440,52 @@ def select_experts(dataset: dict, domain: str, n_experts: int = 1, start_xy=None
     return np.argsort(-score, kind="stable")[:n_experts]
 
 
-def _label_all(obs, bounds, experts, reward, metric, antmaze, verbose) -> tuple[np.ndarray, list]:
+def _label_all(obs, bounds, experts, reward, metric, antmaze, tol, verbose=False) -> tuple:
     """Squashed rewards (N,) of every trajectory against its best-matching expert, and the
-    column-marginal errors of the Sinkhorn plans solved (none for Min-Dist and Seg-match)."""
+    column-marginal errors and iterations of the Sinkhorn plans solved (none for Min-Dist and
+    Seg-match)."""
     S = obs.shape[1]
     if reward == "minDist":
-        return _min_dist_all(obs, bounds, experts, metric, _squash_fn(reward, 1, S, antmaze)), []
-    r, errors, n, t0 = np.empty(len(obs)), [], len(bounds) - 1, time.perf_counter()
+        squash_fn = _squash_fn(reward, 1, S, antmaze)
+        return _min_dist_all(obs, bounds, experts, metric, squash_fn), [], []
+    r, errors, iters = np.empty(len(obs)), [], []
+    n, t0 = len(bounds) - 1, time.perf_counter()
     for k, (lo, hi) in enumerate(zip(bounds[:-1], bounds[1:], strict=True)):
         squash_fn = _squash_fn(reward, hi - lo, S, antmaze)
-        r[lo:hi], plan_errors = _label_trajectory(obs[lo:hi], experts, reward, metric, squash_fn)
-        errors += plan_errors
+        r[lo:hi], plans = _label_trajectory(obs[lo:hi], experts, reward, metric, squash_fn, tol)
+        errors += [err for err, _ in plans]
+        iters += [it for _, it in plans]
         elapsed = time.perf_counter() - t0
         if verbose and elapsed > 5.0 and (k + 1) % max(1, n // 10) == 0:  # progress of long runs
             print(f"[relabel]   {k + 1}/{n} trajectories, {elapsed:.1f} s", flush=True)
-    return r, errors
+    return r, errors, iters
 
 
-def _label_trajectory(states, experts, reward, metric, squash_fn) -> tuple[np.ndarray, list]:
-    """One trajectory's squashed rewards against its best expert, and the column-marginal errors
-    of its Sinkhorn plans (one per expert for OT and TemporalOT, none for Seg-match)."""
+def _label_in_processes(obs, bounds, args: tuple, workers: int) -> tuple:
+    """_label_all in `workers` processes, each on a contiguous share of the trajectories of about
+    N / workers transitions, the shares put back in order: the rewards of one process."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    cuts = np.searchsorted(bounds, np.linspace(0, bounds[-1], workers + 1)[1:-1])
+    edges = np.unique(np.concatenate([[0], cuts, [len(bounds) - 1]]))  # trajectory indices
+    spawn = multiprocessing.get_context("spawn")  # not fork: the caller may hold torch's threads
+    with ProcessPoolExecutor(max_workers=len(edges) - 1, mp_context=spawn) as pool:
+        jobs = [pool.submit(_label_all, obs[bounds[a] : bounds[b]], bounds[a : b + 1] - bounds[a],
+                            *args) for a, b in zip(edges[:-1], edges[1:], strict=True)]  # fmt: skip
+        parts = [job.result() for job in jobs]  # (r, errors, iterations) of each share
+    r = np.concatenate([p[0] for p in parts])
+    return r, [e for p in parts for e in p[1]], [i for p in parts for i in p[2]]
+
+
+def _label_trajectory(states, experts, reward, metric, squash_fn, tol=None) -> tuple:
+    """One trajectory's squashed rewards against its best expert, and the (column-marginal error,
+    iterations) of its Sinkhorn plans (one per expert for OT and TemporalOT, none for Seg-match)."""
     if reward == "segMatch":
         labeler = lambda s, e: seg_match_reward(s, e, metric)  # noqa: E731
         return best_expert_rewards(states, experts, labeler, squash_fn), []
-    labels = [LABELERS[reward](states, e, metric, return_error=True) for e in experts]  # (r, err)
-    return _best_of(np.stack([squash_fn(raw) for raw, _ in labels])), [err for _, err in labels]
+    labels = [LABELERS[reward](states, e, metric, tol=tol, return_error=True) for e in experts]
+    return _best_of(np.stack([squash_fn(raw) for raw, *_ in labels])), [p for _, *p in labels]
 
 
 def _min_dist_all(obs, bounds, experts, metric, squash_fn) -> np.ndarray:
@@ -489,16 +531,17 @@ def _traj_returns(r: np.ndarray, bounds: np.ndarray) -> np.ndarray:
 
 
 def label_report(r, final, true_r, bounds, experts, *, scale, bias, errors, seconds, reward,
-                 metric="cosine", antmaze=False, name="dataset", verbose=True) -> dict:  # fmt: skip
+                 metric="cosine", antmaze=False, name="dataset", verbose=True,
+                 iterations=()) -> dict:  # fmt: skip
     """The stats of a relabeling, printed when verbose: the experts, how well the relabeled
     returns rank the true ones, the rewards' spread beside the true ones', the largest Sinkhorn
     column-marginal error (0 for the optimisation-free labelers).
 
     r: the squashed rewards (the true ones for the oracle), final: r * scale + bias, experts: the
-    experts' trajectory indices, errors: the column errors of every Sinkhorn plan solved. Returns
-    grow with length (alive bonuses): the per-step means' rank correlation shows ranking beyond
-    length; a small per-step spread weakly correlated to the true reward is an alive bonus
-    (docs/iql.md: the Min-Dist/OT collapse on hopper-medium-replay-local).
+    experts' trajectory indices, errors, iterations: the column errors and iterations of every
+    Sinkhorn plan solved. Returns grow with length (alive bonuses): the per-step means' rank
+    correlation shows ranking beyond length; a small per-step spread weakly correlated to the true
+    reward is an alive bonus (docs/iql.md: the Min-Dist/OT collapse on hopper-medium-replay-local).
     """
     lengths, oracle_antmaze = np.diff(bounds), reward == "oracle" and antmaze  # its scale is 1
     returns, true_returns = _traj_returns(r, bounds), _traj_returns(true_r, bounds)
@@ -515,6 +558,9 @@ def label_report(r, final, true_r, bounds, experts, *, scale, bias, errors, seco
         true_reward_mean=float(true_r.mean()),
         true_reward_std=float(true_r.std()),
         sinkhorn_error=max([0.0, *errors]),
+        sinkhorn_iterations=[int(q) for q in np.percentile(iterations, [0, 50, 100])]
+        if len(iterations)
+        else [0, 0, 0],  # min, median, max
         scale=scale,
         bias=bias,
         constant_returns=bool(returns.max() == returns.min() and not oracle_antmaze),
@@ -558,7 +604,9 @@ def _report_lines(s: dict, reward: str, metric: str, name: str, lengths) -> list
         f"relabeled, true) = {s['pearson_per_step']:.3f}",
     ]
     if reward in ("ot", "temporalOT"):
-        lines.append(f"  largest Sinkhorn column-marginal error {s['sinkhorn_error']:.3g}")
+        lo, med, hi = s["sinkhorn_iterations"]
+        lines.append(f"  largest Sinkhorn column-marginal error {s['sinkhorn_error']:.3g}; "
+                     f"iterations min {lo}, median {med}, max {hi}")  # fmt: skip
     return lines
 
 

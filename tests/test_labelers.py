@@ -378,12 +378,14 @@ def test_sinkhorn_error_is_exposed_and_shrinks_with_iterations():
     P = om.sinkhorn(C, 1e-3, 100)
     assert om.column_error(P) == pytest.approx(np.abs(P.sum(0) - 1 / 50).sum())
     np.testing.assert_allclose(P.sum(1), 1 / 40, atol=1e-12)  # rows exact after each iteration
-    r, err100 = om.ot_reward(x, y, epsilon=1e-3, return_error=True)
-    _, err5000 = om.ot_reward(x, y, epsilon=1e-3, n_iters=5000, return_error=True)
-    r_tol, err_tol = om.ot_reward(x, y, epsilon=1e-3, n_iters=5000, tol=1e-3, return_error=True)
+    r, err100, it100 = om.ot_reward(x, y, epsilon=1e-3, return_error=True)
+    _, err5000, _ = om.ot_reward(x, y, epsilon=1e-3, n_iters=5000, return_error=True)
+    r_tol, err_tol, it_tol = om.ot_reward(x, y, epsilon=1e-3, n_iters=5000, tol=1e-3,
+                                          return_error=True)  # fmt: skip
+    assert it100 == 100 and it_tol % 10 == 0 and 100 < it_tol < 5000
     assert err5000 < err_tol < 1e-3 < err100
     np.testing.assert_allclose(r, om.ot_reward(x, y, epsilon=1e-3))
-    _, e_t = om.temporal_ot_reward(x, y, epsilon=1e-3, return_error=True)
+    _, e_t, _ = om.temporal_ot_reward(x, y, epsilon=1e-3, return_error=True)
     assert e_t > 0
     with pytest.raises(ValueError, match="n_iters must be an integer"):
         om.sinkhorn(C, n_iters=10.5)
@@ -404,3 +406,42 @@ def test_the_fast_sinkhorn_is_the_plain_log_domain_iteration():
         np.testing.assert_allclose(fast, plain, rtol=1e-9, atol=1e-15)
     batch = np.stack([C, 2 * C])
     np.testing.assert_allclose(om.sinkhorn(batch), om.sinkhorn_log(batch), rtol=1e-9, atol=1e-15)
+
+
+def test_folding_the_scalings_by_multiplying_gives_the_plans_of_the_exp_restart(monkeypatch):
+    """Speed trick (benchmarks/README.md, "Sinkhorn levers"): an absorption folds u, v into K by
+    one multiply instead of recomputing exp; its plans are sinkhorn_log's and the exp restart's
+    (_FOLD_BOUND = 0), at 1e-9, and the cases below do fold."""
+    walks = 1.0 + np.cumsum(np.random.default_rng(1).normal(0, 0.05, size=(2, 300, 17)), axis=1)
+    rng = np.random.default_rng(0)
+    C = om.cost_matrix(rng.normal(size=(60, 5)), rng.normal(size=(50, 5)))
+    cases = [(C, {}), (C, dict(epsilon=1e-3)), (C, dict(mask=om.band_mask(60, 50, 4))),
+             (np.stack([C, 2 * C]), {}), (om.cost_matrix(*walks, "euclidean"), {})]  # fmt: skip
+    restarts = []
+    real_restart = om._restart
+    monkeypatch.setattr(om, "_restart", lambda *a: restarts.append(1) or real_restart(*a))
+    folded = []
+    for cost, kw in cases:
+        restarts.clear()
+        fast, iters = om.sinkhorn(cost, **kw, return_iters=True)
+        n_fast = len(restarts)
+        with monkeypatch.context() as m:
+            m.setattr(om, "_FOLD_BOUND", 0.0)
+            restarts.clear()
+            exp_restart = om.sinkhorn(cost, **kw)
+            folded.append(len(restarts) > n_fast)
+        np.testing.assert_allclose(fast, exp_restart, rtol=1e-9, atol=1e-15)
+        np.testing.assert_allclose(fast, om.sinkhorn_log(cost, **kw), rtol=1e-9, atol=1e-15)
+        assert iters == 100
+    assert all(folded)  # each case folded instead of restarting at least once
+
+
+def test_sinkhorn_stopped_at_a_tolerance_is_the_plain_iteration_run_as_long():
+    """tol (opt-in; the paper runs 100 iterations): the plan after the counted iterations is
+    sinkhorn_log's after as many."""
+    x, y = _random(40, 50, seed=3)
+    C = om.cost_matrix(x, y)
+    for eps, tol in ((0.05, 1e-6), (0.01, 1e-2)):
+        P, iters = om.sinkhorn(C, eps, 5000, tol=tol, return_iters=True)
+        assert iters % 10 == 0 and iters < 5000 and om.column_error(P) < tol
+        np.testing.assert_allclose(P, om.sinkhorn_log(C, eps, iters), rtol=1e-9, atol=1e-15)

@@ -183,3 +183,47 @@ def test_otirl_min_imports_nothing_of_the_project():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
+
+
+def _walk_dataset(n_traj=6, T=30, d=5, seed=0):
+    """Random-walk trajectories of uneven length, the true reward a per-trajectory speed."""
+    rng = np.random.default_rng(seed)
+    lengths = T + rng.integers(-5, 6, size=n_traj)
+    obs = np.concatenate([1.0 + np.cumsum(rng.normal(0, 0.1, (n, d)), 0) for n in lengths])
+    speed = np.repeat(rng.uniform(size=n_traj), lengths)
+    bounds = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
+    return {"observations": obs.astype(np.float32), "rewards": speed, "traj_bounds": bounds}
+
+
+@pytest.mark.parametrize("reward", ["ot", "minDist"])  # per trajectory; Min-Dist's blocked pass
+def test_relabel_in_two_processes_gives_the_rewards_of_one(reward):
+    """workers (a speed lever, benchmarks/README.md): each process labels a contiguous share of
+    the trajectories; the rewards, errors and iterations are those of one process."""
+    d = _walk_dataset()
+    one, s1 = om.relabel(d, reward, "mujoco", n_experts=2, verbose=False)
+    two, s2 = om.relabel(d, reward, "mujoco", n_experts=2, verbose=False, workers=2)
+    np.testing.assert_allclose(two, one, rtol=1e-12)
+    assert s1["sinkhorn_iterations"] == s2["sinkhorn_iterations"]
+    assert s1["sinkhorn_error"] == pytest.approx(s2["sinkhorn_error"], rel=1e-9)
+    with pytest.raises(ValueError, match="workers"):
+        om.relabel(d, reward, "mujoco", workers=0)
+
+
+def test_relabel_stopped_at_a_tolerance_reports_its_iterations(capsys):
+    """sinkhorn_tol (opt-in): each plan stops at the tolerance, the report counts the iterations,
+    and the rewards are those of ot_reward run that long (the default: 100 iterations each)."""
+    d = _walk_dataset()
+    bounds, obs = d["traj_bounds"], d["observations"]
+    _, stats = om.relabel(d, "ot", "mujoco", n_experts=2)
+    assert stats["sinkhorn_iterations"] == [100, 100, 100]
+    assert "iterations min 100, median 100, max 100" in capsys.readouterr().out
+    r, stats = om.relabel(d, "ot", "mujoco", n_experts=1, sinkhorn_tol=0.05, verbose=False)
+    lo, _, hi = stats["sinkhorn_iterations"]
+    assert 10 <= lo <= hi < 100 and stats["sinkhorn_error"] < 0.05
+    expert = obs[bounds[stats["expert_indices"][0]] : bounds[stats["expert_indices"][0] + 1]]
+    for k in range(len(bounds) - 1):
+        s = obs[bounds[k] : bounds[k + 1]]
+        _, _, iters = om.ot_reward(s, expert, tol=0.05, return_error=True)
+        raw = om.ot_reward(s, expert, n_iters=iters)
+        expected = 5 * np.exp(5 * len(s) * raw / obs.shape[1]) * stats["scale"]
+        np.testing.assert_allclose(r[bounds[k] : bounds[k + 1]], expected, rtol=1e-5)
