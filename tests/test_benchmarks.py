@@ -1,5 +1,5 @@
 """The speed benchmarks still run against the code they measure (benchmarks are not tests: this
-only checks that they work, at tiny sizes, and the cross-checks they make)."""
+only checks that they work, at tiny sizes, the cross-checks they make and the fits they report)."""
 
 from __future__ import annotations
 
@@ -8,11 +8,12 @@ import math
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
-pytestmark = pytest.mark.slow  # the benchmarks at tiny sizes (pytest -m "not slow" skips them)
+slow = pytest.mark.slow  # the benchmarks at tiny sizes (pytest -m "not slow" skips them)
 
 
 def load(name: str):
@@ -23,6 +24,7 @@ def load(name: str):
     return module
 
 
+@slow
 def test_iql_update_benchmark_runs_and_its_hand_written_backward_matches_autograd():
     bench = load("iql_update")
     cfg = bench.Config(hidden=32, n_transitions=500, rounds=1, seeds=2, updates_per_round=5,
@@ -34,6 +36,7 @@ def test_iql_update_benchmark_runs_and_its_hand_written_backward_matches_autogra
     assert result["gflop"] > 0
 
 
+@slow
 def test_iql_torch_func_variant_runs_the_same_maths():
     """benchmarks/iql_update.py --func: torch.func over nn.Sequential vs iql.py's EnsembleMLP."""
     bench = load("iql_update")
@@ -58,6 +61,7 @@ def test_iql_torch_func_variant_runs_the_same_maths():
             torch.testing.assert_close(v, expected[name], rtol=1e-5, atol=1e-6)
 
 
+@slow
 def test_rebrac_update_benchmark_runs_and_its_port_matches_rebrac():
     bench = load("rebrac_update")
     cfg = bench.Config(batch_size=32, hidden=32, n_transitions=500, rounds=1, updates_per_round=4)
@@ -66,6 +70,7 @@ def test_rebrac_update_benchmark_runs_and_its_port_matches_rebrac():
     assert result["gflop"] > 0
 
 
+@slow
 def test_each_speed_trick_computes_what_its_plain_form_does():
     """benchmarks/tricks.py's plain forms (a plain backward, out-of-place ReLUs) give the learners'
     numbers, bit for bit: the tricks change speed only."""
@@ -110,3 +115,31 @@ def test_each_speed_trick_computes_what_its_plain_form_does():
                 drqv2.update(agents[1], batch, args)
         same_weights(agents[0].actor, agents[1].actor)
         same_weights(agents[0].critic, agents[1].critic)
+
+
+def test_labeling_cost_slope_fit_recovers_the_exponents_of_a_synthetic_timing_set():
+    """benchmarks/labeling_cost.py's fit: times c T (Seg-match-like) and c T^2 (OT-like), with
+    3% multiplicative noise and a constant overhead at small T, give slopes 1 and 2."""
+    bench = load("labeling_cost")
+    rng = np.random.default_rng(0)
+    Ts = [125, 250, 500, 1000, 2000, 4000]
+    rows = []
+    for name, p, c in (("Seg-match", 1, 2e-7), ("OT", 2, 1e-7), ("Min-Dist kd-tree", 1, 5e-6)):
+        for d in (17, 29):
+            for T in Ts:
+                t = c * T**p * np.exp(rng.normal(0, 0.03)) * (d / 17)
+                rows.append(dict(labeler=name, T=T, d=d, K=1, median_s=t))
+        for K in (5, 10, 20):  # the K sweep (T = 1000): not part of the T fit
+            t = K * c * 1000**p * np.exp(rng.normal(0, 0.03))
+            rows.append(dict(labeler=name, T=1000, d=17, K=K, median_s=t))
+    fits = bench.slopes(rows, "T")
+    assert set(fits) == {(n, d) for n in ("Seg-match", "OT", "Min-Dist kd-tree") for d in (17, 29)}
+    for (name, _), slope in fits.items():
+        assert slope == pytest.approx(2.0 if name == "OT" else 1.0, abs=0.05)
+    assert bench.fit_slope([1, 5, 10, 20], [3.0, 15.0, 30.0, 60.0]) == pytest.approx(1.0)
+    by_K = bench.slopes(rows, "K")  # with the T sweep's K = 1 point at (1000, 17)
+    assert set(by_K) == {(n, 1000, 17) for n in ("Seg-match", "OT", "Min-Dist kd-tree")}
+    assert all(slope == pytest.approx(1.0, abs=0.05) for slope in by_K.values())
+    with pytest.raises(ValueError, match="two points"):
+        bench.fit_slope([1000], [1.0])
+    assert any("| OT | 17 | 2.0" in line for line in bench.report(rows))
