@@ -118,7 +118,7 @@ def sinkhorn(cost, epsilon=0.01, n_iters=100, a=None, b=None, mask=None, tol=Non
         largest = max(np.abs(np.log(s)).max() for s in scales)
         if largest > _LOG_BOUND:
             pots = _absorb(pots, scales, epsilon)
-            if largest < _FOLD_BOUND:  # K's new exponents in one multiply (measured: README)
+            if largest < _FOLD_BOUND:  # one multiply, no exp: benchmarks/README.md, "levers"
                 K = scales[0][..., :, None] * K * scales[1][..., None, :]
                 scales = [np.ones_like(s) for s in scales]
             else:
@@ -463,7 +463,8 @@ def _label_all(obs, bounds, experts, reward, metric, antmaze, tol, verbose=False
 
 def _label_in_processes(obs, bounds, args: tuple, workers: int) -> tuple:
     """_label_all in `workers` processes, each on a contiguous share of the trajectories of about
-    N / workers transitions, the shares put back in order: the rewards of one process."""
+    N / workers transitions, the shares put back in order: the rewards of one process (speed:
+    benchmarks/README.md, "Labeling levers")."""
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
