@@ -25,7 +25,8 @@ against the number of experts K (Figure 4) and performance profiles.
 Statistics (rliable): per table and reward, the mean and IQM over its (dataset, seed) runs, P(X >
 OT) and P(X > oracle), and per dataset the difference of means, each with a 95% stratified-
 bootstrap interval (`tables/statistics.md`); from them the paper's five claims are decided by the
-README's rules (`tables/verdicts.md`). The bootstrap is seeded: a rerun writes the same bytes.
+README's rules (`tables/verdicts.md`). The bootstrap is seeded: a rerun writes the same bytes. The
+statistics and the rules are verdicts.py's; the records and names both read are records.py's.
 Online runs: each run's MetaWorld dense return (first and last four evaluations, its change, its
 highest) beside its success rate, in `tables/online_progress.md`.
 """
@@ -34,7 +35,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import dataclasses
 import errno
 import hashlib
 import json
@@ -44,112 +44,44 @@ import re
 import stat
 import sys
 from collections import defaultdict
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+import verdicts
 from otirl_min import ONLINE_REWARDS, REWARDS
+from records import (
+    BOLD_POINTS,
+    METHODS,
+    NAMES,
+    Run,
+    Table,
+    budget,
+    domain,
+    learner,
+    num,
+    paper_algo,
+    paper_row,
+    paper_setting,
+    row_label,
+)
 
 ROOT = Path(__file__).resolve().parent
 PAPER = ROOT / "paper" / "scores.csv"
-METHODS = REWARDS  # the paper's columns, in order
 NOT_IRL = ("oracle", "bc")  # never highlighted
-BOLD_POINTS = 5.0  # PAPER: bold marks the best; we bold within 5 points of it (works for any sign)
 # Config fields that change no result: where a run writes, how fast it runs, how it was started.
 # The learners' --resume checks skip the same fields (bookkeeping.UNCHECKED and their own).
 NOT_RESULT = {"out", "dataset", "device", "resume", "threads", "log_every", "seed", "seeds"}
 NOT_RESULT |= {"compile", "grid", "grid_seeds", "capture_video", "demo_dir", "deterministic"}
 NOT_RESULT |= {"overwrite", "track", "wandb_project", "wandb_entity"}
 NOT_RESULT |= {"preset"}  # a preset is the values it resolves to (recorded too) and its algo tag
-DOMAINS = {"hopper": "MuJoCo", "halfcheetah": "MuJoCo", "walker2d": "MuJoCo", "pen": "Adroit"}
-DOMAINS |= {"door": "Adroit", "hammer": "Adroit", "relocate": "Adroit", "antmaze": "Antmaze"}
-# MetaWorld task -> the paper's row name (Table 12 writes the v2 names, basketball v3).
-METAWORLD = {t: f"{t}-v2" for t in ("window-open", "door-open", "door-lock", "push", "stick-push")}
-METAWORLD |= {t: f"{t}-v2" for t in ("button-press-topdown", "hand-insert", "lever-pull")}
-METAWORLD["basketball"] = "basketball-v3"
 
 
 class UsageError(Exception):
     """A bad flag or an empty results folder: one line, exit code 2."""
 
 
-# ----- names -----
-def paper_row(env: str) -> str:
-    """A run's dataset id -> the paper's row name: hopper-medium-replay-v2 / -local / Minari ->
-    hopper-medium-replay; antmaze-umaze -> antmaze-umaze-play (the paper's name); MetaWorld
-    door-open-v3 -> door-open-v2 (the paper's task names)."""
-    if env.count("/") == 2:  # Minari: mujoco/hopper/medium-v0, D4RL/antmaze/umaze-v1
-        _, name, kind = env.split("/")
-        env = f"{name}-{kind.rsplit('-v', 1)[0]}"
-    elif env.endswith("-local"):
-        env = env.removesuffix("-local")
-    elif env.rsplit("-", 1)[-1] in ("v0", "v1", "v2", "v3"):
-        base = env.rsplit("-", 1)[0]
-        env = METAWORLD.get(base, base)
-    return "antmaze-umaze-play" if env == "antmaze-umaze" else env
-
-
-def row_label(env: str) -> str:
-    """The row's name in a table: the paper's, marked when the data are not D4RL's."""
-    if env.endswith("-local"):
-        return f"{paper_row(env)} (local data)"
-    return f"{paper_row(env)} (Minari)" if env.count("/") == 2 else paper_row(env)
-
-
-def domain(row: str) -> str:
-    if row in METAWORLD.values():
-        return "Metaworld"
-    return DOMAINS.get(row.split("-")[0], "other")
-
-
-def learner(summary: dict) -> str:
-    """The experiment a run belongs to: its algo (drqv2 names its observation and cost modes:
-    drqv2 is states, drqv2-pixels-resnet the paper's Table 12 setting), with -euclidean (Table 4)
-    and -bf16 when they were used."""
-    config, name = summary.get("config", {}), summary["algo"]
-    if name == "drqv2" and summary.get("obs", config.get("obs")) == "pixels":  # older summaries
-        name += "-pixels" + ("-resnet" if config.get("cost_features") == "resnet" else "")
-    if config.get("metric") == "euclidean" and "-euclidean" not in name:
-        name += "-euclidean"  # (drqv2's algo names its metric already)
-    return name + ("-bf16" if config.get("precision") == "bf16" else "")
-
-
-def paper_algo(name: str) -> str:
-    """The paper's table a learner is shown beside (bf16 and DrQ-v2's other modes included)."""
-    name = name.removesuffix("-bf16")
-    for algo in ("drqv2", "td3bc"):  # td3bc-tuned: the ReBRAC repo's tuned TD3+BC coefficients
-        if name.startswith(algo):
-            return algo
-    return name
-
-
-def paper_setting(name: str) -> bool:
-    """Whether the learner ran as the paper did (its table's numbers are the same experiment)."""
-    return name == paper_algo(name) != "drqv2" or name == "drqv2-pixels-resnet"
-
-
-def budget(steps: int) -> str:
-    """1000000 -> 1M, 100000 -> 100k, 60 -> 60."""
-    for unit, size in (("M", 10**6), ("k", 10**3)):
-        if steps >= size and steps % size == 0:
-            return f"{steps // size}{unit}"
-    return str(steps)
-
-
 # ----- reading the runs -----
-@dataclass
-class Run:
-    path: str  # run folder, relative to --out
-    summary: dict
-    table: tuple  # (learner, K, total steps)
-    env: str
-    reward: str
-    seed: int
-    config_hash: str
-    score: float | None  # avg4; None when not finished or not finite
-
-
 # Fields added after runs were recorded without them, at the value those runs had: a record that
 # lacks one and a record that holds that value are the same configuration (drqv2's metric).
 ADDED_LATER = {"metric": "cosine"}
@@ -347,30 +279,10 @@ def load_paper(path: Path = PAPER) -> dict:
 
 
 # ----- one table -----
-def num(v: float) -> str:
-    """1 decimal, and two significant digits below 1 (Adroit's 0.03 must not print as 0.0)."""
-    if v == 0 or abs(v) >= 1:
-        return f"{v:.1f}"
-    return f"{v:.2g}"
-
-
 def fmt(values: list[float], show=num) -> str:
     """mean ± population std (ddof 0) (seeds); a single seed has no spread: n/a."""
     spread = show(float(np.std(values))) if len(values) > 1 else "n/a"
     return f"{show(float(np.mean(values)))} ± {spread} ({len(values)})"
-
-
-@dataclass
-class Table:
-    name: str  # file stem: iql_100k, iql_K10_100k, drqv2-state_100k
-    learner: str
-    k: int
-    steps: int
-    methods: list[str]  # columns: the paper's, then rewards it has no column for
-    rows: list[dict]  # per dataset: env, label, domain, in_paper, and per method ours / paper
-    totals: list[dict]
-    excluded: list[tuple[str, str]]
-    paper_tables: list[str]  # the paper's tables of the learner's algo
 
 
 def build_table(key: tuple, runs: list[Run], paper: dict, excluded: list) -> Table:
@@ -576,485 +488,22 @@ def write_tables(out: Path, all_tables: list[Table], excluded: list) -> list[Pat
     return written + [out / "tables" / "excluded.md"]
 
 
-# ----- statistics: rliable's stratified bootstrap, and the verdicts it gives -----
-# Agarwal et al. (2021), rliable: a run is one (dataset, seed) score; the bootstrap resamples the
-# seeds within each dataset (stratified), 95% percentile intervals. Every interval draws from its
-# own RandomState(CI_SEED), so a rerun writes the same bytes and adding a reward moves no other's.
-REPS = 2000  # bootstrap replications (rliable's own default for its performance profiles)
-CI_SEED = 0
-# Equivalence margin of "competitive" and "near the oracle", in normalized points (success-rate
-# points online): the tables' bold rule (BOLD_POINTS), 5% of the 0-100 scale the paper reports,
-# about the seed-to-seed std of an IQL score on D4RL's MuJoCo sets in the paper's tables.
-MARGIN = BOLD_POINTS
-MIN_SEEDS = 3  # fewer seeds per cell: every verdict is "cannot tell" (1 seed: a point interval)
-LABELERS = REWARDS[1:]  # the IRL labelers
-NAMES = {"oracle": "oracle", "ot": "OT", "temporalOT": "TemporalOT", "segMatch": "Seg-match"}
-NAMES |= {"minDist": "Min-Dist", "segWindow": "Seg-window", "dense": "dense (MetaWorld's)"}
-ORDER = [*METHODS, *(r for r in KNOWN_REWARDS if r not in METHODS)]  # rows: the paper's first
-
-
-def cell_scores(runs: list[Run], table: tuple) -> dict[tuple[str, str], list[float]]:
-    """(dataset, reward) -> the table's avg4 scores, in seed order."""
-    cells = defaultdict(list)
-    for r in sorted(runs, key=lambda r: r.seed):
-        if r.table == table:
-            cells[(r.env, r.reward)].append(r.score)
-    return cells
-
-
-def score_matrices(cells: dict, rewards: tuple) -> tuple[list[str], dict[str, np.ndarray]]:
-    """reward -> (seeds, datasets) scores over the datasets that every one of `rewards` has, the
-    first n seeds of each cell (n: the fewest any of those cells has); none if a reward has none."""
-    envs = sorted({e for e, _ in cells if all((e, r) in cells for r in rewards)})
-    if not envs:
-        return [], {}
-    n = min(len(cells[(e, r)]) for e in envs for r in rewards)
-    matrix = lambda r: np.array([[cells[(e, r)][i] for e in envs] for i in range(n)])  # noqa: E731
-    return envs, {r: matrix(r) for r in rewards}
-
-
-@dataclass(frozen=True)
-class Estimate:
-    point: float
-    low: float  # the 95% interval
-    high: float
-
-    def __str__(self) -> str:
-        return f"{num(self.point)} [{num(self.low)}, {num(self.high)}]"
-
-
-def estimate(scores, func) -> Estimate:
-    """rliable's point estimate and 95% stratified-bootstrap interval of func(scores); a tuple of
-    matrices is resampled independently (two rewards' runs are not paired)."""
-    point, ci = seeded_intervals(scores, func)
-    return Estimate(float(np.ravel(point)[0]), *map(float, np.ravel(ci)))
-
-
-def seeded_intervals(scores, func) -> tuple[np.ndarray, np.ndarray]:
-    """rliable.library.get_interval_estimates of one entry, from RandomState(CI_SEED). rliable's
-    independent (two-sample) bootstrap draws from NumPy's global RNG, so that is seeded too for
-    the call and restored after; arch's warning that random_state is deprecated is silenced."""
-    import warnings
-
-    from rliable import library as rly  # imports seaborn and arch: only when statistics are made
-
-    saved = np.random.get_state()  # noqa: NPY002
-    np.random.seed(CI_SEED)  # noqa: NPY002
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", FutureWarning)
-            point, ci = rly.get_interval_estimates(
-                {"x": scores}, func, reps=REPS, random_state=np.random.RandomState(CI_SEED)
-            )
-    finally:
-        np.random.set_state(saved)  # noqa: NPY002
-    return point["x"], ci["x"]
-
-
-def aggregate_mean(x: np.ndarray) -> np.ndarray:
-    return np.array([np.mean(x)])
-
-
-def aggregate_iqm(x: np.ndarray) -> np.ndarray:
-    """The interquartile mean of all runs (rliable's metrics.aggregate_iqm)."""
-    from rliable import metrics
-
-    return np.array([metrics.aggregate_iqm(x)])
-
-
-def probability_of_improvement(x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """P(X > Y) of runs x (n, datasets) and y (m, datasets): per dataset the share of (x, y) pairs
-    with x > y, ties counting half (the Mann-Whitney U / nm of rliable's
-    metrics.probability_of_improvement, tested equal), averaged over the datasets. Vectorized:
-    rliable's scipy call per dataset made results.py 40 s slower on the 88 committed runs."""
-    greater = (x[:, None, :] > y[None, :, :]).mean((0, 1))
-    ties = (x[:, None, :] == y[None, :, :]).mean((0, 1))
-    return np.array([np.mean(greater + 0.5 * ties)])
-
-
-def mean_difference(x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    return np.array([np.mean(x) - np.mean(y)])
-
-
-def per_seed_means(x: np.ndarray) -> np.ndarray:
-    """(seeds, datasets) scores -> each seed's mean over the datasets."""
-    return x.mean(axis=1)
-
-
-def t_interval(x: np.ndarray) -> Estimate:
-    """The mean of per-seed means and its 95% one-sample t interval (a point for no spread)."""
-    from scipy import stats
-
-    m = per_seed_means(x)
-    if len(m) < 2 or np.ptp(m) == 0:
-        return Estimate(float(m.mean()), float(m.mean()), float(m.mean()))
-    ci = stats.ttest_1samp(m, 0.0).confidence_interval(0.95)
-    return Estimate(float(m.mean()), float(ci.low), float(ci.high))
-
-
-def welch(x: np.ndarray, y: np.ndarray) -> Estimate:
-    """mean(X) - mean(Y) of per-seed means and its 95% Welch t interval (a point for no spread)."""
-    from scipy import stats
-
-    a, b = per_seed_means(x), per_seed_means(y)
-    d = float(a.mean() - b.mean())
-    if min(len(a), len(b)) < 2 or np.ptp(a) == np.ptp(b) == 0:
-        return Estimate(d, d, d)
-    ci = stats.ttest_ind(a, b, equal_var=False).confidence_interval(0.95)
-    return Estimate(d, float(ci.low), float(ci.high))
-
-
-@dataclass(frozen=True)
-class Reading:
-    """How the intervals that the claims' rules read are made. BOOTSTRAP is the rule's: rliable's
-    stratified bootstrap over (dataset, seed) runs, "X beats Y" as P(X > Y) against 0.5.
-    SEED_LEVEL is a second opinion, not the rule: a seed's mean over the datasets is one value,
-    95% t intervals (Welch's for two rewards), "X beats Y" as mean(X) - mean(Y) against 0."""
-
-    name: str
-    mean: object  # (seeds, datasets) -> Estimate
-    improvement: object  # x, y -> Estimate
-    difference: object  # x, y -> Estimate
-    chance: float  # the improvement at which X and Y are even
-    beats: str  # how the improvement reads, of {x} and {y}
-
-
-BOOTSTRAP = Reading(
-    "bootstrap",
-    lambda x: estimate(x, aggregate_mean),
-    lambda x, y: estimate((x, y), probability_of_improvement),
-    lambda x, y: estimate((x, y), mean_difference),
-    0.5,
-    "P({x} > {y})",
-)
-SEED_LEVEL = Reading("seed level", t_interval, welch, welch, 0.0, "mean({x}) − mean({y})")
-
-
-@dataclass
-class Statistics:
-    """One table's aggregates: per reward over all its (dataset, seed) runs, and per dataset."""
-
-    table: Table
-    envs: dict[str, list[str]]  # reward -> the datasets its mean and IQM are over
-    runs: dict[str, int]  # reward -> its (dataset, seed) runs in them
-    seeds: dict[str, int]  # reward -> the seeds per dataset used (the fewest any cell has)
-    mean: dict[str, Estimate]
-    iqm: dict[str, Estimate]
-    improvement: dict[tuple[str, str], Estimate]  # (X, Y) -> P(X > Y) (the reading's)
-    difference: dict[tuple[str, str], Estimate]  # (X, Y) -> mean(X) - mean(Y), all datasets
-    per_dataset: dict[tuple[str, str, str], Estimate]  # (env, X, Y) -> mean(X) - mean(Y)
-    reading: Reading = BOOTSTRAP
-
-
-def statistics(t: Table, runs: list[Run], reading: Reading = BOOTSTRAP, full: bool = True):
-    """The table's Statistics; full: with the IQM and the per-dataset differences (the bootstrap's
-    tables), else only what the claims read."""
-    cells = cell_scores(runs, (t.learner, t.k, t.steps))
-    present = [m for m in METHODS if any(r == m for _, r in cells)]
-    st = Statistics(t, {}, {}, {}, {}, {}, {}, {}, {}, reading)
-    for m in present:
-        envs, x = score_matrices(cells, (m,))
-        st.envs[m], st.runs[m], st.seeds[m] = envs, x[m].size, x[m].shape[0]
-        st.mean[m] = reading.mean(x[m])
-        if full:
-            st.iqm[m] = estimate(x[m], aggregate_iqm)
-    for base in ("ot", "oracle"):
-        for m in present:
-            if m == base or base not in present or m not in LABELERS:
-                continue
-            envs, x = score_matrices(cells, (m, base))
-            if not envs:
-                continue
-            st.improvement[(m, base)] = reading.improvement(x[m], x[base])
-            st.difference[(m, base)] = reading.difference(x[m], x[base])
-            for i, env in enumerate(envs if full else ()):
-                pair = (x[m][:, i : i + 1], x[base][:, i : i + 1])
-                st.per_dataset[(env, m, base)] = estimate(pair, mean_difference)
-    for m in LABELERS:  # claim 1: Seg-match against every other labeler
-        if m != "segMatch" and {m, "segMatch"} <= set(present):
-            envs, x = score_matrices(cells, ("segMatch", m))
-            if envs:
-                st.difference[("segMatch", m)] = reading.difference(x["segMatch"], x[m])
-    return st
-
-
-def k_differences(k1: Table, kn: Table, runs: list[Run], reading: Reading = BOOTSTRAP):
-    """reward -> mean(K = n) - mean(K = 1) over the datasets run at both K (Fig. 4's claim)."""
-    one, many = (cell_scores(runs, (t.learner, t.k, t.steps)) for t in (k1, kn))
-    out = {}
-    for m in LABELERS:
-        envs = sorted({e for e, r in many if r == m and (e, m) in one})
-        if envs:
-            n = min(min(len(one[(e, m)]), len(many[(e, m)])) for e in envs)
-            x = np.array([[many[(e, m)][i] for e in envs] for i in range(n)])
-            y = np.array([[one[(e, m)][i] for e in envs] for i in range(n)])
-            out[m] = reading.difference(x, y)
-    return out
-
-
-# ----- the paper's five claims, decided by rules fixed before the runs they judge (README) -----
-REPRODUCES, DOES_NOT, CANNOT_TELL = "reproduces", "does not reproduce", "cannot tell"
-
-
-def above(e: Estimate, bound: float) -> bool:
-    return e.low > bound
-
-
-def below(e: Estimate, bound: float) -> bool:
-    return e.high < bound
-
-
-def all_of(parts: list[str]) -> str:
-    """A claim made of parts: reproduces if every part does, does not if any part does not."""
-    if DOES_NOT in parts:
-        return DOES_NOT
-    return REPRODUCES if parts and all(p == REPRODUCES for p in parts) else CANNOT_TELL
-
-
-def decide(good: bool, bad: bool) -> str:
-    return REPRODUCES if good else DOES_NOT if bad else CANNOT_TELL
-
-
-def beats(st: Statistics, x: str, y: str) -> str:
-    return st.reading.beats.format(x=x, y=y)
-
-
-def claim_1(st: Statistics) -> tuple[str, str] | None:
-    """Seg-match is the best or competitive: for every other labeler Y, the interval of
-    mean(Seg-match) - mean(Y) lies above -MARGIN; does not if one lies below -MARGIN."""
-    diffs = {y: st.difference.get(("segMatch", y)) for y in LABELERS if y != "segMatch"}
-    if None in diffs.values():
-        return None
-    parts = [decide(above(e, -MARGIN), below(e, -MARGIN)) for e in diffs.values()]
-    shown = ", ".join(f"− {NAMES[y]} {e}" for y, e in diffs.items())
-    return all_of(parts), f"mean(Seg-match) {shown}"
-
-
-def claim_2(st: Statistics) -> tuple[str, str] | None:
-    """Min-Dist does well offline: the interval of P(Min-Dist > OT) lies above 0.5 (below: not);
-    the seed-level reading: mean(Min-Dist) - mean(OT) above 0."""
-    e, even = st.improvement.get(("minDist", "ot")), st.reading.chance
-    if e is None:
-        return None
-    return decide(above(e, even), below(e, even)), f"{beats(st, 'Min-Dist', 'OT')} {e}"
-
-
-def claim_3(st: Statistics) -> tuple[str, str] | None:
-    """IRL rewards come near the oracle: for every labeler X, the interval of mean(X) - mean(oracle)
-    lies above -MARGIN; does not if one lies below -MARGIN."""
-    diffs = {x: st.difference.get((x, "oracle")) for x in LABELERS}
-    if None in diffs.values():
-        return None
-    parts = [decide(above(e, -MARGIN), below(e, -MARGIN)) for e in diffs.values()]
-    shown = ", ".join(f"{NAMES[x]} {e}" for x, e in diffs.items())
-    return all_of(parts), f"mean(X) − mean(oracle): {shown}"
-
-
-def claim_4(diffs: dict[str, Estimate]) -> tuple[str, str] | None:
-    """Temporal alignment holds up with K while OT and Min-Dist decline: the intervals of
-    mean(K) - mean(K = 1) lie above -MARGIN for Seg-match and TemporalOT and below 0 for OT and
-    Min-Dist; does not if one of the first lies below -MARGIN or one of the second above 0."""
-    if set(diffs) != set(LABELERS):
-        return None
-    parts = [decide(above(diffs[m], -MARGIN), below(diffs[m], -MARGIN)) for m in ("segMatch",
-             "temporalOT")] + [decide(below(diffs[m], 0), above(diffs[m], 0)) for m in ("ot",
-             "minDist")]  # fmt: skip
-    shown = ", ".join(f"{NAMES[m]} {diffs[m]}" for m in LABELERS)
-    return all_of(parts), f"mean(K) − mean(K = 1): {shown}"
-
-
-def claim_5(st: Statistics) -> tuple[str, str] | None:
-    """Online, Seg-match ≈ TemporalOT ≫ OT and Min-Dist fails: P(Seg-match > OT) above 0.5
-    (below: not); mean(Seg-match) - mean(TemporalOT) inside ±MARGIN (wholly outside: not); the
-    mean success of Min-Dist below MARGIN (above: not)."""
-    p, d = st.improvement.get(("segMatch", "ot")), st.difference.get(("segMatch", "temporalOT"))
-    fail = st.mean.get("minDist")
-    if None in (p, d, fail):
-        return None
-    even = st.reading.chance
-    parts = [decide(above(p, even), below(p, even)),
-             decide(above(d, -MARGIN) and below(d, MARGIN), below(d, -MARGIN) or above(d, MARGIN)),
-             decide(below(fail, MARGIN), above(fail, MARGIN))]  # fmt: skip
-    shown = (f"{beats(st, 'Seg-match', 'OT')} {p}; mean(Seg-match) − mean(TemporalOT) {d}; "
-             f"Min-Dist's mean {fail}")  # fmt: skip
-    return all_of(parts), shown
-
-
-CLAIMS = {
-    1: "Seg-match is the best or competitive overall (Table 2, Fig. 1)",
-    2: "Min-Dist does well offline, above OT (Table 2)",
-    3: "IRL rewards come near the oracle (Table 2)",
-    4: "temporal alignment holds up with K while OT and Min-Dist decline (Fig. 4)",
-    5: "online, Seg-match ≈ TemporalOT ≫ OT and Min-Dist fails (Table 12)",
-}
-
-
-def claims_of(t: Table, st: Statistics, all_tables: list[Table], runs: list[Run]) -> list:
-    """[(claim, (verdict, evidence) or None)] of one K = 1 table: claims 1-3 offline, 4 where the
-    same learner and budget ran at K > 1, 5 online."""
-    if t.learner.startswith("drqv2"):
-        return [(5, claim_5(st))]
-    found = [(1, claim_1(st)), (2, claim_2(st)), (3, claim_3(st))]
-    for kn in (u for u in all_tables if (u.learner, u.steps) == (t.learner, t.steps)):
-        if kn.k != 1:
-            found.append((4, claim_4(k_differences(t, kn, runs, st.reading))))
-    return found
-
-
-def decided(t: Table, all_tables: list[Table], runs: list[Run], reading: Reading) -> dict:
-    """claim -> (verdict, evidence) of the table's runs under a reading (the claims' rules)."""
-    st = statistics(t, runs, reading, full=False)
-    return {c: v for c, v in claims_of(t, st, all_tables, runs) if v is not None}
-
-
-def left_out_each(t: Table, all_tables: list[Table], runs: list[Run], envs: list[str]) -> dict:
-    """claim -> [(dataset, verdict with that dataset left out)], the rule's reading, for a table
-    of two or more datasets."""
-    out = defaultdict(list)
-    for env in envs if len(envs) > 1 else ():
-        kept = [r for r in runs if r.env != env]
-        for c, (verdict, _) in decided(t, all_tables, kept, BOOTSTRAP).items():
-            out[c].append((env, verdict))
-    return out
-
-
-def paper_numbers(t: Table, env: str) -> str | None:
-    """The paper's own scores of the row a one-dataset table ran on (what its claims compare)."""
-    row = next((r for r in t.rows if r["env"] == env), None)
-    shown = [f"{NAMES[m]} {num(row[f'{m}_paper'])}" for m in METHODS
-             if row is not None and row.get(f"{m}_paper") is not None]  # fmt: skip
-    if not shown:
-        return None
-    source = ", ".join(f"Table {n}" for n in t.paper_tables)
-    unit = "env steps" if t.learner.startswith("drqv2") else "updates"
-    return f"the paper's {paper_row(env)} row ({source}, 1M {unit}): {', '.join(shown)}"
-
-
-def verdicts(all_tables: list[Table], all_stats: dict[str, Statistics], runs: list[Run]) -> list:
-    """(table heading, [(claim, verdict, evidence, notes)]) per learner and budget; the notes: the
-    verdict with each dataset left out, the seed-level second opinion and, for a table of one
-    dataset, the paper's numbers on it."""
-    out = []
-    for t in all_tables:
-        if t.k != 1:
-            continue
-        st = all_stats[t.name]
-        rows = [(c, *v) for c, v in claims_of(t, st, all_tables, runs) if v is not None]
-        short = ", ".join(f"{NAMES[m]} {n}" for m, n in st.seeds.items() if n < MIN_SEEDS)
-        if rows and short:  # the rule is the table's: one short reward makes every claim wait
-            few = f" (seeds per cell: {short}; fewer than {MIN_SEEDS})"
-            rows = [(c, CANNOT_TELL, shown + few) for c, _, shown in rows]
-        if not rows:
-            continue
-        envs = sorted({e for es in st.envs.values() for e in es})
-        dropped = left_out_each(t, all_tables, runs, envs)
-        seed_level = decided(t, all_tables, runs, SEED_LEVEL)
-        paper = paper_numbers(t, envs[0]) if len(envs) == 1 else None
-        noted = []
-        for c, verdict, shown in rows:
-            notes = []
-            if dropped.get(c):
-                each = ", ".join(f"{row_label(e)} *{v}*" for e, v in dropped[c])
-                flips = [row_label(e) for e, v in dropped[c] if v != verdict]
-                hinge = f"it hinges on {', '.join(flips)}" if flips else "no single dataset"
-                notes.append(f"each dataset left out: {each}; {hinge}")
-            if c in seed_level:
-                v, seen = seed_level[c]
-                notes.append(f"seed level (Welch t intervals of per-seed means; a second opinion, "
-                             f"not the rule): *{v}*; {seen}")  # fmt: skip
-            if paper is not None:
-                notes.append(f"on one dataset only: {paper}")
-            noted.append((c, verdict, shown, notes))
-        out.append((f"{t.learner}, {budget(t.steps)} steps", noted))
-    return out
-
-
-def progress_verdicts(all_tables: list[Table], runs: list[Run], references: dict) -> list:
-    """Claim 5's second reading, not the paper's measure: its rule applied to progress avg4 (the
-    mean progress of the last four evaluations, 0 random to 100 the expert), margin MARGIN
-    progress points; per online table with progress for every run."""
-    out = []
-    for t in all_tables:
-        if t.k != 1 or not t.learner.startswith("drqv2"):
-            continue
-        table_runs = [r for r in runs if r.table == (t.learner, t.k, t.steps)]
-        scored = [(r, progress_avg4(r, references)) for r in table_runs]
-        if not scored or any(p is None for _, p in scored):
-            continue
-        st = statistics(t, [dataclasses.replace(r, score=p) for r, p in scored], full=False)
-        if (found := claim_5(st)) is None:
-            continue
-        verdict, shown = found
-        short = ", ".join(f"{NAMES[m]} {n}" for m, n in st.seeds.items() if n < MIN_SEEDS)
-        if short:  # the table's rule, as for success
-            verdict, shown = CANNOT_TELL, f"{shown} (seeds per cell: {short}; fewer than 3)"
-        out.append((f"{t.learner}, {budget(t.steps)} steps", verdict, shown))
-    return out
-
-
-def verdicts_markdown(found: list, on_progress: list = ()) -> str:
-    lines = ["# The paper's claims, decided by the README's rules (results.py)", "",
-             f"95% stratified-bootstrap intervals (rliable, {REPS} replications, seed "
-             f"{CI_SEED}) over each table's (dataset, seed) runs; margin {MARGIN:g} normalized "
-             "points. Under each verdict: the verdict with each dataset left out, and a "
-             "seed-level second opinion (95% Welch t intervals of the per-seed means over the "
-             "datasets; P(X > Y) read as mean(X) − mean(Y) against 0), neither of which is the "
-             "rule."]  # fmt: skip
-    for heading, rows in found:
-        lines += ["", f"## {heading}", ""]
-        for c, verdict, shown, notes in rows:
-            lines.append(f"- Claim {c} ({heading}), {CLAIMS[c]}: *{verdict}*; {shown}.")
-            lines += [f"  - {note}." for note in notes]
-    if on_progress:
-        lines += ["", "## Claim 5 on progress (not the paper's measure)", "",
-                  "The same rule on progress avg4 (0: a uniform-random policy, 100: the scripted "
-                  f"expert), margin {MARGIN:g} progress points.", ""]  # fmt: skip
-        lines += [f"- Claim 5 on progress ({heading}): *{verdict}*; {shown}."
-                  for heading, verdict, shown in on_progress]  # fmt: skip
-    return "\n".join(lines) + "\n"
-
-
-def statistics_markdown(st: Statistics) -> str:
-    t = st.table
-    lines = [f"## {t.learner}, K = {t.k}, {budget(t.steps)} steps", "",
-             "| reward | datasets | runs | mean [95% CI] | IQM [95% CI] | P(X > OT) | "
-             "P(X > oracle) |", "|---|---|---|---|---|---|---|"]  # fmt: skip
-    for m in st.mean:
-        p_ot, p_or = st.improvement.get((m, "ot")), st.improvement.get((m, "oracle"))
-        lines.append(f"| {NAMES.get(m, m)} | {len(st.envs[m])} | {st.runs[m]} | {st.mean[m]} | "
-                     f"{st.iqm[m]} | {p_ot or ''} | {p_or or ''} |")  # fmt: skip
-    pairs = sorted({(x, y) for _, x, y in st.per_dataset}, key=lambda p: (p[1] != "ot", p))
-    if pairs:
-        lines += ["", "Per dataset, mean(X) − mean(Y) over seeds [95% CI]:", ""]
-        heads = " | ".join(f"{NAMES[x]} − {NAMES[y]}" for x, y in pairs)
-        lines.append(f"| dataset | {heads} |")
-        lines.append("|---|" + "---|" * len(pairs))
-        for env in sorted({e for e, _, _ in st.per_dataset}):
-            cells = [str(st.per_dataset.get((env, x, y), "")) for x, y in pairs]
-            lines.append(f"| {row_label(env)} | " + " | ".join(cells) + " |")
-        widths = [e.high - e.low for e in st.per_dataset.values()]
-        n = min(st.seeds.values())
-        lines += ["", f"Median width of these intervals: {num(float(np.median(widths)))} points, "
-                  f"from {n} seed(s) per cell. A cell of n seeds has only C(2n − 1, n) distinct "
-                  f"bootstrap resamples ({math.comb(2 * n - 1, n)} here), so with few seeds "
-                  "these intervals are narrower than a true 95% one (they under-cover): they "
-                  "describe the seeds that ran, they are not a test."]  # fmt: skip
-    return "\n".join(lines) + "\n"
-
-
+# ----- statistics and the claims' verdicts (verdicts.py decides them; written here) -----
 def write_statistics(out: Path, all_tables: list[Table], runs: list[Run], references: dict):
     """tables/statistics.md (every table's intervals) and tables/verdicts.md (the claims)."""
-    all_stats = {t.name: statistics(t, runs) for t in all_tables}
+    all_stats = {t.name: verdicts.statistics(t, runs) for t in all_tables}
     text = "# Aggregates with 95% stratified-bootstrap intervals (rliable)\n\n"
-    text += (f"{REPS} replications, seed {CI_SEED}; a run is one (dataset, seed) avg4 score. "
+    text += (f"{verdicts.REPS} replications, seed {verdicts.CI_SEED}; a run is one (dataset, seed) "
+             "avg4 score. "
              "IQM: the interquartile mean. P(X > Y): the probability that a run of X scores above "
              "a run of Y on the same dataset, averaged over datasets.\n\n")  # fmt: skip
-    text += "\n".join(statistics_markdown(st) for st in all_stats.values())
+    text += "\n".join(verdicts.statistics_markdown(st) for st in all_stats.values())
     paths = [out / "tables" / "statistics.md", out / "tables" / "verdicts.md"]
     atomic_write(paths[0], text)
-    found = verdicts(all_tables, all_stats, runs)
-    on_progress = progress_verdicts(all_tables, runs, references)
-    atomic_write(paths[1], verdicts_markdown(found, on_progress))
+    found = verdicts.verdicts(all_tables, all_stats, runs)
+    avg4 = lambda run: progress_avg4(run, references)  # noqa: E731
+    on_progress = verdicts.progress_verdicts(all_tables, runs, avg4)
+    atomic_write(paths[1], verdicts.verdicts_markdown(found, on_progress))
     return paths
 
 
@@ -1063,6 +512,7 @@ def write_statistics(out: Path, all_tables: list[Table], runs: list[Run], refere
 # per evaluation) still shows whether a run moves toward the task, and on the scale of `progress`
 # how far: 0 is a uniform-random policy, 100 the scripted expert (online_data.dense_reference).
 REFERENCES = "dense_references.json"  # in --out: the scales of runs recorded before progress
+ORDER = [*METHODS, *(r for r in KNOWN_REWARDS if r not in METHODS)]  # rows: the paper's first
 
 
 def load_references(out: Path) -> dict:
@@ -1309,13 +759,13 @@ def _profile(plt, folder: Path, t: Table, runs: list[Run]) -> Path:
     reward, with its 95% stratified-bootstrap band."""
     from rliable import library as rly
 
-    cells = cell_scores(runs, (t.learner, t.k, t.steps))
+    cells = verdicts.cell_scores(runs, (t.learner, t.k, t.steps))
     top = max(max(v) for v in cells.values())
     taus = np.linspace(min(0.0, min(min(v) for v in cells.values())), max(top, 1.0), 101)
     fig, ax = plt.subplots(figsize=(4.8, 3.4))
     for m in [m for m in METHODS if any(r == m for _, r in cells)]:
-        _, x = score_matrices(cells, (m,))
-        point, ci = seeded_intervals(x[m], lambda s: rly.score_distributions(s, taus))
+        _, x = verdicts.score_matrices(cells, (m,))
+        point, ci = verdicts.seeded_intervals(x[m], lambda s: rly.score_distributions(s, taus))
         ax.plot(taus, point, label=f"{NAMES[m]} ({x[m].size} runs)")
         ax.fill_between(taus, ci[0], ci[1], alpha=0.2)
     ax.set_xlabel("normalized score τ" if not t.learner.startswith("drqv2") else "success rate τ")

@@ -17,15 +17,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import records
 import results
+import verdicts
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(autouse=True)
 def fewer_bootstrap_replications(monkeypatch):
-    """200 replications keep these tests at seconds; the committed tables use results.REPS."""
-    monkeypatch.setattr(results, "REPS", 200)
+    """200 replications keep these tests at seconds; the committed tables use verdicts.REPS."""
+    monkeypatch.setattr(verdicts, "REPS", 200)
 
 
 def fixture_summary(folder: Path, algo, env, reward, seed, scores, k=1, **config):
@@ -340,9 +342,9 @@ def test_names_outside_the_paper_get_their_own_rows_and_columns(tmp_path):
     assert total[2:4] == ["40.0", "65.59"] and total[-2:] == ["", ""]  # segWindow: no total
     state = (out / "tables" / "drqv2_4k.md").read_text()  # states: not Table 12's experiment
     assert "drqv2's numbers: the paper ran another setting" in state
-    assert results.learner({"algo": "drqv2", "obs": "pixels", "config": {}}) == "drqv2-pixels"
-    assert results.paper_setting("drqv2-pixels-resnet") and not results.paper_setting("iql-bf16")
-    assert results.paper_algo("td3bc-tuned") == "td3bc" and not results.paper_setting("td3bc-tuned")
+    assert records.learner({"algo": "drqv2", "obs": "pixels", "config": {}}) == "drqv2-pixels"
+    assert records.paper_setting("drqv2-pixels-resnet") and not records.paper_setting("iql-bf16")
+    assert records.paper_algo("td3bc-tuned") == "td3bc" and not records.paper_setting("td3bc-tuned")
 
 
 def test_tables_rebuild_byte_for_byte_and_usage_errors(tmp_path):
@@ -367,8 +369,8 @@ def test_tables_rebuild_byte_for_byte_and_usage_errors(tmp_path):
 
 def test_a_drqv2_algo_that_names_its_metric_is_not_tagged_twice():
     s = {"algo": "drqv2-z-euclidean-h256", "config": {"metric": "euclidean", "obs": "state"}}
-    assert results.learner(s) == "drqv2-z-euclidean-h256"
-    assert results.learner({"algo": "iql", "config": {"metric": "euclidean"}}) == "iql-euclidean"
+    assert records.learner(s) == "drqv2-z-euclidean-h256"
+    assert records.learner({"algo": "iql", "config": {"metric": "euclidean"}}) == "iql-euclidean"
 
 
 def test_a_field_added_later_at_its_old_value_is_the_same_configuration(tmp_path):
@@ -440,22 +442,22 @@ def test_online_progress_reports_the_dense_return_by_hand(tmp_path):
 
 
 def test_paper_rows_and_numbers():
-    assert results.paper_row("hopper-medium-replay-local") == "hopper-medium-replay"
-    assert results.paper_row("antmaze-umaze-v2") == "antmaze-umaze-play"
-    assert results.paper_row("D4RL/pen/human-v2") == "pen-human"
+    assert records.paper_row("hopper-medium-replay-local") == "hopper-medium-replay"
+    assert records.paper_row("antmaze-umaze-v2") == "antmaze-umaze-play"
+    assert records.paper_row("D4RL/pen/human-v2") == "pen-human"
     assert (
-        results.paper_row("door-open-v3") == "door-open-v2"
-        and results.domain("door-open-v2") == "Metaworld"
+        records.paper_row("door-open-v3") == "door-open-v2"
+        and records.domain("door-open-v2") == "Metaworld"
     )
-    assert results.paper_row("basketball-v3") == "basketball-v3"
+    assert records.paper_row("basketball-v3") == "basketball-v3"
     paper = results.load_paper()
     assert paper[("iql", "hopper-medium-replay", "segMatch")][:2] == (87.69, 1.1)  # Table 2
     assert paper[("rebrac-tuned", "pen-human", "ot")][2] == "7"
     assert paper[("drqv2", "stick-push-v2", "temporalOT")][0] == 98.19  # Table 12
     assert paper[("td3bc", "MuJoCo-total", "oracle")][0] == 682.93  # Table 8
-    assert results.budget(100_000) == "100k" and results.budget(1_000_000) == "1M"
+    assert records.budget(100_000) == "100k" and records.budget(1_000_000) == "1M"
     assert (
-        results.num(0.3) == "0.3" and results.num(0.034) == "0.034" and results.num(12.34) == "12.3"
+        records.num(0.3) == "0.3" and records.num(0.034) == "0.034" and records.num(12.34) == "12.3"
     )
 
 
@@ -463,15 +465,15 @@ def test_paper_rows_and_numbers():
 def test_bootstrap_on_a_hand_made_case():
     """One dataset, seeds [0, 10]: the resampled means are 0, 5 or 10 (1/4, 1/2, 1/4), so the
     95% percentile interval is [0, 10]; identical seeds give a point."""
-    e = results.estimate(np.array([[0.0], [10.0]]), results.aggregate_mean)
+    e = verdicts.estimate(np.array([[0.0], [10.0]]), verdicts.aggregate_mean)
     assert (e.point, e.low, e.high) == (5.0, 0.0, 10.0)
-    e = results.estimate(np.array([[3.0], [3.0], [3.0]]), results.aggregate_iqm)
+    e = verdicts.estimate(np.array([[3.0], [3.0], [3.0]]), verdicts.aggregate_iqm)
     assert (e.point, e.low, e.high) == (3.0, 3.0, 3.0)
     # the same inputs give the same interval, whatever ran before (seeded, global RNG restored)
     x = np.array([[1.0, 4.0], [2.0, 8.0], [6.0, 5.0]])
-    first = results.estimate((x, x[::-1] + 1), results.mean_difference)
+    first = verdicts.estimate((x, x[::-1] + 1), verdicts.mean_difference)
     np.random.seed(123)  # noqa: NPY002
-    assert results.estimate((x, x[::-1] + 1), results.mean_difference) == first
+    assert verdicts.estimate((x, x[::-1] + 1), verdicts.mean_difference) == first
     assert np.random.randint(1000) == np.random.RandomState(123).randint(1000)  # noqa: NPY002
 
 
@@ -480,11 +482,11 @@ def test_probability_of_improvement_is_rliables():
 
     rng = np.random.default_rng(0)
     x, y = rng.integers(0, 4, (3, 5)).astype(float), rng.integers(0, 4, (4, 5)).astype(float)
-    ours = results.probability_of_improvement(x, y)[0]
+    ours = verdicts.probability_of_improvement(x, y)[0]
     assert ours == pytest.approx(metrics.probability_of_improvement(x, y), abs=1e-12)
-    assert results.probability_of_improvement(x, x)[0] == 0.5  # identical score sets
-    assert results.estimate((x, x.copy()), results.probability_of_improvement).point == 0.5
-    assert results.probability_of_improvement(x + 10, x)[0] == 1.0
+    assert verdicts.probability_of_improvement(x, x)[0] == 0.5  # identical score sets
+    assert verdicts.estimate((x, x.copy()), verdicts.probability_of_improvement).point == 0.5
+    assert verdicts.probability_of_improvement(x + 10, x)[0] == 1.0
 
 
 def verdict_fixture(out: Path, segmatch_shift: float, oracle_seeds: int = 3) -> str:
@@ -507,9 +509,9 @@ def claim_line(text: str, claim: int) -> str:
 def test_verdicts_flip_when_scores_move_past_the_margin(tmp_path):
     level = claim_line(verdict_fixture(tmp_path / "a", 0.0), 1)  # Seg-match within 1 of all
     assert "*reproduces*" in level
-    far = verdict_fixture(tmp_path / "b", -results.MARGIN - 4)  # 8 below TemporalOT
+    far = verdict_fixture(tmp_path / "b", -verdicts.MARGIN - 4)  # 8 below TemporalOT
     assert "*does not reproduce*" in claim_line(far, 1)
-    near = claim_line(verdict_fixture(tmp_path / "c", -results.MARGIN + 1), 1)  # 5 below: the edge
+    near = claim_line(verdict_fixture(tmp_path / "c", -verdicts.MARGIN + 1), 1)  # 5 below: the edge
     assert "*cannot tell*" in near
     text = (tmp_path / "a" / "tables" / "verdicts.md").read_text()
     assert "*does not reproduce*" in claim_line(text, 3)  # every labeler 8-11 below the oracle
@@ -554,12 +556,12 @@ def test_seed_level_intervals_are_welchs_by_hand():
     va, vb = a.var(ddof=1) / 3, b.var(ddof=1) / 4
     df = (va + vb) ** 2 / (va**2 / 2 + vb**2 / 3)
     half = stats.t.ppf(0.975, df) * np.sqrt(va + vb)
-    e = results.welch(x, y)
+    e = verdicts.welch(x, y)
     assert e.point == pytest.approx(2.0)
     assert (e.low, e.high) == pytest.approx((2.0 - half, 2.0 + half))
-    one = results.t_interval(x)  # one sample: mean 3, sd sqrt(3), 2 degrees of freedom
+    one = verdicts.t_interval(x)  # one sample: mean 3, sd sqrt(3), 2 degrees of freedom
     assert (one.low, one.high) == pytest.approx(3.0 + np.array([-1, 1]) * stats.t.ppf(0.975, 2))
-    flat = results.welch(np.ones((3, 1)), np.zeros((3, 1)))  # no spread: a point
+    flat = verdicts.welch(np.ones((3, 1)), np.zeros((3, 1)))  # no spread: a point
     assert (flat.point, flat.low, flat.high) == (1.0, 1.0, 1.0)
 
 
@@ -594,7 +596,7 @@ def test_readme_verdicts_are_the_computed_ones():
 @pytest.mark.slow
 def test_the_committed_tables_rebuild_from_the_committed_summaries(tmp_path, monkeypatch):
     """results/cpu-repro/tables/ are what results.py makes of the summaries beside them."""
-    monkeypatch.setattr(results, "REPS", 2000)  # the committed tables' replications
+    monkeypatch.setattr(verdicts, "REPS", 2000)  # the committed tables' replications
     committed = ROOT / "results" / "cpu-repro"
     for summary in committed.rglob("summary.json"):
         copy = tmp_path / summary.relative_to(committed)
