@@ -1,8 +1,8 @@
-"""Evaluation envs (offline_data.make_env): the 23 paper datasets' envs, the D4RL-frame AntMaze
-(start, goal, walls, success, ant dynamics), D4RL's Adroit reward and termination, Minari's
-recorded AntMaze env, the frame-independent AntMaze expert rule, and an IQL smoke run on a tiny
-D4RL-format AntMaze file. Expected positions are written out by hand from D4RL's maps
-(d4rl/locomotion/maze_env.py): cell (row i, column j) is centred at (4(j-1), 4(i-1))."""
+"""Evaluation envs (offline_data.make_env, and offline_envs.py behind it): the 23 paper datasets'
+envs, the D4RL-frame AntMaze (start, goal, walls, success, ant dynamics), D4RL's Adroit reward and
+termination, Minari's recorded AntMaze env, the frame-independent AntMaze expert rule, and an IQL
+smoke run on a tiny D4RL-format AntMaze file. Expected positions are written out by hand from
+D4RL's maps (d4rl/locomotion/maze_env.py): cell (row i, column j) is centred at (4(j-1), 4(i-1))."""
 
 import mujoco
 import numpy as np
@@ -10,6 +10,7 @@ import pytest
 from d4rl_fixtures import write_tiny_d4rl
 
 import offline_data as od
+import offline_envs as oe
 import otirl_min as om
 
 # The paper's 23 datasets: 9 MuJoCo-v2, 8 Adroit-v1, 6 AntMaze-v2.
@@ -49,7 +50,7 @@ def stand_at(env, maze: str, xy_d4rl) -> None:
     """Put the ant upright and at rest at `xy_d4rl` (D4RL frame)."""
     ant = env.unwrapped.ant_env
     qpos, qvel = ant.init_qpos.copy(), np.zeros(ant.model.nv)
-    qpos[:2] = np.asarray(xy_d4rl) - od.d4rl_shift(maze)
+    qpos[:2] = np.asarray(xy_d4rl) - oe.d4rl_shift(maze)
     ant.set_state(qpos, qvel)
 
 
@@ -77,9 +78,9 @@ def test_d4rl_antmaze_start_and_goal(robotics, maze):
         goal = info["goal"]
         assert (goal >= box_low).all() and (goal <= box_low + 1.5).all()  # + U(0, 1) + U(0, 0.5)
         base = env.unwrapped  # gymnasium-robotics' frame: goal and target site shifted back
-        np.testing.assert_allclose(base.goal + od.d4rl_shift(maze), goal)
+        np.testing.assert_allclose(base.goal + oe.d4rl_shift(maze), goal)
         np.testing.assert_allclose(base.model.site_pos[base.target_site_id][:2], base.goal)
-        np.testing.assert_allclose(obs[:2], base.data.qpos[:2] + od.d4rl_shift(maze))
+        np.testing.assert_allclose(obs[:2], base.data.qpos[:2] + oe.d4rl_shift(maze))
         np.testing.assert_allclose(obs[2:], np.r_[base.data.qpos[2:15], base.data.qvel[:14]])
         goals.append(goal)
     assert len({tuple(g) for g in goals}) == 5  # resampled at each reset
@@ -90,14 +91,14 @@ def test_d4rl_antmaze_start_and_goal(robotics, maze):
 @pytest.mark.parametrize("maze", sorted(MAZE_IDS))
 def test_d4rl_antmaze_walls_sit_where_d4rl_puts_them(robotics, maze):
     model = d4rl_env(maze).unwrapped.model
-    shift = od.d4rl_shift(maze)
+    shift = oe.d4rl_shift(maze)
     blocks = [
         g
         for g in range(model.ngeom)
         if (mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, g) or "").startswith("block_")
     ]
     walls = {tuple(np.round(model.geom_pos[g][:2] + shift, 6)) for g in blocks}
-    assert len(walls) == sum(row.count("1") for row in od.D4RL_MAZES[maze])
+    assert len(walls) == sum(row.count("1") for row in oe.D4RL_MAZES[maze])
     assert all(tuple(float(v) for v in xy) in walls for xy in WALLS[maze])
     assert not any(tuple(float(v) for v in xy) in walls for xy in FREE[maze])
     np.testing.assert_allclose(model.geom_size[blocks[0]][:2], [2.0, 2.0])  # 4 m cells
@@ -146,7 +147,7 @@ def test_d4rl_ant_has_d4rl_gear_and_time_step(robotics):
 
 def test_d4rl_antmaze_rejects_unknown_maze(robotics):
     with pytest.raises(ValueError, match="unknown D4RL maze 'tiny'"):
-        od.make_d4rl_antmaze("tiny", 10)
+        oe.make_d4rl_antmaze("tiny", 10)
 
 
 # ----- Adroit -----
@@ -190,7 +191,7 @@ def test_adroit_pen_ends_when_dropped_and_horizons(robotics):
     qpos[base.model.jnt_qposadr[vertical]] -= 0.5 * np.sign(base.data.xaxis[vertical][2])
     base.set_state(qpos, base.data.qvel.copy())
     obs, r, terminated, _, _ = env.step(np.zeros(24))
-    assert obs[od.PEN_Z] < od.PEN_DROP_HEIGHT and terminated and r < -4  # D4RL's -5 drop penalty
+    assert obs[oe.PEN_Z] < oe.PEN_DROP_HEIGHT and terminated and r < -4  # D4RL's -5 drop penalty
     horizons = {t: od.make_env(od.dataset_info(f"{t}-human-v1")).spec.max_episode_steps
                 for t in ("pen", "door", "hammer", "relocate")}  # fmt: skip
     assert horizons == {"pen": 100, "door": 200, "hammer": 200, "relocate": 200}
@@ -204,7 +205,7 @@ def test_minari_antmaze_evaluates_in_recorded_env(robotics, tmp_path, monkeypatc
     from minari.data_collector.episode_buffer import EpisodeBuffer
 
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
-    recorded_map = [[int(c) if c in "01" else c for c in row] for row in od.D4RL_MAZES["umaze"]]
+    recorded_map = [[int(c) if c in "01" else c for c in row] for row in oe.D4RL_MAZES["umaze"]]
     recorded_map = recorded_map[::-1]  # Minari's umaze: D4RL's map with its rows reversed
     env = gym.make("AntMaze_UMaze-v4", maze_map=recorded_map, continuing_task=True)
     rng = np.random.default_rng(0)
