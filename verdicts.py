@@ -9,8 +9,9 @@ The rules are the README's "Verdict rules" section (fixed before the runs they j
   same bytes). That is the BOOTSTRAP reading, the rule's. SEED_LEVEL is a second opinion, never
   the rule: a seed's mean over the datasets is one value, with 95% (Welch) t intervals.
 - Verdicts (claim_1 ... claim_5): *reproduces*, *does not reproduce* or *cannot tell*, from where
-  an interval lies against MARGIN (the tables' bold rule, 5 normalized points) or against chance;
-  a claim of several parts reproduces when every part does and does not when any part does not.
+  an interval lies against MARGIN (the tables' bold rule: 5 normalized points, success-rate points
+  online) or against chance; a claim of several parts reproduces when every part does and does
+  not when any part does not.
   A table with fewer than MIN_SEEDS seeds in a cell gets *cannot tell* on every claim.
 - Notes under each verdict, none of them the rule: the verdict with each dataset left out (what
   it hinges on), the seed-level reading and, for a table of one dataset, the paper's numbers on
