@@ -595,10 +595,11 @@ def test_readme_verdicts_are_the_computed_ones():
 
 @pytest.mark.slow
 def test_the_committed_tables_rebuild_from_the_committed_summaries(tmp_path, monkeypatch):
-    """results/cpu-repro/tables/ are what results.py makes of the summaries beside them."""
+    """results/cpu-repro/tables/ are what results.py makes of the summaries beside them (and of
+    the dense_references.json beside them: the progress scale of runs recorded before it)."""
     monkeypatch.setattr(verdicts, "REPS", 2000)  # the committed tables' replications
     committed = ROOT / "results" / "cpu-repro"
-    for summary in committed.rglob("summary.json"):
+    for summary in [*committed.rglob("summary.json"), committed / results.REFERENCES]:
         copy = tmp_path / summary.relative_to(committed)
         copy.parent.mkdir(parents=True, exist_ok=True)
         copy.write_bytes(summary.read_bytes())
