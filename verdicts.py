@@ -400,7 +400,8 @@ def verdicts(all_tables: list[Table], all_stats: dict[str, Statistics], runs: li
             rows = [(c, CANNOT_TELL, shown + few) for c, _, shown in rows]
         if not rows:
             continue
-        envs = sorted({e for es in st.envs.values() for e in es})
+        # the datasets that every reward ran on (a row still running its rewards is no evidence)
+        envs = sorted(set.intersection(*(set(es) for es in st.envs.values())))
         dropped = left_out_each(t, all_tables, runs, envs)
         seed_level = decided(t, all_tables, runs, SEED_LEVEL)
         paper = paper_numbers(t, envs[0]) if len(envs) == 1 else None
