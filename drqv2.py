@@ -1,43 +1,17 @@
 """Online IRL on MetaWorld 3 with DrQ-v2: rewards labeled per episode against two expert demos.
 
 The paper's online half (Dong, Omori & Ross 2025, §5.2, App. B, Tables 12-13) follows TemporalOT
-(Fu et al. 2024): DrQ-v2 (Yarats et al. 2021) trained from scratch, each finished episode labeled
-against each of 2 scripted-expert demos and the best-matching demo's rewards kept, scaled by
-10 / sum|r| of the first episode (App. B.1). Reading order: Args, the replay buffer, the networks,
-the pure losses, `update`, the training loop (each episode labeled by online_data's Labeler), then
-the flags' preset and checks. online_data.py is the MetaWorld side (env and tasks as TemporalOT set
-them up, seeding, episodes, evaluation, demos, the Labeler), bookkeeping.py the run's bookkeeping
-(flag checks, run-folder lock, checkpoints, summary.json, TensorBoard).
+(Fu et al. 2024): DrQ-v2 (Yarats et al. 2021) trained from scratch; each finished episode is
+labeled against each of 2 scripted-expert demos, the best-matching demo's rewards kept, scaled by
+10 / sum|r| of the first episode (App. B.1). --reward oracle is the sparse success flag, --reward
+dense MetaWorld's dense reward (a capacity reference). Reading order: Args, the networks, the
+losses, `update`, the replay buffer, the run's checkpoints, the training loop, the flags' checks.
+online_data.py is the MetaWorld side (tasks, episodes, evaluation, demos, the Labeler).
 
-- Agent (DrQ-v2 as TemporalOT ran it; the hyperparameters are Args', PAPER Table 13): --obs
-  pixels: 4 x 32 conv encoder with random-shift augmentation (pad 4); --obs state: the 39-dim
-  state, no encoder (TemporalOT's default policy input). Trunk Linear -> LayerNorm -> Tanh, actor
-  and twin critics, n-step returns; exploration std linear 0.4 -> 0 (acting only), and a fixed
-  std 0.1 clipped at 0.3 for the sampled actions of both updates (the critic target's and the
-  actor loss's; DrQ-v2 uses its exploration schedule in all three places).
-- Demos: 2 per task, collected once with --demo-seed (default 0, the same for every training
-  seed: PAPER App. B.2 fixes the demos per task, TemporalOT loads one demo file for all seeds).
-- Evaluation: every --eval-every environment steps (PAPER Table 13: "every 5e4 steps", listed
-  beside "total environment steps 1e6", so env steps: 20 evaluations per run) x 10 episodes.
-  TemporalOT evaluates every 10k agent steps (20k env steps) x 100 episodes.
-- Rewards: transition t's reward is labeled from the state *after* the step (TemporalOT: agent
-  state t+1 against expert state t); --reward oracle: MetaWorld's sparse success flag (the
-  paper's oracle); --reward dense: MetaWorld's dense reward (a capacity reference). Costs on
-  --cost-features state (39 dims, the goal zeroed as TemporalOT recorded demo states), state-z
-  (those z-scored with the demos' mean and std: a DEVIATION, see online_data.StandardizedStates)
-  or frozen ImageNet ResNet-50 features of 224x224 frames (needs torchvision and its weights on
-  disk), compared by --metric (cosine, the paper's, or euclidean).
-- DEVIATION: the defaults (--obs state --cost-features state) are this project's CPU mode, not
-  the paper's Table 12 experiment (PAPER App. B.2, Table 13: pixels, costs on ResNet-50 features
-  of the frames): a pixel update takes seconds on this CPU and no pretrained weights can be
-  fetched here; `--obs pixels --cost-features resnet` is the paper's setup. Other modes are tagged
-  in the algo name (drqv2-pixels, drqv2-resnet, drqv2-pixels-resnet), so their folders and table
-  cells never mix with the state runs.
-
-Outputs in <out>/<task>__<algo>__<reward>__<seed>/: TensorBoard events, summary.json,
-checkpoint.pt and replay_<env step>.npz (the compressed replay buffer), written at every evaluation
-(an episode boundary): the replay file first, then the checkpoint that names it (and the demos'
-content hash), so a kill between the two leaves the older pair intact; --resume continues exactly.
+DEVIATION: the defaults (--obs state --cost-features state) are this project's CPU mode, not
+Table 12's pixels with ResNet-50 costs (`--obs pixels --cost-features resnet`); other modes are
+tagged in the algo name. The agent, the rewards, evaluation and the run folder's files are in
+docs/drqv2.md ("What drqv2.py implements").
 
 Example: python drqv2.py --task button-press-topdown-v3 --reward segMatch --steps 100000
 """
@@ -108,55 +82,6 @@ class Args(bk.RunFlags):
     random_steps: int = 2000  # agent steps of uniform random actions
     update_after: int = 6000  # agent steps before the first update
     update_every: int = 2  # agent steps per update
-
-
-# ===== Replay buffer: fixed-length episodes in a ring =====
-class Replay:
-    """Whole episodes (all of length T) in a ring of buffer_size // T episodes: observations
-    (T + 1 per episode; pixels store single frames, stacked when sampled), actions, rewards."""
-
-    def __init__(self, capacity: int, T: int, obs_shape: tuple, act_dim: int, pixels: bool):
-        self.n_max, self.T, self.pixels = max(1, capacity // T), T, pixels
-        shape = (3, IMAGE, IMAGE) if pixels else obs_shape
-        self.obs = np.zeros((self.n_max, T + 1, *shape), np.uint8 if pixels else np.float32)
-        self.act = np.zeros((self.n_max, T, act_dim), np.float32)
-        self.rew = np.zeros((self.n_max, T), np.float32)
-        self.n, self.next = 0, 0  # episodes stored, slot of the next one
-
-    def add(self, obs: np.ndarray, act: np.ndarray, rew: np.ndarray) -> None:
-        """One finished episode: obs (T + 1, ...) (pixels: the newest frame of each stack)."""
-        self.obs[self.next], self.act[self.next], self.rew[self.next] = obs, act, rew
-        self.next, self.n = (self.next + 1) % self.n_max, min(self.n + 1, self.n_max)
-
-    def stacked(self, ep: np.ndarray, t: np.ndarray) -> np.ndarray:
-        if not self.pixels:
-            return self.obs[ep, t]
-        ts = [np.maximum(t - k, 0) for k in reversed(range(FRAME_STACK))]  # the reset frame repeats
-        return np.concatenate([self.obs[ep, s] for s in ts], axis=1)
-
-    def sample(self, rng: np.random.Generator, batch: int, nstep: int, gamma: float):
-        """obs, action, n-step return, discount gamma^n, next obs (DrQ-v2's n-step sample)."""
-        ep = rng.integers(self.n, size=batch)
-        t = rng.integers(self.T - nstep + 1, size=batch)
-        ret = sum(gamma**k * self.rew[ep, t + k] for k in range(nstep))
-        disc = np.full(batch, gamma**nstep, np.float32)
-        return self.stacked(ep, t), self.act[ep, t], ret, disc, self.stacked(ep, t + nstep)
-
-    def state_dict(self) -> dict:
-        arrays = {k: getattr(self, k)[: self.n] for k in ("obs", "act", "rew")}
-        return arrays | {"n": np.array(self.n), "next": np.array(self.next)}
-
-    def load(self, z, name: str) -> None:
-        """A saved state_dict, refused (ValueError naming `name`) unless its shapes are this
-        buffer's: n episodes of obs (T + 1, ...), actions and rewards (T, ...), n <= capacity."""
-        n, arrays = int(z["n"]), {k: np.asarray(z[k]) for k in ("obs", "act", "rew")}
-        for k, a in arrays.items():
-            want = (n, *getattr(self, k).shape[1:])
-            if a.shape != want or not 0 <= n <= self.n_max or not 0 <= int(z["next"]) < self.n_max:
-                raise ValueError(f"{name}: {k} has shape {a.shape}, expected {want} (n = {n}); "
-                                 "start again with --overwrite")  # fmt: skip
-        self.obs[:n], self.act[:n], self.rew[:n] = arrays["obs"], arrays["act"], arrays["rew"]
-        self.n, self.next = n, int(z["next"])
 
 
 # ===== Networks (DrQ-v2) =====
@@ -318,6 +243,55 @@ def update(agent: Agent, batch, args: Args) -> dict:
         for t, p in zip(agent.critic_target.parameters(), agent.critic.parameters(), strict=True):
             t.lerp_(p, args.tau)
     return {"critic_loss": c_loss.detach(), "actor_loss": a_loss.detach()}
+
+
+# ===== Replay buffer: fixed-length episodes in a ring =====
+class Replay:
+    """Whole episodes (all of length T) in a ring of buffer_size // T episodes: observations
+    (T + 1 per episode; pixels store single frames, stacked when sampled), actions, rewards."""
+
+    def __init__(self, capacity: int, T: int, obs_shape: tuple, act_dim: int, pixels: bool):
+        self.n_max, self.T, self.pixels = max(1, capacity // T), T, pixels
+        shape = (3, IMAGE, IMAGE) if pixels else obs_shape
+        self.obs = np.zeros((self.n_max, T + 1, *shape), np.uint8 if pixels else np.float32)
+        self.act = np.zeros((self.n_max, T, act_dim), np.float32)
+        self.rew = np.zeros((self.n_max, T), np.float32)
+        self.n, self.next = 0, 0  # episodes stored, slot of the next one
+
+    def add(self, obs: np.ndarray, act: np.ndarray, rew: np.ndarray) -> None:
+        """One finished episode: obs (T + 1, ...) (pixels: the newest frame of each stack)."""
+        self.obs[self.next], self.act[self.next], self.rew[self.next] = obs, act, rew
+        self.next, self.n = (self.next + 1) % self.n_max, min(self.n + 1, self.n_max)
+
+    def stacked(self, ep: np.ndarray, t: np.ndarray) -> np.ndarray:
+        if not self.pixels:
+            return self.obs[ep, t]
+        ts = [np.maximum(t - k, 0) for k in reversed(range(FRAME_STACK))]  # the reset frame repeats
+        return np.concatenate([self.obs[ep, s] for s in ts], axis=1)
+
+    def sample(self, rng: np.random.Generator, batch: int, nstep: int, gamma: float):
+        """obs, action, n-step return, discount gamma^n, next obs (DrQ-v2's n-step sample)."""
+        ep = rng.integers(self.n, size=batch)
+        t = rng.integers(self.T - nstep + 1, size=batch)
+        ret = sum(gamma**k * self.rew[ep, t + k] for k in range(nstep))
+        disc = np.full(batch, gamma**nstep, np.float32)
+        return self.stacked(ep, t), self.act[ep, t], ret, disc, self.stacked(ep, t + nstep)
+
+    def state_dict(self) -> dict:
+        arrays = {k: getattr(self, k)[: self.n] for k in ("obs", "act", "rew")}
+        return arrays | {"n": np.array(self.n), "next": np.array(self.next)}
+
+    def load(self, z, name: str) -> None:
+        """A saved state_dict, refused (ValueError naming `name`) unless its shapes are this
+        buffer's: n episodes of obs (T + 1, ...), actions and rewards (T, ...), n <= capacity."""
+        n, arrays = int(z["n"]), {k: np.asarray(z[k]) for k in ("obs", "act", "rew")}
+        for k, a in arrays.items():
+            want = (n, *getattr(self, k).shape[1:])
+            if a.shape != want or not 0 <= n <= self.n_max or not 0 <= int(z["next"]) < self.n_max:
+                raise ValueError(f"{name}: {k} has shape {a.shape}, expected {want} (n = {n}); "
+                                 "start again with --overwrite")  # fmt: skip
+        self.obs[:n], self.act[:n], self.rew[:n] = arrays["obs"], arrays["act"], arrays["rew"]
+        self.n, self.next = n, int(z["next"])
 
 
 # ===== The run: its state, checkpoints and summary =====
