@@ -384,6 +384,12 @@ def paper_numbers(t: Table, env: str) -> str | None:
     return f"the paper's {paper_row(env)} row ({source}, 1M {unit}): {', '.join(shown)}"
 
 
+def too_few_seeds(st: Statistics) -> str:
+    """The note of a table with fewer than MIN_SEEDS seeds in a cell ("" if none is short)."""
+    short = ", ".join(f"{NAMES[m]} {n}" for m, n in st.seeds.items() if n < MIN_SEEDS)
+    return f" (seeds per cell: {short}; fewer than {MIN_SEEDS})" if short else ""
+
+
 def verdicts(all_tables: list[Table], all_stats: dict[str, Statistics], runs: list[Run]) -> list:
     """(table heading, [(claim, verdict, evidence, notes)]) per learner and budget; the notes: the
     verdict with each dataset left out, the seed-level second opinion and, for a table of one
@@ -394,9 +400,7 @@ def verdicts(all_tables: list[Table], all_stats: dict[str, Statistics], runs: li
             continue
         st = all_stats[t.name]
         rows = [(c, *v) for c, v in claims_of(t, st, all_tables, runs) if v is not None]
-        short = ", ".join(f"{NAMES[m]} {n}" for m, n in st.seeds.items() if n < MIN_SEEDS)
-        if rows and short:  # the rule is the table's: one short reward makes every claim wait
-            few = f" (seeds per cell: {short}; fewer than {MIN_SEEDS})"
+        if rows and (few := too_few_seeds(st)):  # the table's rule: one short reward, all wait
             rows = [(c, CANNOT_TELL, shown + few) for c, _, shown in rows]
         if not rows:
             continue
@@ -441,9 +445,8 @@ def progress_verdicts(all_tables: list[Table], runs: list[Run], progress_avg4) -
         if (found := claim_5(st)) is None:
             continue
         verdict, shown = found
-        short = ", ".join(f"{NAMES[m]} {n}" for m, n in st.seeds.items() if n < MIN_SEEDS)
-        if short:  # the table's rule, as for success
-            verdict, shown = CANNOT_TELL, f"{shown} (seeds per cell: {short}; fewer than 3)"
+        if few := too_few_seeds(st):  # the table's rule, as for success
+            verdict, shown = CANNOT_TELL, shown + few
         out.append((f"{t.learner}, {budget(t.steps)} steps", verdict, shown))
     return out
 
