@@ -356,9 +356,13 @@ def claims_of(t: Table, st: Statistics, all_tables: list[Table], runs: list[Run]
 
 
 def decided(t: Table, all_tables: list[Table], runs: list[Run], reading: Reading) -> dict:
-    """claim -> (verdict, evidence) of the table's runs under a reading (the claims' rules)."""
+    """claim -> (verdict, evidence) of the table's runs under a reading (the claims' rules, with
+    the table's rule on too few seeds, as for the verdict itself)."""
     st = statistics(t, runs, reading, full=False)
-    return {c: v for c, v in claims_of(t, st, all_tables, runs) if v is not None}
+    found = {c: v for c, v in claims_of(t, st, all_tables, runs) if v is not None}
+    if few := too_few_seeds(st):
+        found = {c: (CANNOT_TELL, shown + few) for c, (_, shown) in found.items()}
+    return found
 
 
 def left_out_each(t: Table, all_tables: list[Table], runs: list[Run], envs: list[str]) -> dict:
