@@ -119,9 +119,6 @@ def data_errors(errors: tuple[type[Exception], ...] = (ValueError,)):
 
 
 # ===== Flags =====
-PATH_FLAGS = ("out", "dataset", "demo_dir", "out_dir", "run_dir", "policy_dir")  # recorded_path
-
-
 def recorded_path(path: str | None) -> str | None:
     """A path as run records keep it: one below the working directory relative to it (an absolute
     one there would name this machine's folders), any other as the user gave it."""
@@ -135,11 +132,8 @@ def recorded_path(path: str | None) -> str | None:
 
 def config_of(args) -> dict:
     """The run's flags as summary.json, checkpoints and TensorBoard record them."""
-    config = dataclasses.asdict(args)
-    for name in PATH_FLAGS:
-        if name in config:
-            config[name] = recorded_path(config[name])
-    return config
+    config = dataclasses.asdict(args)  # a path flag is any string flag holding an absolute path
+    return {k: recorded_path(v) if isinstance(v, str) else v for k, v in config.items()}
 
 
 AT_LEAST_1 = (">= 1", lambda v: v >= 1)
@@ -209,12 +203,6 @@ def setup_device(args, deterministic: bool = False) -> None:
         raise UsageError(f"--device {args.device} is not usable here ({why})") from e
     if args.device.startswith("cuda") and deterministic:
         torch.use_deterministic_algorithms(True)
-
-
-def autocast(device: str, precision: str):
-    """--precision bf16: the networks' matmuls in bfloat16 (native on AMX / AVX512-BF16 CPUs),
-    with float32 master weights, outputs, losses and optimizer; fp32: a no-op context."""
-    return torch.autocast(device.split(":")[0], dtype=torch.bfloat16, enabled=precision == "bf16")
 
 
 def machine() -> dict:
@@ -533,6 +521,11 @@ def claim_and_resume(folder: Path, args, unchecked: set, prog: str) -> dict | No
     None for a fresh start. (iql_stacked.py's seeds: its claim_and_resume_seeds.)"""
     claim_run_dir(folder, args, prog)
     path = folder / CHECKPOINT
+    if args.resume and not path.exists() and (folder / PREVIOUS).exists():
+        raise UsageError(
+            f"--resume: {folder} holds only {PREVIOUS}, a stacked run's (killed between two "
+            "seeds' saves): resume it with iql_stacked.py, which wrote it"
+        )
     if not args.resume or not path.exists():
         if args.resume:
             print(f"{prog}: no checkpoint in {folder}: starting afresh", file=sys.stderr)
@@ -540,13 +533,12 @@ def claim_and_resume(folder: Path, args, unchecked: set, prog: str) -> dict | No
     return check_settings(read_checkpoint(path, args.device, prog), args, unchecked)
 
 
-def check_data_hash(ckpt: dict, data_hash: str, path: Path, data: str = "dataset") -> None:
-    """Refuse to resume on other data than the checkpoint's: `data` names it (dataset, demos)."""
+def check_data_hash(ckpt: dict, data_hash: str, path: Path, differs: str = "the dataset differs"):
+    """Refuse to resume on other data than the checkpoint's; `differs` says which data differ."""
     if ckpt.get("data_hash") != data_hash:
         raise UsageError(
-            f"--resume: the {data} differ{'s' * (not data.endswith('s'))} from what {path} was "
-            f"trained on (content hash); resume with the same {data}, or start a new run "
-            "without --resume"
+            f"--resume: {differs} from what {path} was trained on (content hash); resume with "
+            "the same data, or start a new run without --resume"
         )
 
 

@@ -344,7 +344,7 @@ def resumed_replay(ckpt: dict, run_dir: Path, demos_hash: str) -> dict:
             f"{path} was written by a drqv2.py before the replay file was versioned (replay.npz "
             "may be newer than it): it cannot resume exactly; start again with --overwrite"
         )
-    bk.check_data_hash(ckpt, demos_hash, path, "demos")
+    bk.check_data_hash(ckpt, demos_hash, path, "the demos differ")
     what, fix = f"replay buffer of {path}", "start again with --overwrite"
     recorded = [ckpt["replay_sha256"]] if "replay_sha256" in ckpt else None  # None: unchecked
     bk.check_hash(run_dir / ckpt["replay"], what, fix, recorded, "drqv2.py")

@@ -227,22 +227,29 @@ def polyak_update(target: nn.Module, online: nn.Module, tau: float) -> None:
         t.lerp_(p, tau)
 
 
+def autocast(args: Args):
+    """--precision bf16: the matmuls in bfloat16 (native on AMX / AVX512-BF16 CPUs), with float32
+    master weights, outputs, losses and Adam; fp32: a no-op context."""
+    bf16 = args.precision == "bf16"
+    return torch.autocast(args.device.split(":")[0], dtype=torch.bfloat16, enabled=bf16)
+
+
 def value_losses(agent: Agent, obs, act, args: Args):
     """The V step's loss: expectile regression of V(s) onto min_i Q_target_i(s, a)."""
-    with torch.no_grad(), bk.autocast(args.device, args.precision):
+    with torch.no_grad(), autocast(args):
         q = agent.q_target(obs, act).min(-2).values  # (B,)
-    with bk.autocast(args.device, args.precision):
+    with autocast(args):
         v_pred = agent.vf(obs).squeeze(-1).float()  # float32 also under --precision bf16
     return q, expectile_loss(q - v_pred, args.expectile)
 
 
 def policy_and_q_losses(agent: Agent, obs, act, reward, mask, next_obs, q, args: Args):
     """The actor's AWR loss and the critics' TD loss, both with the freshly updated V."""
-    with torch.no_grad(), bk.autocast(args.device, args.precision):
+    with torch.no_grad(), autocast(args):
         v, next_v = agent.vf(obs).squeeze(-1).float(), agent.vf(next_obs).squeeze(-1).float()
     weights = awr_weights(q - v, args.temperature)
     target = td_target(reward, mask, next_v, args.gamma)
-    with bk.autocast(args.device, args.precision):
+    with autocast(args):
         policy, q_pred = agent.actor(obs), agent.qf(obs, act)
     return actor_loss(weights, gaussian_log_prob(act, *policy)), critic_loss(q_pred, target), v
 

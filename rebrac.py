@@ -224,14 +224,21 @@ def polyak_update(target: nn.Module, online: nn.Module, tau: float) -> None:
         t.lerp_(p, tau)
 
 
+def autocast(args: Args):
+    """--precision bf16: the matmuls in bfloat16 (native on AMX / AVX512-BF16 CPUs), with float32
+    master weights, outputs, losses and Adam; fp32: a no-op context."""
+    bf16 = args.precision == "bf16"
+    return torch.autocast(args.device.split(":")[0], dtype=torch.bfloat16, enabled=bf16)
+
+
 def critic_step(agent: Agent, obs, act, reward, mask, next_obs, next_act, args) -> torch.Tensor:
     with torch.no_grad():
         noise = (torch.randn_like(act) * args.policy_noise).clamp(-args.noise_clip, args.noise_clip)
-        with bk.autocast(args.device, args.precision):
+        with autocast(args):
             next_pi = (agent.actor_target(next_obs) + noise).clamp(-1.0, 1.0)
             next_q = agent.critic_target(next_obs, next_pi).min(0).values
         y = critic_target(reward, mask, next_q, next_pi, next_act, args.gamma, args.critic_bc)
-    with bk.autocast(args.device, args.precision):
+    with autocast(args):
         q = agent.critic(obs, act)
     loss = critic_loss(q, y)
     agent.critic_opt.zero_grad(set_to_none=True)
@@ -245,7 +252,7 @@ def actor_step(agent: Agent, obs, act, args) -> torch.Tensor:
     the actor target toward the actor *before* this step's update (incremental_update on the old
     actor.params), the critic target toward the critic after this step's critic update."""
     polyak_update(agent.actor_target, agent.actor, args.tau)
-    with bk.autocast(args.device, args.precision):
+    with autocast(args):
         pi = agent.actor(obs)
         q_min = agent.critic(obs, pi).min(0).values
     loss = actor_loss(pi, act, q_min, args.actor_bc)

@@ -25,8 +25,11 @@ against the number of experts K (Figure 4) and performance profiles.
 Statistics (rliable): per table and reward, the mean and IQM over its (dataset, seed) runs, P(X >
 OT) and P(X > oracle), and per dataset the difference of means, each with a 95% stratified-
 bootstrap interval (`tables/statistics.md`); from them the paper's five claims are decided by the
-README's rules (`tables/verdicts.md`). The bootstrap is seeded: a rerun writes the same bytes. The
-statistics and the rules are verdicts.py's; the records and names both read are records.py's.
+rules of docs/results.md (`tables/verdicts.md`). The bootstrap is seeded: a rerun writes the same
+bytes. The statistics and the rules are verdicts.py's; the records and names both read are
+records.py's. The README's results block is `tables/headline.md`: a table per learner (mean ±
+std per cell) and the verdict matrix (claim × learner: the verdict, the interval that decides it,
+what it hinges on).
 Online runs: each run's MetaWorld dense return (first and last four evaluations, its change, its
 highest) beside its success rate, in `tables/online_progress.md`.
 """
@@ -490,7 +493,8 @@ def write_tables(out: Path, all_tables: list[Table], excluded: list) -> list[Pat
 
 # ----- statistics and the claims' verdicts (verdicts.py decides them; written here) -----
 def write_statistics(out: Path, all_tables: list[Table], runs: list[Run], references: dict):
-    """tables/statistics.md (every table's intervals) and tables/verdicts.md (the claims)."""
+    """tables/statistics.md (every table's intervals), tables/verdicts.md (the claims) and
+    tables/headline.md (the README's results block: a table per learner, the verdict matrix)."""
     all_stats = {t.name: verdicts.statistics(t, runs) for t in all_tables}
     text = "# Aggregates with 95% stratified-bootstrap intervals (rliable)\n\n"
     text += (f"{verdicts.REPS} replications, seed {verdicts.CI_SEED}; a run is one (dataset, seed) "
@@ -504,7 +508,88 @@ def write_statistics(out: Path, all_tables: list[Table], runs: list[Run], refere
     avg4 = lambda run: progress_avg4(run, references)  # noqa: E731
     on_progress = verdicts.progress_verdicts(all_tables, runs, avg4)
     atomic_write(paths[1], verdicts.verdicts_markdown(found, on_progress))
+    paths.append(out / "tables" / "headline.md")
+    headline = headline_markdown(all_tables, runs, references)
+    atomic_write(paths[2], headline + "\n" + verdicts.verdict_matrix_markdown(found, on_progress))
     return paths
+
+
+# ----- the README's results block: one table per learner, then the verdict matrix -----
+LEARNERS = {"iql": "IQL", "rebrac-tuned": "ReBRAC (`--preset tuned`)", "td3bc": "TD3+BC",
+            "drqv2": "DrQ-v2, MetaWorld, state observations"}  # fmt: skip
+
+
+def learner_of(t: Table) -> str:
+    return "drqv2" if t.learner.startswith("drqv2") else t.learner
+
+
+def online_setting(algo: str) -> str:
+    """drqv2.algo_name's tags in words: observations, cost space, width."""
+    tags = algo.split("-")[1:]
+    words = ["pixels" if "pixels" in tags else "state"]
+    words.append("z-scored" if "z" in tags else "ResNet" if "resnet" in tags else "raw")
+    words[-1] += " euclidean" if "euclidean" in tags else " cosine"
+    width = next((t[1:] for t in tags if t.startswith("h") and t[1:].isdigit()), "1024")
+    return " ".join(words[:1]) + f", {words[1]}, hidden {width}"
+
+
+def short(values: list[float]) -> str:
+    """mean ± population std (seeds), one seed without a spread: the README's cells."""
+    if len(values) == 1:
+        return f"{num(values[0])} (1)"
+    return f"{num(float(np.mean(values)))} ± {num(float(np.std(values)))} ({len(values)})"
+
+
+def online_cell(t: Table, env: str, reward: str, runs: list[Run], references: dict) -> str:
+    """success avg4, then progress avg4, each mean ± std (seeds), of one online cell."""
+    cell = [r for r in runs if r.table == (t.learner, t.k, t.steps) and (r.env, r.reward) ==
+            (env, reward)]  # fmt: skip
+    if not cell:
+        return ""
+    success = short([r.score for r in cell])
+    on_scale = [p for p in (progress_avg4(r, references) for r in cell) if p is not None]
+    shown = short(on_scale).rsplit(" (", 1)[0] if len(on_scale) == len(cell) else "n/a"
+    return f"{success} / {shown}"
+
+
+def headline_markdown(all_tables: list[Table], runs: list[Run], references: dict) -> str:
+    """Per learner one table, a row per dataset (and K, or online setting and budget), a cell per
+    reward: the avg4 mean ± population std (seeds); online, success avg4 / progress avg4. Under
+    each offline K = 1 table, its domain totals and the paper's over the same rows."""
+    lines = []
+    for family, title in LEARNERS.items():
+        mine = [t for t in all_tables if learner_of(t) == family]
+        if not mine:
+            continue
+        methods = [m for m in ORDER if any(m in t.methods for t in mine)]
+        budgets = [budget(s) for s in sorted({t.steps for t in mine})]
+        online = family == "drqv2"
+        unit = ("success avg4 (%) / progress avg4 (0 random, 100 expert)" if online else
+                "avg4 normalized score")  # fmt: skip
+        lines += [f"**{title}**, {unit}, mean ± population std (seeds); "
+                  f"{', '.join(budgets)} {'env steps' if online else 'updates'}:", "",
+                  f"| {'task' if online else 'dataset'} | "
+                  + " | ".join(NAMES.get(m, m) for m in methods) + " |",
+                  "|---" * (len(methods) + 1) + "|"]  # fmt: skip
+        for t in mine:
+            setting = f", {online_setting(t.learner)}, {budget(t.steps)}" if online else ""
+            setting += f", K = {t.k}" if t.k != 1 else ""
+            for r in t.rows:
+                if online:
+                    cells = [online_cell(t, r["env"], m, runs, references) for m in methods]
+                else:
+                    cells = [short(r[m]) if r.get(m) else "" for m in methods]
+                name = r["env"] if online else r["label"]  # online: the task run, not Table 12's
+                lines.append(f"| {name}{setting} | " + " | ".join(cells) + " |")
+            for tot in t.totals if not online else ():
+                ours = [_total(tot.get(m)) for m in methods]
+                theirs = [_paper(tot.get(f"{m}_paper")) for m in methods]
+                source = ", ".join(f"Table {n}" for n in t.paper_tables)
+                lines.append(f"| {tot['label']} | " + " | ".join(ours) + " |")
+                lines.append(f"| the paper's same rows (D4RL, {source}, 1M updates) | "
+                             + " | ".join(theirs) + " |")  # fmt: skip
+        lines.append("")
+    return "\n".join(lines)
 
 
 # ----- online progress: the task's own dense return, beside the success rate -----

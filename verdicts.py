@@ -1,6 +1,6 @@
 """The statistics behind the paper's five claims and the rules that decide them, read by results.py.
 
-The rules are the README's "Verdict rules" section (fixed before the runs they judge), here as code:
+The rules are docs/results.md's "Verdict rules" (fixed before the runs they judge), here as code:
 
 - Statistics: a run is one (dataset, seed) avg4 score of a table (one learner, K and step budget);
   per reward the mean and the IQM over its runs, P(X > OT), P(X > oracle) and the differences of
@@ -27,6 +27,7 @@ import dataclasses
 import math
 from collections import defaultdict
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -246,7 +247,7 @@ def k_differences(k1: Table, kn: Table, runs: list[Run], reading: Reading = BOOT
     return out
 
 
-# ----- the paper's five claims, decided by rules fixed before the runs they judge (README) -----
+# ----- the paper's five claims, decided by rules fixed before their runs (docs/results.md) -----
 REPRODUCES, DOES_NOT, CANNOT_TELL = "reproduces", "does not reproduce", "cannot tell"
 
 
@@ -269,55 +270,98 @@ def decide(good: bool, bad: bool) -> str:
     return REPRODUCES if good else DOES_NOT if bad else CANNOT_TELL
 
 
+@dataclass(frozen=True)
+class Part:
+    """One part of a claim's rule: its verdict, the interval it read (as shown), and by how much
+    that interval clears the bound of the rule (negative where it does not)."""
+
+    verdict: str
+    shown: str
+    clearance: float
+
+
+def lies_above(e: Estimate, bound: float, shown: str) -> Part:
+    return Part(decide(above(e, bound), below(e, bound)), f"{shown} {e}", e.low - bound)
+
+
+def lies_below(e: Estimate, bound: float, shown: str) -> Part:
+    return Part(decide(below(e, bound), above(e, bound)), f"{shown} {e}", bound - e.high)
+
+
+def lies_within(e: Estimate, margin: float, shown: str) -> Part:
+    inside, outside = above(e, -margin) and below(e, margin), below(e, -margin) or above(e, margin)
+    return Part(decide(inside, outside), f"{shown} {e}", min(e.low + margin, margin - e.high))
+
+
+class Found(NamedTuple):
+    """A claim decided: the verdict, every interval it read, and the part(s) that decide it."""
+
+    verdict: str
+    shown: str
+    deciding: str
+
+
+def found_of(parts: list[Part], shown: str) -> Found:
+    """The claim's verdict (all_of its parts) and what decides it: the parts that fail it, else
+    the parts that cannot tell, else the part whose interval clears its bound by the least."""
+    verdict = all_of([p.verdict for p in parts])
+    for v in (DOES_NOT, CANNOT_TELL):
+        if hit := [p.shown for p in parts if p.verdict == v]:
+            return Found(verdict, shown, "; ".join(hit))
+    return Found(verdict, shown, min(parts, key=lambda p: p.clearance).shown)
+
+
 def beats(st: Statistics, x: str, y: str) -> str:
     return st.reading.beats.format(x=x, y=y)
 
 
-def claim_1(st: Statistics) -> tuple[str, str] | None:
+def claim_1(st: Statistics) -> Found | None:
     """Seg-match is the best or competitive: for every other labeler Y, the interval of
     mean(Seg-match) - mean(Y) lies above -MARGIN; does not if one lies below -MARGIN."""
     diffs = {y: st.difference.get(("segMatch", y)) for y in LABELERS if y != "segMatch"}
     if None in diffs.values():
         return None
-    parts = [decide(above(e, -MARGIN), below(e, -MARGIN)) for e in diffs.values()]
+    parts = [lies_above(e, -MARGIN, f"Seg-match − {NAMES[y]}") for y, e in diffs.items()]
     shown = ", ".join(f"− {NAMES[y]} {e}" for y, e in diffs.items())
-    return all_of(parts), f"mean(Seg-match) {shown}"
+    return found_of(parts, f"mean(Seg-match) {shown}")
 
 
-def claim_2(st: Statistics) -> tuple[str, str] | None:
+def claim_2(st: Statistics) -> Found | None:
     """Min-Dist does well offline: the interval of P(Min-Dist > OT) lies above 0.5 (below: not);
     the seed-level reading: mean(Min-Dist) - mean(OT) above 0."""
     e, even = st.improvement.get(("minDist", "ot")), st.reading.chance
     if e is None:
         return None
-    return decide(above(e, even), below(e, even)), f"{beats(st, 'Min-Dist', 'OT')} {e}"
+    part = lies_above(e, even, beats(st, "Min-Dist", "OT"))
+    return found_of([part], part.shown)
 
 
-def claim_3(st: Statistics) -> tuple[str, str] | None:
+def claim_3(st: Statistics) -> Found | None:
     """IRL rewards come near the oracle: for every labeler X, the interval of mean(X) - mean(oracle)
     lies above -MARGIN; does not if one lies below -MARGIN."""
     diffs = {x: st.difference.get((x, "oracle")) for x in LABELERS}
     if None in diffs.values():
         return None
-    parts = [decide(above(e, -MARGIN), below(e, -MARGIN)) for e in diffs.values()]
+    parts = [lies_above(e, -MARGIN, f"{NAMES[x]} − oracle") for x, e in diffs.items()]
     shown = ", ".join(f"{NAMES[x]} {e}" for x, e in diffs.items())
-    return all_of(parts), f"mean(X) − mean(oracle): {shown}"
+    return found_of(parts, f"mean(X) − mean(oracle): {shown}")
 
 
-def claim_4(diffs: dict[str, Estimate]) -> tuple[str, str] | None:
+def claim_4(diffs: dict[str, Estimate]) -> Found | None:
     """Temporal alignment holds up with K while OT and Min-Dist decline: the intervals of
     mean(K) - mean(K = 1) lie above -MARGIN for Seg-match and TemporalOT and below 0 for OT and
     Min-Dist; does not if one of the first lies below -MARGIN or one of the second above 0."""
     if set(diffs) != set(LABELERS):
         return None
-    parts = [decide(above(diffs[m], -MARGIN), below(diffs[m], -MARGIN)) for m in ("segMatch",
-             "temporalOT")] + [decide(below(diffs[m], 0), above(diffs[m], 0)) for m in ("ot",
+    change = "K − (K = 1)"
+    parts = [lies_above(diffs[m], -MARGIN, f"{NAMES[m]} {change}") for m in ("segMatch",
+             "temporalOT")] + [lies_below(diffs[m], 0, f"{NAMES[m]} {change}") for m in ("ot",
              "minDist")]  # fmt: skip
     shown = ", ".join(f"{NAMES[m]} {diffs[m]}" for m in LABELERS)
-    return all_of(parts), f"mean(K) − mean(K = 1): {shown}"
+    return found_of(parts, f"mean(K) − mean(K = 1): {shown}")
 
 
-def claim_5(st: Statistics) -> tuple[str, str] | None:
+def claim_5(st: Statistics) -> Found | None:
     """Online, Seg-match ≈ TemporalOT ≫ OT and Min-Dist fails: P(Seg-match > OT) above 0.5
     (below: not); mean(Seg-match) - mean(TemporalOT) inside ±MARGIN (wholly outside: not); the
     mean success of Min-Dist below MARGIN (above: not)."""
@@ -325,13 +369,10 @@ def claim_5(st: Statistics) -> tuple[str, str] | None:
     fail = st.mean.get("minDist")
     if None in (p, d, fail):
         return None
-    even = st.reading.chance
-    parts = [decide(above(p, even), below(p, even)),
-             decide(above(d, -MARGIN) and below(d, MARGIN), below(d, -MARGIN) or above(d, MARGIN)),
-             decide(below(fail, MARGIN), above(fail, MARGIN))]  # fmt: skip
-    shown = (f"{beats(st, 'Seg-match', 'OT')} {p}; mean(Seg-match) − mean(TemporalOT) {d}; "
-             f"Min-Dist's mean {fail}")  # fmt: skip
-    return all_of(parts), shown
+    parts = [lies_above(p, st.reading.chance, beats(st, "Seg-match", "OT")),
+             lies_within(d, MARGIN, "mean(Seg-match) − mean(TemporalOT)"),
+             lies_below(fail, MARGIN, "Min-Dist's mean")]  # fmt: skip
+    return found_of(parts, "; ".join(part.shown for part in parts))
 
 
 CLAIMS = {
@@ -344,7 +385,7 @@ CLAIMS = {
 
 
 def claims_of(t: Table, st: Statistics, all_tables: list[Table], runs: list[Run]) -> list:
-    """[(claim, (verdict, evidence) or None)] of one K = 1 table: claims 1-3 offline, 4 where the
+    """[(claim, Found or None)] of one K = 1 table: claims 1-3 offline, 4 where the
     same learner and budget ran at K > 1, 5 online."""
     if t.learner.startswith("drqv2"):
         return [(5, claim_5(st))]
@@ -356,12 +397,12 @@ def claims_of(t: Table, st: Statistics, all_tables: list[Table], runs: list[Run]
 
 
 def decided(t: Table, all_tables: list[Table], runs: list[Run], reading: Reading) -> dict:
-    """claim -> (verdict, evidence) of the table's runs under a reading (the claims' rules, with
-    the table's rule on too few seeds, as for the verdict itself)."""
+    """claim -> Found of the table's runs under a reading (the claims' rules, with the table's
+    rule on too few seeds, as for the verdict itself)."""
     st = statistics(t, runs, reading, full=False)
     found = {c: v for c, v in claims_of(t, st, all_tables, runs) if v is not None}
     if few := too_few_seeds(st):
-        found = {c: (CANNOT_TELL, shown + few) for c, (_, shown) in found.items()}
+        found = {c: short_of_seeds(v, few) for c, v in found.items()}
     return found
 
 
@@ -371,8 +412,8 @@ def left_out_each(t: Table, all_tables: list[Table], runs: list[Run], envs: list
     out = defaultdict(list)
     for env in envs if len(envs) > 1 else ():
         kept = [r for r in runs if r.env != env]
-        for c, (verdict, _) in decided(t, all_tables, kept, BOOTSTRAP).items():
-            out[c].append((env, verdict))
+        for c, found in decided(t, all_tables, kept, BOOTSTRAP).items():
+            out[c].append((env, found.verdict))
     return out
 
 
@@ -394,18 +435,44 @@ def too_few_seeds(st: Statistics) -> str:
     return f" (seeds per cell: {short}; fewer than {MIN_SEEDS})" if short else ""
 
 
+def short_of_seeds(found: Found, few: str) -> Found:
+    """The table's rule on too few seeds: cannot tell, decided by the seeds, not an interval."""
+    return Found(CANNOT_TELL, found.shown + few, few.strip(" ()"))
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """One claim's verdict for one table, with what decides it and what it hinges on."""
+
+    claim: int
+    verdict: str
+    shown: str  # every interval the rule read
+    deciding: str  # the interval(s) that decide it (found_of)
+    hinge: str  # the leave-one-out's reading: the datasets it hinges on, or why there is none
+    notes: list[str]  # the lines under it in verdicts.md
+
+
+def hinge_of(verdict: str, left_out: list[tuple[str, str]], n_envs: int) -> str:
+    if n_envs == 1:
+        return "one dataset"
+    if not left_out:
+        return "no leave-one-out (a dataset short of runs)"
+    flips = [row_label(e) for e, v in left_out if v != verdict]
+    return f"it hinges on {', '.join(flips)}" if flips else "no single dataset"
+
+
 def verdicts(all_tables: list[Table], all_stats: dict[str, Statistics], runs: list[Run]) -> list:
-    """(table heading, [(claim, verdict, evidence, notes)]) per learner and budget; the notes: the
-    verdict with each dataset left out, the seed-level second opinion and, for a table of one
-    dataset, the paper's numbers on it."""
+    """(table heading, [Verdict]) per learner and budget; the notes: the verdict with each dataset
+    left out, the seed-level second opinion and, for a table of one dataset, the paper's numbers
+    on it."""
     out = []
     for t in all_tables:
         if t.k != 1:
             continue
         st = all_stats[t.name]
-        rows = [(c, *v) for c, v in claims_of(t, st, all_tables, runs) if v is not None]
+        rows = [(c, v) for c, v in claims_of(t, st, all_tables, runs) if v is not None]
         if rows and (few := too_few_seeds(st)):  # the table's rule: one short reward, all wait
-            rows = [(c, CANNOT_TELL, shown + few) for c, _, shown in rows]
+            rows = [(c, short_of_seeds(v, few)) for c, v in rows]
         if not rows:
             continue
         # the datasets that every reward ran on (a row still running its rewards is no evidence)
@@ -414,20 +481,19 @@ def verdicts(all_tables: list[Table], all_stats: dict[str, Statistics], runs: li
         seed_level = decided(t, all_tables, runs, SEED_LEVEL)
         paper = paper_numbers(t, envs[0]) if len(envs) == 1 else None
         noted = []
-        for c, verdict, shown in rows:
+        for c, found in rows:
             notes = []
+            hinge = hinge_of(found.verdict, dropped.get(c, []), len(envs))
             if dropped.get(c):
                 each = ", ".join(f"{row_label(e)} *{v}*" for e, v in dropped[c])
-                flips = [row_label(e) for e, v in dropped[c] if v != verdict]
-                hinge = f"it hinges on {', '.join(flips)}" if flips else "no single dataset"
                 notes.append(f"each dataset left out: {each}; {hinge}")
             if c in seed_level:
-                v, seen = seed_level[c]
+                v, seen, _ = seed_level[c]
                 notes.append(f"seed level (Welch t intervals of per-seed means; a second opinion, "
                              f"not the rule): *{v}*; {seen}")  # fmt: skip
             if paper is not None:
                 notes.append(f"on one dataset only: {paper}")
-            noted.append((c, verdict, shown, notes))
+            noted.append(Verdict(c, found.verdict, found.shown, found.deciding, hinge, notes))
         out.append((f"{t.learner}, {budget(t.steps)} steps", noted))
     return out
 
@@ -435,8 +501,9 @@ def verdicts(all_tables: list[Table], all_stats: dict[str, Statistics], runs: li
 def progress_verdicts(all_tables: list[Table], runs: list[Run], progress_avg4) -> list:
     """Claim 5's second reading, not the paper's measure: its rule applied to progress avg4 (the
     mean progress of the last four evaluations, 0 random to 100 the expert), margin MARGIN
-    progress points; per online table with progress for every run. progress_avg4: run -> that
-    value or None (results.progress_avg4 on the run's dense-return scale)."""
+    progress points; [(table heading, Found)] per online table with progress for every run.
+    progress_avg4: run -> that value or None (results.progress_avg4 on the run's dense-return
+    scale)."""
     out = []
     for t in all_tables:
         if t.k != 1 or not t.learner.startswith("drqv2"):
@@ -448,15 +515,14 @@ def progress_verdicts(all_tables: list[Table], runs: list[Run], progress_avg4) -
         st = statistics(t, [dataclasses.replace(r, score=p) for r, p in scored], full=False)
         if (found := claim_5(st)) is None:
             continue
-        verdict, shown = found
         if few := too_few_seeds(st):  # the table's rule, as for success
-            verdict, shown = CANNOT_TELL, shown + few
-        out.append((f"{t.learner}, {budget(t.steps)} steps", verdict, shown))
+            found = short_of_seeds(found, few)
+        out.append((f"{t.learner}, {budget(t.steps)} steps", found))
     return out
 
 
 def verdicts_markdown(found: list, on_progress: list = ()) -> str:
-    lines = ["# The paper's claims, decided by the README's rules (results.py)", "",
+    lines = ["# The paper's claims, decided by the rules of docs/results.md (results.py)", "",
              f"95% stratified-bootstrap intervals (rliable, {REPS} replications, seed "
              f"{CI_SEED}) over each table's (dataset, seed) runs; margin {MARGIN:g} normalized "
              "points. Under each verdict: the verdict with each dataset left out, and a "
@@ -465,15 +531,43 @@ def verdicts_markdown(found: list, on_progress: list = ()) -> str:
              "rule."]  # fmt: skip
     for heading, rows in found:
         lines += ["", f"## {heading}", ""]
-        for c, verdict, shown, notes in rows:
-            lines.append(f"- Claim {c} ({heading}), {CLAIMS[c]}: *{verdict}*; {shown}.")
-            lines += [f"  - {note}." for note in notes]
+        for v in rows:
+            lines.append(f"- Claim {v.claim} ({heading}), {CLAIMS[v.claim]}: *{v.verdict}*; "
+                         f"{v.shown}.")  # fmt: skip
+            lines += [f"  - {note}." for note in v.notes]
     if on_progress:
         lines += ["", "## Claim 5 on progress (not the paper's measure)", "",
                   "The same rule on progress avg4 (0: a uniform-random policy, 100: the scripted "
                   f"expert), margin {MARGIN:g} progress points.", ""]  # fmt: skip
-        lines += [f"- Claim 5 on progress ({heading}): *{verdict}*; {shown}."
-                  for heading, verdict, shown in on_progress]  # fmt: skip
+        lines += [f"- Claim 5 on progress ({heading}): *{f.verdict}*; {f.shown}."
+                  for heading, f in on_progress]  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
+SHORT_CLAIMS = {
+    1: "1. Seg-match best or competitive",
+    2: "2. Min-Dist above OT offline",
+    3: "3. IRL rewards near the oracle",
+    4: "4. Seg-match, TemporalOT hold up with K; OT, Min-Dist decline",
+    5: "5. online, Seg-match ≈ TemporalOT ≫ OT; Min-Dist fails",
+}
+
+
+def verdict_matrix_markdown(found: list, on_progress: list = ()) -> str:
+    """One table, claim × learner and budget: each cell the verdict, the interval(s) that decide
+    it (the one that fails it, or cannot tell, or clears its bound by the least) and what it
+    hinges on; "—" where the table's runs do not test the claim."""
+    heads = sorted((h for h, _ in found), key=lambda h: h.startswith("drqv2"))  # offline first
+    cells = {(v.claim, h): f"*{v.verdict}*: {v.deciding}; {v.hinge}" for h, rows in found
+             for v in rows}  # fmt: skip
+    lines = ["| claim | " + " | ".join(heads) + " |", "|---" * (len(heads) + 1) + "|"]
+    for c, name in SHORT_CLAIMS.items():
+        if any((c, h) in cells for h in heads):
+            lines.append(f"| {name} | " + " | ".join(cells.get((c, h), "—") for h in heads) + " |")
+    if on_progress:
+        by = {h: f"*{f.verdict}*: {f.deciding}" for h, f in on_progress}
+        row = " | ".join(by.get(h, "—") for h in heads)
+        lines.append(f"| 5 on progress (0 random, 100 expert; not the paper's measure) | {row} |")
     return "\n".join(lines) + "\n"
 
 

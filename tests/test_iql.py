@@ -346,6 +346,20 @@ def test_resume_of_a_finished_run_reads_it_and_writes_nothing(tiny, tmp_path):
     assert listing(folder) == before  # no file added or touched: no new TensorBoard events file
 
 
+def test_resume_of_a_folder_with_only_a_stacked_previous_checkpoint_is_refused(tiny, tmp_path):
+    """A stacked run killed between its seeds' saves can leave a seed's folder with only
+    checkpoint.prev.pt: plain iql.py must not start afresh over it, but name iql_stacked.py."""
+    args = tiny_args(tiny, tmp_path, steps=20, eval_every=20)
+    iql.main(args)
+    folder = run_dir(tmp_path, "oracle")
+    (folder / "checkpoint.pt").rename(folder / bk.PREVIOUS)
+    (folder / "summary.json").unlink()
+    before = listing(folder)
+    with pytest.raises(bk.UsageError, match=r"only checkpoint\.prev\.pt.*iql_stacked\.py"):
+        iql.main(dataclasses.replace(args, resume=True))
+    assert listing(folder) == before
+
+
 def test_resume_refuses_a_corrupt_but_readable_checkpoint(tiny, tmp_path):
     """64 bytes zeroed inside checkpoint.pt: torch.load reads it, its content hash refuses it."""
     args = tiny_args(tiny, tmp_path, steps=20, eval_every=20)

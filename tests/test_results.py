@@ -584,13 +584,57 @@ def test_claim_5_has_a_second_reading_on_progress(tmp_path):
     assert "P(Seg-match > OT) 1.0 [1.0, 1.0]" in line
 
 
-def test_readme_verdicts_are_the_computed_ones():
-    """The README's verdict lines, and the notes under them, are tables/verdicts.md's of the
+def test_the_docs_verdicts_are_the_computed_ones():
+    """docs/results.md's verdict lines, and the notes under them, are tables/verdicts.md's of the
     committed runs, word for word."""
     computed = (ROOT / "results" / "cpu-repro" / "tables" / "verdicts.md").read_text()
-    readme = (ROOT / "README.md").read_text()
+    docs = (ROOT / "docs" / "results.md").read_text()
     lines = [line for line in computed.splitlines() if line.startswith(("- Claim ", "  - "))]
-    assert lines and all(line in readme for line in lines)
+    assert lines and all(line in docs for line in lines)
+
+
+def test_the_readme_results_block_is_the_computed_one():
+    """The README's tables and verdict matrix are tables/headline.md of the committed runs, byte
+    for byte, between its two markers."""
+    computed = (ROOT / "results" / "cpu-repro" / "tables" / "headline.md").read_text()
+    readme = (ROOT / "README.md").read_text()
+    block = readme.split("<!-- headline:", 1)[1].split("-->\n", 1)[1].split("<!-- /headline -->")[0]
+    assert block == computed
+    assert "| 1. Seg-match best or competitive |" in block and "**IQL**" in block
+
+
+def test_the_verdict_matrix_names_the_deciding_interval_and_the_hinge():
+    """A cell: the verdict, the part that decides it (the failing one; else the one that cannot
+    tell; else the pass with the least room) and the leave-one-out's hinge."""
+    e = lambda lo, hi: verdicts.Estimate((lo + hi) / 2, lo, hi)  # noqa: E731
+    parts = [
+        verdicts.lies_above(e(-1.0, 3.0), -5.0, "a"),
+        verdicts.lies_above(e(-4.0, 2.0), -5.0, "b"),
+    ]
+    assert verdicts.found_of(parts, "all").deciding == "b -1.0 [-4.0, 2.0]"  # least room: b
+    parts.append(verdicts.lies_above(e(-7.0, 1.0), -5.0, "c"))
+    found = verdicts.found_of(parts, "all")
+    assert (found.verdict, found.deciding) == ("cannot tell", "c -3.0 [-7.0, 1.0]")
+    parts.append(verdicts.lies_above(e(-9.0, -6.0), -5.0, "d"))
+    found = verdicts.found_of(parts, "all")
+    assert (found.verdict, found.deciding) == ("does not reproduce", "d -7.5 [-9.0, -6.0]")
+    inside = verdicts.lies_within(e(-1.0, 4.0), 5.0, "x")
+    assert inside.verdict == "reproduces" and inside.clearance == pytest.approx(1.0)
+    left_out = [("hopper-medium-local", "reproduces"), ("walker2d-medium-local", "cannot tell")]
+    assert (
+        verdicts.hinge_of("reproduces", left_out, 2) == "it hinges on walker2d-medium (local data)"
+    )
+    assert (
+        verdicts.hinge_of("reproduces", [("hopper-medium-local", "reproduces")], 2)
+        == "no single dataset"
+    )
+    v = verdicts.Verdict(1, "reproduces", "all", "b -1.0 [-4.0, 2.0]", "no single dataset", [])
+    matrix = verdicts.verdict_matrix_markdown([("iql, 100k steps", [v])])
+    assert (
+        "| 1. Seg-match best or competitive | *reproduces*: b -1.0 [-4.0, 2.0]; no single dataset |"
+        in matrix
+    )
+    assert "| claim | iql, 100k steps |" in matrix and "2. Min-Dist" not in matrix
 
 
 @pytest.mark.slow
