@@ -169,14 +169,18 @@ def test_missing_file_message(tmp_path, monkeypatch):
         "--dataset PATH",
     ):
         assert part in msg, part
-    # a local id is built if its policy is shipped: here none is
+    with pytest.raises(FileNotFoundError, match="no such file"):
+        od.load_dataset("hopper-medium-v2", path=str(tmp_path / "nope.hdf5"))
+
+
+@pytest.mark.slow
+def test_a_local_id_without_its_policy_says_it_cannot_be_built(tmp_path, monkeypatch):
+    """A local id is built if its policy is shipped: here none is (make_dataset.py runs)."""
     no_policies = [*od.build_command("walker2d-expert-local", tmp_path / "w.hdf5")]
     no_policies += ["--policy-dir", str(tmp_path / "none")]
     monkeypatch.setattr(od, "build_command", lambda name, out: no_policies)
     with pytest.raises(FileNotFoundError, match="cannot be built here: .* train and export a"):
         od.load_dataset("walker2d-expert-local")
-    with pytest.raises(FileNotFoundError, match="no such file"):
-        od.load_dataset("hopper-medium-v2", path=str(tmp_path / "nope.hdf5"))
 
 
 def test_download_fallback_is_used_once(tmp_path, monkeypatch):
@@ -401,6 +405,7 @@ def test_make_env_checks_obs_dim():
         od.make_env(dataclasses.replace(info, obs_dim=12))
 
 
+@pytest.mark.slow
 def test_missing_local_dataset_is_built_on_the_spot(tmp_path, capsys):
     data = od.load_dataset("hopper-medium-replay-local")
     assert "building it now with make_dataset.py" in capsys.readouterr().out

@@ -292,6 +292,7 @@ def osmesa_installed() -> bool:
     return False
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(osmesa_installed(), reason="libOSMesa is installed: osmesa renders here")
 def test_osmesa_without_its_library_is_one_line_before_any_work(tmp_path):
     """--obs pixels under MUJOCO_GL=osmesa without libOSMesa: PyOpenGL's NullFunctionError, then
@@ -348,6 +349,7 @@ def test_a_read_only_demo_dir_is_one_line_before_any_work(tmp_path, monkeypatch,
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ro"]
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not read_only.can_mount(), reason="needs unshare -m and mount (root)")
 def test_a_read_only_mount_as_demo_dir_is_one_line(tmp_path):
     ro = tmp_path / "ro"
@@ -397,6 +399,7 @@ def test_a_kill_between_replay_and_checkpoint_resumes_exactly(tmp_path, monkeypa
         assert torch.equal(v, b["critic"][k]), k
 
 
+@pytest.mark.slow
 def test_resume_refuses_other_demos_and_an_old_checkpoint(tmp_path, monkeypatch):
     args = tiny_args(tmp_path, "run", steps=500)
     drqv2.main(args)
@@ -442,6 +445,7 @@ def copy_of(finished: Path, tmp_path: Path) -> tuple[drqv2.Args, Path]:
     return tiny_args(tmp_path, "run", steps=500, resume=True), tmp_path / "run" / RUN
 
 
+@pytest.mark.slow
 def test_resume_of_a_finished_run_writes_nothing(finished, tmp_path):
     args, folder = copy_of(finished, tmp_path)
     before = {p.name: (p.stat().st_mtime_ns, p.read_bytes()) for p in folder.iterdir()}
@@ -450,6 +454,7 @@ def test_resume_of_a_finished_run_writes_nothing(finished, tmp_path):
     assert {p.name: (p.stat().st_mtime_ns, p.read_bytes()) for p in folder.iterdir()} == before
 
 
+@pytest.mark.slow
 def test_resume_refuses_a_replay_file_of_other_content(finished, tmp_path):
     """Actions set to 5.0, shapes kept: a replay file the checkpoint's content hash refuses."""
     args, folder = copy_of(finished, tmp_path)
@@ -463,6 +468,7 @@ def test_resume_refuses_a_replay_file_of_other_content(finished, tmp_path):
     assert "\n" not in str(e.value)
 
 
+@pytest.mark.slow
 def test_a_diverging_run_stops_naming_the_step_and_the_loss(tmp_path, monkeypatch):
     real = drqv2.update
 

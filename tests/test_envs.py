@@ -257,6 +257,7 @@ def test_antmaze_expert_rule_is_frame_independent(tmp_path):
 
 
 # ----- IQL on a D4RL-format AntMaze file -----
+@pytest.mark.slow
 def test_iql_smoke_on_tiny_d4rl_antmaze(robotics, tmp_path):
     import iql
 

@@ -148,6 +148,7 @@ def check_summary(d: Path, reward: str, steps: int, every: int) -> dict:
     return summary
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("reward", ["oracle", "ot", "temporalOT", "minDist"])
 def test_smoke_run_in_process(tiny, tmp_path, reward):
     """main() end to end; segMatch runs through the command line in the resume test below."""

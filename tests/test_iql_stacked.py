@@ -107,6 +107,7 @@ def test_stacked_seeds_update_as_their_plain_runs():
 FIRST_REL, SCORE_ABS = 1e-5, 0.5
 
 
+@pytest.mark.slow
 def test_a_stacked_run_agrees_with_plain_iql_runs(tiny, tmp_path):
     stacked = S.main(stacked_args(tiny, tmp_path / "stacked", steps=200, eval_every=100,
                                   log_every=50, seeds=(0, 1)))  # fmt: skip
@@ -223,6 +224,7 @@ def test_a_kill_between_two_stacked_seeds_saves_resumes_exactly(tiny, tmp_path, 
         assert_same_state(c_full, c_cut)
 
 
+@pytest.mark.slow
 def test_compiled_losses_equal_eager_ones():
     """--compile runs the same maths (torch.compile of the two loss computations)."""
     args = S.resolve(S.Args(steps=10, hidden_dims=(16, 16)))

@@ -25,6 +25,7 @@ def test_an_unwritable_json_path_is_refused_before_any_work(where, tmp_path, mon
     assert checked == []  # no run was read
 
 
+@pytest.mark.slow
 def test_the_command_line_says_it_in_one_line(tmp_path):
     out = tmp_path / "missing" / "x.json"
     cmd = [sys.executable, str(ROOT / "label_check.py"), "--run", str(tmp_path), "--json", str(out)]

@@ -181,6 +181,7 @@ def test_resumed_training_closes_the_interrupted_episode(tmp_path):
     assert ended["timeouts"].tolist() == [0.0, 0.0]
 
 
+@pytest.mark.slow
 def test_export_writes_the_manifest_row(tmp_path):
     """export: medium/expert actors with their hashes, both kinds of returns, the commands."""
     run = tmp_path / "run"
@@ -335,6 +336,7 @@ def test_a_file_system_made_read_only_before_the_write_is_one_line(tmp_path, mon
     assert list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not read_only.can_mount(), reason="needs unshare -m and mount (root)")
 def test_a_read_only_mount_as_out_is_one_line(tmp_path):
     """The same on a real read-only tmpfs (1 MiB, which bookkeeping.no_space read as full)."""

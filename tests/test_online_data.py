@@ -85,6 +85,7 @@ def test_scripted_demos_are_successful_seeded_and_cached(task, tmp_path):
     assert all(np.array_equal(a["states"], b["states"]) for a, b in zip(demos, again, strict=True))
 
 
+@pytest.mark.slow
 def test_demos_are_the_same_for_every_training_seed(tmp_path):
     """PAPER App. B.2: the demos are fixed per task; --demo-seed, not --seed, picks them."""
 
@@ -148,6 +149,7 @@ def test_run_episode_records_the_episode_and_evaluate_its_successes():
     env.close()
 
 
+@pytest.mark.slow
 def test_progress_scale_is_random_to_the_scripted_expert(tmp_path):
     """dense_reference: the scripted expert's and a uniform-random policy's mean dense return over
     REFERENCE_EPISODES evaluation-like episodes, seeded by the demo seed alone, cached beside the

@@ -127,6 +127,7 @@ def test_the_expert_against_itself(tiny_dataset):
     np.testing.assert_allclose(rewards["segMatch"], 1.0)  # exp(-0): the expert's own states
 
 
+@pytest.mark.slow
 def test_an_episode_out_of_range_is_one_line_and_exit_code_2(tiny_dataset, tmp_path):
     out = tmp_path / "never.png"
     cmd = [sys.executable, "plot_labelers.py", "--dataset", str(tiny_dataset), "--out", str(out)]

@@ -314,6 +314,7 @@ def check_summary(d: Path, reward: str, steps: int, every: int, algo: str) -> di
     return summary
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "kw, algo, source",
     [({"reward": "minDist"}, "rebrac", "CORL's ReBRAC config"),

@@ -174,6 +174,7 @@ def test_relabel_refuses_rewards_of_another_length_than_the_observations(reward)
         om.relabel(d, reward, "mujoco", verbose=False)
 
 
+@pytest.mark.slow
 def test_otirl_min_imports_nothing_of_the_project():
     import subprocess
     import sys
@@ -195,6 +196,7 @@ def _walk_dataset(n_traj=6, T=30, d=5, seed=0):
     return {"observations": obs.astype(np.float32), "rewards": speed, "traj_bounds": bounds}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("reward", ["ot", "minDist"])  # per trajectory; Min-Dist's blocked pass
 def test_relabel_in_two_processes_gives_the_rewards_of_one(reward):
     """workers (a speed lever, benchmarks/README.md): each process labels a contiguous share of

@@ -58,6 +58,7 @@ def table_row(table: str, label: str) -> list[str]:
     return [c.strip() for c in line.split("|")[2:-1]]
 
 
+@pytest.mark.slow
 def test_cells_totals_and_figures(tmp_path):
     out = tmp_path / "r"
     for seed, (a, b) in enumerate([(50, 70), (60, 80)]):
@@ -303,6 +304,7 @@ def read_only(monkeypatch, root: Path) -> None:
         monkeypatch.setattr(os, name, deny(getattr(os, name)))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("where", ["fresh", "rerun", "figures"])
 def test_a_read_only_file_system_is_one_line_naming_the_path(tmp_path, monkeypatch, where):
     """--out on a read-only file system (a fresh folder, one with tables already, or figures/ read-
@@ -498,8 +500,16 @@ def verdict_fixture(out: Path, segmatch_shift: float, oracle_seeds: int = 3) -> 
             for seed in range(oracle_seeds if reward == "oracle" else 3):
                 score = level + env_i + seed + (segmatch_shift if reward == "segMatch" else 0)
                 fixture_summary(out, "iql", env, reward, seed, [score] * 4)
-    results.main(["--out", str(out), "--no-figures"])
-    return (out / "tables" / "verdicts.md").read_text()
+    return computed_verdicts(out)
+
+
+def computed_verdicts(out: Path) -> str:
+    """tables/verdicts.md's text as results.main makes it, without the statistics the verdicts do
+    not read (IQM, per-dataset differences: two thirds of the bootstrap calls)."""
+    runs, excluded = results.load_runs(out)
+    all_tables = results.tables(runs, excluded, results.load_paper())
+    all_stats = {t.name: verdicts.statistics(t, runs, full=False) for t in all_tables}
+    return verdicts.verdicts_markdown(verdicts.verdicts(all_tables, all_stats, runs))
 
 
 def claim_line(text: str, claim: int) -> str:
@@ -507,13 +517,13 @@ def claim_line(text: str, claim: int) -> str:
 
 
 def test_verdicts_flip_when_scores_move_past_the_margin(tmp_path):
-    level = claim_line(verdict_fixture(tmp_path / "a", 0.0), 1)  # Seg-match within 1 of all
+    text = verdict_fixture(tmp_path / "a", 0.0)
+    level = claim_line(text, 1)  # Seg-match within 1 of all
     assert "*reproduces*" in level
     far = verdict_fixture(tmp_path / "b", -verdicts.MARGIN - 4)  # 8 below TemporalOT
     assert "*does not reproduce*" in claim_line(far, 1)
     near = claim_line(verdict_fixture(tmp_path / "c", -verdicts.MARGIN + 1), 1)  # 5 below: the edge
     assert "*cannot tell*" in near
-    text = (tmp_path / "a" / "tables" / "verdicts.md").read_text()
     assert "*does not reproduce*" in claim_line(text, 3)  # every labeler 8-11 below the oracle
     short = verdict_fixture(tmp_path / "d", 0.0, oracle_seeds=1)  # the table's rule: all wait
     for claim in (1, 2, 3):
@@ -530,8 +540,7 @@ def test_a_verdict_names_the_dataset_it_hinges_on(tmp_path):
             for seed in range(3):
                 shift = (40 if env.startswith("halfcheetah") else -10) * (reward == "segMatch")
                 fixture_summary(tmp_path, "iql", env, reward, seed, [50 + seed + shift] * 4)
-    results.main(["--out", str(tmp_path), "--no-figures"])
-    text = (tmp_path / "tables" / "verdicts.md").read_text()
+    text = computed_verdicts(tmp_path)
     assert "*reproduces*" in claim_line(text, 1)
     lines = text.splitlines()
     note = lines[lines.index(claim_line(text, 1)) + 1]
