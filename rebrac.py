@@ -34,20 +34,20 @@ import math
 import sys
 import time
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Literal
 
 import numpy as np
 import torch
 import torch.nn as nn
 import tyro
-from torch.utils.tensorboard import SummaryWriter
 
 import bookkeeping as bk
 import offline_data
 import otirl_min
 import rebrac_presets as presets
 from otirl_min import REWARDS
+
+SCRIPT = "rebrac.py"
 
 
 @dataclass
@@ -276,136 +276,103 @@ def update(agent: Agent, batch: torch.Tensor, args: Args, step: int) -> dict:
     return losses
 
 
-# ===== Training =====
-@dataclass
-class Run:
-    """One training run: its flags, data and agent, and what it writes in its run folder."""
-
-    args: Args
-    info: offline_data.DatasetInfo
-    agent: Agent
-    buffer: offline_data.Buffer
-    folder: Path  # <out>/<env>__<algo>__<reward>__<seed>/
-    gen: torch.Generator  # the batch sampler
-    env: object  # the gymnasium evaluation env
-    writer: SummaryWriter
-    progress: dict  # step, evaluations, timings: saved in the checkpoint
-    started: float  # time.perf_counter() when this process started the run
-    coefficients_source: str  # where (actor_bc, critic_bc) came from: in summary.json
-
-
-def summary(run: Run) -> dict:
+# ===== Training: one run folder =====
+def summary(args: Args, progress: dict, info: offline_data.DatasetInfo, source: str) -> dict:
     """summary.json: scores per evaluation, avg4, where the BC coefficients came from (the table
     and the dataset whose entry they are: for a -local set the D4RL dataset it follows), times."""
-    a, p = run.args, run.progress
-    scores = p["history"]
+    p, scores = progress, progress["history"]
     return bk.summary(
-        a, algo=algo_name(a), env=a.env, reward=a.reward, seed=a.seed, steps=p["step"],
-        total_steps=a.steps, scores=scores,
+        args, algo=algo_name(args), env=args.env, reward=args.reward, seed=args.seed,
+        steps=p["step"], total_steps=args.steps, scores=scores,
         normalized_score_last=scores[-1]["normalized_score"] if scores else None,
-        coefficients_source=run.coefficients_source,
-        coefficients_dataset=presets.preset_key(run.info),
+        coefficients_source=source, coefficients_dataset=presets.preset_key(info),
         labeling_seconds=p["labeling_seconds"], **bk.run_times(p),
         label_info=json.loads(p["label_info"]),
     )  # fmt: skip
 
 
-def save(run: Run) -> dict:
-    """The checkpoint (networks, optimizers, RNGs, progress and the rewards trained on) and
-    summary.json, both atomically; returns the summary."""
-    p = run.progress
-    p["wall_seconds"] = p["wall_before"] + time.perf_counter() - run.started
-    state = {name: getattr(run.agent, name).state_dict() for name in Agent.STATE}
-    state |= dict(rng=bk.rng_state(run.args.device, run.gen), progress=p)
-    state |= dict(rewards=run.buffer.rewards, data_hash=run.buffer.data_hash)
-    bk.save_checkpoint(run.folder, state, run.args)
-    bk.write_summary(run.folder, done := summary(run))
-    return done
+def checkpoint_state(agent: Agent, buffer: offline_data.Buffer, gen, progress, args) -> dict:
+    """What checkpoint.pt holds: the networks, optimizers, RNGs, progress, rewards trained on."""
+    state = {name: getattr(agent, name).state_dict() for name in Agent.STATE}
+    state |= dict(rng=bk.rng_state(args.device, gen), progress=progress)
+    return state | dict(rewards=buffer.rewards, data_hash=buffer.data_hash)
 
 
 @torch.no_grad()
-def evaluate_and_save(run: Run, step: int, train_seconds: float) -> float:
-    """The deterministic policy over --eval-episodes (PAPER: D4RL normalized score), then the
-    checkpoint; returns the score."""
-    a, t_eval, b = run.args, time.perf_counter(), run.buffer
-    policy = functools.partial(run.agent.actor.act, mean=b.obs_mean, std=b.obs_std)
-    score, ret = offline_data.evaluate_score(run.info, run.env, policy, a.eval_episodes,
-                                             (a.seed, step), a.eval_max_steps)  # fmt: skip
-    run.progress["history"].append({"step": step, "normalized_score": score, "return": ret})
-    bk.log_scalars(run.writer, step, {}, normalized_score=score, episodic_return=ret)
-    run.progress["step"] = step
-    run.progress["train_seconds"] += train_seconds
-    run.progress["eval_seconds"] += time.perf_counter() - t_eval
-    save(run)
-    return score
+def evaluate(agent: Agent, buffer, info, env, step: int, args: Args) -> tuple[float, float]:
+    """PAPER: the deterministic policy's D4RL normalized score (and return) over --eval-episodes."""
+    policy = functools.partial(agent.actor.act, mean=buffer.obs_mean, std=buffer.obs_std)
+    return offline_data.evaluate_score(info, env, policy, args.eval_episodes, (args.seed, step),
+                                       args.eval_max_steps)  # fmt: skip
 
 
-def train(run: Run) -> None:
-    args, start, rows = run.args, run.progress["step"], run.buffer.rows
-    bar = bk.progress_bar(args.steps, start, f"{args.env} {algo_name(args)} {args.reward}")
-    t0, n0, sps, losses = time.perf_counter(), start, 0.0, {}
-    with bar:  # closed (its line ended) also when a check stops the run
-        for step in range(start + 1, args.steps + 1):
-            idx = torch.randint(len(rows), (args.batch_size,), generator=run.gen,
-                                device=rows.device)  # fmt: skip
-            losses.update(update(run.agent, rows.index_select(0, idx), args, step))
-            if step == 1:  # kept in summary.json: same seed -> same first losses
-                run.progress["first_losses"] = {k: v.item() for k, v in losses.items()}
-            if step % args.log_every == 0 or step == args.steps:
-                bk.check_finite(losses, step)
-                sps = (step - n0) / (time.perf_counter() - t0)
-                bk.log_scalars(run.writer, step, losses, SPS=sps)
-                bar.update(step - bar.n)
-                bar.set_postfix(SPS=f"{sps:.0f}", refresh=False)
-            if step % args.eval_every == 0 or step == args.steps:
-                bk.check_finite(losses, step)  # a diverged run writes no checkpoint
-                score = evaluate_and_save(run, step, time.perf_counter() - t0)
-                bar.set_postfix(SPS=f"{sps:.0f}", score=f"{score:.1f}")
-                t0, n0 = time.perf_counter(), step
-
-
-def start_run(args: Args) -> Run:
-    """Resolve flags, claim the run folder, load (or resume) everything and open the outputs."""
+def main(args: Args) -> dict:
+    """Train as configured by `args`; return the summary (also written to summary.json)."""
     started, args = time.perf_counter(), resolve(args)
     bk.setup_device(args, args.deterministic)
     info = offline_data.dataset_info(args.env)
     folder = bk.run_folder(args.out, args.env, algo_name(args), args.reward, args.seed)
-    ckpt = bk.claim_and_resume(folder, args, UNCHECKED, "rebrac.py")
+    ckpt = bk.claim_and_resume(folder, args, UNCHECKED, SCRIPT)
     bk.seed_everything(args.seed)
     buffer = load_buffer(args, info, ckpt)
     bk.seed_everything(args.seed)
     agent = make_agent(info.obs_dim, info.act_dim, args)
-    gen = torch.Generator(device=args.device).manual_seed(args.seed)
+    gen = torch.Generator(device=args.device).manual_seed(args.seed)  # the batch sampler
     if ckpt is None:
-        labeled = dict(
+        progress = bk.new_progress(
             labeling_seconds=buffer.label_info["labeling_seconds"],
             label_info=json.dumps(buffer.label_info, default=bk.jsonable),
         )
-        progress = bk.new_progress(**labeled)
     else:
         for name in Agent.STATE:
             getattr(agent, name).load_state_dict(ckpt[name])
         bk.set_rng_state(ckpt["rng"], args.device, gen)
         progress = ckpt["progress"]
-    progress["wall_before"] = progress["wall_seconds"]
-    env = offline_data.make_env(info, seed=args.seed)
-    writer = bk.open_writer(folder, args, progress["step"])
     source = presets.coefficients_source(args, info)
-    return Run(args, info, agent, buffer, folder, gen, env, writer, progress, started, source)
-
-
-def main(args: Args) -> dict:
-    """Train as configured by `args`; return the summary (also written to summary.json)."""
-    run = start_run(args)
-    finished = bk.finished_summary(run.folder, run.progress["step"], run.args.steps)
-    train(run)  # --resume of a finished run: nothing to train, its summary is read, not written
-    bk.close_writer(run.writer, run.args)
-    run.env.close()
-    return finished or save(run)
+    done = bk.finished_summary(folder, progress["step"], args.steps)
+    if done is not None:  # --resume of a finished run: its summary is read, nothing written
+        return done
+    start, wall_before, rows = progress["step"], progress["wall_seconds"], buffer.rows
+    env, writer = offline_data.make_env(info, seed=args.seed), bk.open_writer(folder, args, start)
+    bar = bk.progress_bar(args.steps, start, f"{args.env} {algo_name(args)} {args.reward}")
+    t0, n0, sps, losses = time.perf_counter(), start, 0.0, {}
+    with bar:  # closed (its line ended) also when a check stops the run
+        for step in range(start + 1, args.steps + 1):
+            idx = torch.randint(len(rows), (args.batch_size,), generator=gen, device=rows.device)
+            # the actor's loss comes every policy_freq steps: the last one stays in `losses`
+            losses.update(update(agent, rows.index_select(0, idx), args, step))
+            if step == 1:  # kept in summary.json: same seed -> same first losses
+                progress["first_losses"] = {k: v.item() for k, v in losses.items()}
+            if step % args.log_every == 0 or step == args.steps:
+                bk.check_finite(losses, step)
+                sps = (step - n0) / (time.perf_counter() - t0)
+                bk.log_scalars(writer, step, losses, SPS=sps)
+                bar.update(step - bar.n)
+                bar.set_postfix(SPS=f"{sps:.0f}", refresh=False)
+            if step % args.eval_every == 0 or step == args.steps:
+                bk.check_finite(losses, step)  # a diverged run writes no checkpoint
+                t_eval = time.perf_counter()
+                score, ret = evaluate(agent, buffer, info, env, step, args)
+                progress["history"].append({"step": step, "normalized_score": score, "return": ret})
+                bk.log_scalars(writer, step, {}, normalized_score=score, episodic_return=ret)
+                progress["step"] = step
+                progress["train_seconds"] += t_eval - t0
+                progress["eval_seconds"] += time.perf_counter() - t_eval
+                progress["wall_seconds"] = wall_before + time.perf_counter() - started
+                state = checkpoint_state(agent, buffer, gen, progress, args)
+                bk.save_checkpoint(folder, state, args)
+                bk.write_summary(folder, summary(args, progress, info, source))
+                bar.set_postfix(SPS=f"{sps:.0f}", score=f"{score:.1f}")
+                t0, n0 = time.perf_counter(), step
+    bk.close_writer(writer, args)
+    env.close()
+    if start == args.steps:  # a run resumed at its end whose summary.json was lost
+        bk.write_summary(folder, summary(args, progress, info, source))
+    return summary(args, progress, info, source)
 
 
 def cli() -> None:
-    with bk.one_line_errors("rebrac.py"):
+    with bk.one_line_errors(SCRIPT):
         result = main(tyro.cli(Args))
     keys = ("algo", "env", "reward", "seed", "steps", "normalized_score_avg4")
     print(json.dumps({k: result[k] for k in keys}))
