@@ -327,8 +327,10 @@ cpu_repro_jobs() {  # parts 1-3, K = 10 extra, ReBRAC, the cost-check runs, half
       offline_repro_jobs td3bc "${e%/td3bc}" "$want" ot segMatch temporalOT minDist; continue
     fi
     if [ "$e" = costs ]; then
-      cost_check_jobs "$want"; screening_jobs "$want"; grid_jobs "$want"
-      progress_screening_jobs "$want"; continue
+      cost_check_jobs "$want"; screening_jobs "$want"
+      grid_jobs "$want" "$REPRO_GRID_TASK" online-grid oracle
+      progress_screening_jobs "$want"
+      grid_jobs "$want" "$REPRO_GRID2_TASK" online-grid-2 oracle dense; continue
     fi
     [[ "$want" == *",$e,"* ]] || continue
     for r in ${rewards//,/ }; do
@@ -377,23 +379,24 @@ screening_jobs() {  # want -> Seg-match, seed 0, --preset cpu, 300k env steps, t
 # In <out>/online-grid/: the screening's Seg-match seed 0 (300k) keeps its folder.
 REPRO_GRID_TASK=stick-push-v3
 REPRO_GRID_STEPS=500000
-grid_jobs() {  # want -> the four labelers x seeds, then the oracle, --preset cpu
-  local pair r s line
-  [[ "$1" == *",$REPRO_GRID_TASK,"* ]] || return 0
+grid_jobs() {  # want task folder references... -> the four labelers x seeds, then each reference
+  local want=$1 task=$2 folder=$3 pair r s line  # run (seed 0, no cost flags), --preset cpu
+  shift 3
+  [[ "$want" == *",$task,"* ]] || return 0
   for pair in "ot segMatch" "temporalOT minDist"; do
     for ((s = 0; s < SEEDS; s++)); do
       for r in $pair; do
         [[ ",${REWARDS:-$r}," == *",$r,"* ]] || continue
-        line=$(OUT=$OUT/online-grid OBS=state STEPS=$REPRO_GRID_STEPS \
-          job_line drqv2 "$REPRO_GRID_TASK" "$r" "$s" 1)
+        line=$(OUT=$OUT/$folder OBS=state STEPS=$REPRO_GRID_STEPS job_line drqv2 "$task" "$r" "$s" 1)
         echo "${line/ --compile/} --preset cpu $REPRO_COST_SPACE"
       done
     done
   done
-  [[ ",${REWARDS:-oracle}," == *",oracle,"* ]] || return 0
-  line=$(OUT=$OUT/online-grid OBS=state STEPS=$REPRO_GRID_STEPS \
-    job_line drqv2 "$REPRO_GRID_TASK" oracle 0 1)
-  echo "${line/ --compile/} --preset cpu"
+  for r in "$@"; do
+    [[ ",${REWARDS:-$r}," == *",$r,"* ]] || continue
+    line=$(OUT=$OUT/$folder OBS=state STEPS=$REPRO_GRID_STEPS job_line drqv2 "$task" "$r" 0 1)
+    echo "${line/ --compile/} --preset cpu"
+  done
 }
 
 # The second screening (added 2026-12-22, the README's rule, fixed before its runs): Table 12's
@@ -419,6 +422,15 @@ progress_screening_jobs() {  # want -> per task OT, Seg-match; then each task's 
     done
   done
 }
+
+# The second grid, on the task the second screening's rule picked (applied 2026-12-22 once its
+# labeler runs had ended): door-open-v3, mean success avg4 of its OT and Seg-match runs 45.0 (OT
+# 90.0, Seg-match 0.0), then window-open-v3 10.0, button-press-topdown-v3 2.5, door-lock-v3,
+# stick-push-v3 and basketball-v3 0 (lever-pull-v3 has no runs: its scripted policy never ends an
+# episode in success, so no demo exists). 500k env steps, as the grid above: the fastest screening
+# run (143.9 env steps/s) gives a 1M run of ~116 min, over the rule's 90. The four labelers x
+# seeds, then the sparse oracle and the dense reward (seed 0), in <out>/online-grid-2/.
+REPRO_GRID2_TASK=door-open-v3
 
 quick_online_job() {  # --quick: one short state-based MetaWorld run, --preset cpu (hidden 256)
   local steps=${QUICK_ONLINE_STEPS:-15000}

@@ -254,6 +254,23 @@ def test_cpu_repro_suite_runs_its_blocks_in_the_protocols_order(tmp_path):
     assert "--reward oracle" in grid[-1] and "--metric" not in grid[-1]
 
 
+def test_the_second_grid_runs_on_the_task_the_screening_rule_picked(tmp_path):
+    """The second screening's task rule picked door-open-v3: its grid (500k env steps, in
+    online-grid-2/) runs OT and Seg-match seed by seed, then TemporalOT and Min-Dist, in the
+    grid's cost space, then the sparse oracle and the dense reward without cost flags."""
+    res = run_all("--dry-run", "--suite", "cpu-repro", "--envs", "door-open-v3", "--out",
+                  str(tmp_path))  # fmt: skip
+    assert res.returncode == 0, res.stderr
+    grid = [x for x in res.stdout.splitlines() if "online-grid-2" in x]
+    rewards = [x.split("--reward ")[1].split()[0] for x in grid]
+    seeds = [int(x.split("--seed ")[1].split()[0]) for x in grid]
+    assert rewards == ["ot", "segMatch"] * 3 + ["temporalOT", "minDist"] * 3 + ["oracle", "dense"]
+    assert seeds == [0, 0, 1, 1, 2, 2] * 2 + [0, 0]
+    assert all("--task door-open-v3" in x and "--steps 500000" in x for x in grid)
+    assert all("--cost-features state-z --metric euclidean" in x for x in grid[:12])
+    assert not any("--metric" in x or "--cost-features" in x for x in grid[12:])
+
+
 def test_suites_keep_their_own_flags(tmp_path):
     out = tmp_path / "r"
     res = run_all(
