@@ -17,8 +17,10 @@ The rules are docs/results.md's "Verdict rules" (fixed before the runs they judg
   it hinges on), the seed-level reading and, for a table of one dataset, the paper's numbers on
   it; claim 5 is also read on progress (the dense return's scale), not the paper's measure.
 
-It takes results.py's records (records.Run, records.Table) and returns Statistics, verdicts and
-their markdown; results.py writes the files (tables/statistics.md, tables/verdicts.md).
+It takes results.py's records (records.Run, records.Table) and returns Statistics, verdicts,
+their markdown and the verdict matrix (claim × learner: each verdict, the interval that decides
+it, what it hinges on); results.py writes the files (tables/statistics.md, tables/verdicts.md,
+the matrix in tables/headline.md).
 """
 
 from __future__ import annotations
