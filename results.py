@@ -523,14 +523,15 @@ def learner_of(t: Table) -> str:
     return "drqv2" if t.learner.startswith("drqv2") else t.learner
 
 
-def online_setting(algo: str) -> str:
-    """drqv2.algo_name's tags in words: observations, cost space, width."""
+def online_setting(algo: str, labeled: bool = True) -> str:
+    """drqv2.algo_name's tags in words: observations, cost space (only where a labeler ran: the
+    oracle and dense runs compare no states), width."""
     tags = algo.split("-")[1:]
-    words = ["pixels" if "pixels" in tags else "state"]
-    words.append("z-scored" if "z" in tags else "ResNet" if "resnet" in tags else "raw")
-    words[-1] += " euclidean" if "euclidean" in tags else " cosine"
+    space = "z-scored" if "z" in tags else "ResNet" if "resnet" in tags else "raw"
+    space += " euclidean" if "euclidean" in tags else " cosine"
     width = next((t[1:] for t in tags if t.startswith("h") and t[1:].isdigit()), "1024")
-    return " ".join(words[:1]) + f", {words[1]}, hidden {width}"
+    obs = "pixels" if "pixels" in tags else "state"
+    return f"{obs}, {space}, hidden {width}" if labeled else f"{obs}, hidden {width}"
 
 
 def short(values: list[float]) -> str:
@@ -572,9 +573,11 @@ def headline_markdown(all_tables: list[Table], runs: list[Run], references: dict
                   + " | ".join(NAMES.get(m, m) for m in methods) + " |",
                   "|---" * (len(methods) + 1) + "|"]  # fmt: skip
         for t in mine:
-            setting = f", {online_setting(t.learner)}, {budget(t.steps)}" if online else ""
-            setting += f", K = {t.k}" if t.k != 1 else ""
             for r in t.rows:
+                labeled = any(r.get(m) for m in verdicts.LABELERS)
+                setting = f", {online_setting(t.learner, labeled)}" if online else ""
+                setting += f", {budget(t.steps)}" if online else ""
+                setting += f", K = {t.k}" if t.k != 1 else ""
                 if online:
                     cells = [online_cell(t, r["env"], m, runs, references) for m in methods]
                 else:
