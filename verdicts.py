@@ -12,7 +12,8 @@ The rules are docs/results.md's "Verdict rules" (fixed before the runs they judg
   an interval lies against MARGIN (the tables' bold rule: 5 normalized points, success-rate points
   online) or against chance; a claim of several parts reproduces when every part does and does
   not when any part does not.
-  A table with fewer than MIN_SEEDS seeds in a cell gets *cannot tell* on every claim.
+  A table with fewer than MIN_SEEDS seeds in a cell gets *cannot tell* on every claim. Online,
+  claim 5 is read task by task (claim_groups): each task's grid was picked by its own screening.
 - Notes under each verdict, none of them the rule: the verdict with each dataset left out (what
   it hinges on), the seed-level reading and, for a table of one dataset, the paper's numbers on
   it; claim 5 is also read on progress (the dense return's scale), not the paper's measure.
@@ -463,24 +464,37 @@ def hinge_of(verdict: str, left_out: list[tuple[str, str]], n_envs: int) -> str:
     return f"it hinges on {', '.join(flips)}" if flips else "no single dataset"
 
 
+def claim_groups(t: Table, runs: list[Run]) -> list[tuple[str, list[Run]]]:
+    """(heading, runs) per verdict of a table: an offline table's runs together (the rule pools its
+    datasets), an online table's task by task. Each online grid ran on the task its own screening
+    picked; pooled with a task where no run learned (stick-push-v3's grid, every success 0), its
+    differences and Min-Dist's mean would be halved, which eases claim 5's ≈ and "fails" parts."""
+    heading = f"{t.learner}, {budget(t.steps)} steps"
+    if not t.learner.startswith("drqv2"):
+        return [(heading, runs)]
+    key = (t.learner, t.k, t.steps)
+    tasks = sorted({r.env for r in runs if r.table == key})
+    return [(f"{heading}, {env}", [r for r in runs if r.table != key or r.env == env])
+            for env in tasks]  # fmt: skip
+
+
 def verdicts(all_tables: list[Table], all_stats: dict[str, Statistics], runs: list[Run]) -> list:
-    """(table heading, [Verdict]) per learner and budget; the notes: the verdict with each dataset
-    left out, the seed-level second opinion and, for a table of one dataset, the paper's numbers
-    on it."""
+    """(heading, [Verdict]) per learner and budget (online: per task too, claim_groups); the
+    notes: the verdict with each dataset left out, the seed-level second opinion and, for a table
+    of one dataset, the paper's numbers on it."""
     out = []
-    for t in all_tables:
-        if t.k != 1:
-            continue
-        st = all_stats[t.name]
-        rows = [(c, v) for c, v in claims_of(t, st, all_tables, runs) if v is not None]
+    groups = [(t, h, rs) for t in all_tables if t.k == 1 for h, rs in claim_groups(t, runs)]
+    for t, heading, group in groups:
+        st = all_stats[t.name] if group is runs else statistics(t, group, full=False)
+        rows = [(c, v) for c, v in claims_of(t, st, all_tables, group) if v is not None]
         if rows and (few := too_few_seeds(st)):  # the table's rule: one short reward, all wait
             rows = [(c, short_of_seeds(v, few)) for c, v in rows]
         if not rows:
             continue
         # the datasets that every reward ran on (a row still running its rewards is no evidence)
         envs = sorted(set.intersection(*(set(es) for es in st.envs.values())))
-        dropped = left_out_each(t, all_tables, runs, envs)
-        seed_level = decided(t, all_tables, runs, SEED_LEVEL)
+        dropped = left_out_each(t, all_tables, group, envs)
+        seed_level = decided(t, all_tables, group, SEED_LEVEL)
         paper = paper_numbers(t, envs[0]) if len(envs) == 1 else None
         noted = []
         for c, found in rows:
@@ -496,21 +510,22 @@ def verdicts(all_tables: list[Table], all_stats: dict[str, Statistics], runs: li
             if paper is not None:
                 notes.append(f"on one dataset only: {paper}")
             noted.append(Verdict(c, found.verdict, found.shown, found.deciding, hinge, notes))
-        out.append((f"{t.learner}, {budget(t.steps)} steps", noted))
+        out.append((heading, noted))
     return out
 
 
 def progress_verdicts(all_tables: list[Table], runs: list[Run], progress_avg4) -> list:
     """Claim 5's second reading, not the paper's measure: its rule applied to progress avg4 (the
     mean progress of the last four evaluations, 0 random to 100 the expert), margin MARGIN
-    progress points; [(table heading, Found)] per online table with progress for every run.
+    progress points; [(heading, Found)] per online table and task (claim_groups) with progress
+    for every run.
     progress_avg4: run -> that value or None (results.progress_avg4 on the run's dense-return
     scale)."""
     out = []
-    for t in all_tables:
-        if t.k != 1 or not t.learner.startswith("drqv2"):
-            continue
-        table_runs = [r for r in runs if r.table == (t.learner, t.k, t.steps)]
+    online = [t for t in all_tables if t.k == 1 and t.learner.startswith("drqv2")]
+    groups = [(t, h, rs) for t in online for h, rs in claim_groups(t, runs)]
+    for t, heading, group in groups:
+        table_runs = [r for r in group if r.table == (t.learner, t.k, t.steps)]
         scored = [(r, progress_avg4(r)) for r in table_runs]
         if not scored or any(p is None for _, p in scored):
             continue
@@ -519,7 +534,7 @@ def progress_verdicts(all_tables: list[Table], runs: list[Run], progress_avg4) -
             continue
         if few := too_few_seeds(st):  # the table's rule, as for success
             found = short_of_seeds(found, few)
-        out.append((f"{t.learner}, {budget(t.steps)} steps", found))
+        out.append((heading, found))
     return out
 
 

@@ -387,9 +387,9 @@ def test_a_field_added_later_at_its_old_value_is_the_same_configuration(tmp_path
     assert "15.0 ± 5.0 (2)" in (out / "tables" / "drqv2_4k.md").read_text()
 
 
-def online_fixture(folder: Path, reward, seed, success, dense):
+def online_fixture(folder: Path, reward, seed, success, dense, env="stick-push-v3"):
     """A finished drqv2 run with per-evaluation success rates and dense returns."""
-    d = fixture_summary(folder, "drqv2-h256", "stick-push-v3", reward, seed, success, obs="state")
+    d = fixture_summary(folder, "drqv2-h256", env, reward, seed, success, obs="state")
     s = json.loads((d / "summary.json").read_text())
     s["success_rate_avg4"] = s.pop("normalized_score_avg4")
     s["evaluations"] = [
@@ -574,6 +574,27 @@ def test_seed_level_intervals_are_welchs_by_hand():
     assert (flat.point, flat.low, flat.high) == (1.0, 1.0, 1.0)
 
 
+def test_claim_5_is_read_task_by_task_online(tmp_path):
+    """Two tasks in one online table: on door-open, Seg-match 58 against TemporalOT 50 (8 apart,
+    outside ±M: does not reproduce); stick-push, where nothing learned, all 0. Pooled, the
+    difference would be 4 (inside ±M) and the claim would reproduce; read per task it does not."""
+    level = {"ot": 20.0, "temporalOT": 50.0, "segMatch": 58.0, "minDist": 2.0}
+    for reward, v in level.items():
+        for seed in range(3):
+            online_fixture(tmp_path, reward, seed, [v + 0.5 * seed] * 4, None, "door-open-v3")
+            online_fixture(tmp_path, reward, seed, [0.0] * 4, None)
+    results.main(["--out", str(tmp_path), "--no-figures"])
+    text = (tmp_path / "tables" / "verdicts.md").read_text()
+    claims = [x for x in text.splitlines() if x.startswith("- Claim 5 ")]
+    assert len(claims) == 2
+    assert claims[0].startswith("- Claim 5 (drqv2-h256, 4k steps, door-open-v3), online")
+    assert "*does not reproduce*" in claims[0] and "TemporalOT) 8.0 [" in claims[0]
+    assert claims[1].startswith("- Claim 5 (drqv2-h256, 4k steps, stick-push-v3), online")
+    assert "*cannot tell*; P(Seg-match > OT) 0.5 [0.5, 0.5]" in claims[1]
+    matrix = (tmp_path / "tables" / "headline.md").read_text()
+    assert "| drqv2-h256, 4k steps, door-open-v3 | drqv2-h256, 4k steps, stick-push-v3 |" in matrix
+
+
 def test_claim_5_has_a_second_reading_on_progress(tmp_path):
     """Every success 0 (claim 5 cannot tell); on progress, Seg-match 50 ≈ TemporalOT 50 ≫ OT 10
     and Min-Dist 2 < M: its second reading reproduces, marked as not the paper's measure."""
@@ -589,7 +610,9 @@ def test_claim_5_has_a_second_reading_on_progress(tmp_path):
     assert "*cannot tell*" in claim_line(text, 5)
     assert "## Claim 5 on progress (not the paper's measure)" in text
     line = next(x for x in text.splitlines() if x.startswith("- Claim 5 on progress"))
-    assert line.startswith("- Claim 5 on progress (drqv2-h256, 4k steps): *reproduces*;")
+    assert line.startswith(
+        "- Claim 5 on progress (drqv2-h256, 4k steps, stick-push-v3): *reproduces*;"
+    )
     assert "P(Seg-match > OT) 1.0 [1.0, 1.0]" in line
 
 
