@@ -597,6 +597,10 @@ def statistics_markdown(st: Statistics) -> str:
         p_ot, p_or = st.improvement.get((m, "ot")), st.improvement.get((m, "oracle"))
         lines.append(f"| {NAMES.get(m, m)} | {len(st.envs[m])} | {st.runs[m]} | {st.mean[m]} | "
                      f"{st.iqm[m]} | {p_ot or ''} | {p_or or ''} |")  # fmt: skip
+    tasks = sorted(set().union(*st.envs.values()))
+    if t.learner.startswith("drqv2") and len(tasks) > 1:  # rliable pools tasks; claim 5 does not
+        pooled = f"These aggregates pool {len(tasks)} tasks ({', '.join(tasks)}), each from its own"
+        lines += ["", pooled + " grid or screening; claim 5 reads each task alone (verdicts.md)."]
     pairs = sorted({(x, y) for _, x, y in st.per_dataset}, key=lambda p: (p[1] != "ot", p))
     if pairs:
         lines += ["", "Per dataset, mean(X) − mean(Y) over seeds [95% CI]:", ""]

@@ -593,6 +593,8 @@ def test_claim_5_is_read_task_by_task_online(tmp_path):
     assert "*cannot tell*; P(Seg-match > OT) 0.5 [0.5, 0.5]" in claims[1]
     matrix = (tmp_path / "tables" / "headline.md").read_text()
     assert "| drqv2-h256, 4k steps, door-open-v3 | drqv2-h256, 4k steps, stick-push-v3 |" in matrix
+    pooled = (tmp_path / "tables" / "statistics.md").read_text()  # rliable's aggregates do pool
+    assert "These aggregates pool 2 tasks (door-open-v3, stick-push-v3)" in pooled
 
 
 def test_claim_5_has_a_second_reading_on_progress(tmp_path):
